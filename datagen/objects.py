@@ -1,0 +1,344 @@
+"""Object sets: the first step of the data flow (meshes -> ObjectSet -> scenes, labels, model, losses, metrics).
+
+Everything later that needs object geometry (keypoints, model points, diameters, symmetry flags) reads it from here or
+from the `ObjectSetMeta` copy stored in every shard, so the keypoint order and edge table are defined exactly once.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+# PoseCNN's symmetric set for ADD-S (024_bowl, 036_wood_block, 051_large_clamp, 052_extra_large_clamp, 061_foam_brick).
+POSECNN_SYMMETRIC_IDS: tuple[int, ...] = (13, 16, 19, 20, 21)
+N_MODEL_POINTS = 1500
+N_FPS_KEYPOINTS = 8
+
+YCBV_NAMES: dict[int, str] = {
+    1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 4: "005_tomato_soup_can",
+    5: "006_mustard_bottle", 6: "007_tuna_fish_can", 7: "008_pudding_box", 8: "009_gelatin_box",
+    9: "010_potted_meat_can", 10: "011_banana", 11: "019_pitcher_base", 12: "021_bleach_cleanser",
+    13: "024_bowl", 14: "025_mug", 15: "035_power_drill", 16: "036_wood_block", 17: "037_scissors",
+    18: "040_large_marker", 19: "051_large_clamp", 20: "052_extra_large_clamp", 21: "061_foam_brick",
+}
+
+# Corner i of the 3D box is min + size * CORNER_BITS[i] (bits of i for x, y, z).
+CORNER_BITS = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=np.float64)
+# The 12 box edges as (first corner, second corner): pairs of corners differing in one bit.
+BOX_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1], dtype=np.int32)
+# Per edge, the indices into IBB-32 of its four collinear points A, B, C, D = corner, 1/3, 2/3, corner.
+IBB_EDGE_POINTS = np.array(
+    [(a, 8 + 2 * e, 9 + 2 * e, b) for e, (a, b) in enumerate(BOX_EDGES)], dtype=np.int32
+)
+IBB_CROSS_RATIO = 4.0 / 3.0
+
+
+class ObjectSetError(ValueError):
+    """A models directory or object selection that cannot be used; the message names the file or id."""
+
+
+def box_corners(bbox_min: np.ndarray, bbox_size: np.ndarray) -> np.ndarray:
+    """The 8 corners (8, 3) of an axis-aligned box, in the CORNER_BITS order."""
+    return np.asarray(bbox_min, np.float64) + np.asarray(bbox_size, np.float64) * CORNER_BITS
+
+
+def ibb_keypoints(bbox_min: np.ndarray, bbox_size: np.ndarray) -> np.ndarray:
+    """IBB-32 keypoints (32, 3): the 8 corners, then per edge the points at 1/3 and 2/3 from its first corner."""
+    corners = box_corners(bbox_min, bbox_size)
+    a, b = corners[BOX_EDGES[:, 0]], corners[BOX_EDGES[:, 1]]
+    interior = np.stack([a + (b - a) / 3.0, a + 2.0 * (b - a) / 3.0], axis=1).reshape(-1, 3)
+    return np.concatenate([corners, interior], axis=0)
+
+
+def farthest_point_sampling(points: np.ndarray, k: int, start: np.ndarray | None = None) -> np.ndarray:
+    """k points of `points` chosen greedily, each farthest from those already chosen (PVNet's FPS).
+
+    Starts from the point farthest from `start` (default: the centroid), so the result is deterministic.
+    """
+    points = np.asarray(points, np.float64)
+    origin = points.mean(axis=0) if start is None else np.asarray(start, np.float64)
+    chosen = [int(np.argmax(np.linalg.norm(points - origin, axis=1)))]
+    dist = np.linalg.norm(points - points[chosen[0]], axis=1)
+    for _ in range(k - 1):
+        chosen.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return points[chosen]
+
+
+def sample_surface_points(mesh: trimesh.Trimesh, count: int, seed: int) -> np.ndarray:
+    """A fixed, seeded, area-uniform sample of `count` surface points (count, 3)."""
+    points, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(points, np.float64)
+
+
+@dataclass(frozen=True)
+class ObjectModel:
+    """One object: geometry in metres, object origin at the 3D bounding-box centre."""
+
+    obj_id: int
+    name: str
+    mesh: trimesh.Trimesh = field(repr=False)
+    diameter: float
+    bbox_min: np.ndarray
+    bbox_size: np.ndarray
+    symmetric: bool
+    symmetries_discrete: tuple[np.ndarray, ...] = ()  # 4x4 transforms, translation in metres
+    symmetries_continuous: tuple[dict, ...] = ()  # BOP form: {"axis": [x, y, z], "offset": [...] (metres)}
+    keypoints_fps: np.ndarray = field(default_factory=lambda: np.zeros((N_FPS_KEYPOINTS, 3)), repr=False)
+    model_points: np.ndarray = field(default_factory=lambda: np.zeros((N_MODEL_POINTS, 3)), repr=False)
+
+    @property
+    def keypoints_ibb(self) -> np.ndarray:
+        return ibb_keypoints(self.bbox_min, self.bbox_size)
+
+    @property
+    def keypoints_bb(self) -> np.ndarray:
+        return self.keypoints_ibb[:8]
+
+    def models_info_entry(self) -> dict:
+        """This object's BOP models_info entry (millimetres, as BOP writes it)."""
+        entry = {
+            "diameter": self.diameter * 1000.0,
+            **{f"min_{a}": float(v) * 1000.0 for a, v in zip("xyz", self.bbox_min, strict=True)},
+            **{f"size_{a}": float(v) * 1000.0 for a, v in zip("xyz", self.bbox_size, strict=True)},
+        }
+        if self.symmetries_discrete:
+            entry["symmetries_discrete"] = [_transform_to_bop(s) for s in self.symmetries_discrete]
+        if self.symmetries_continuous:
+            entry["symmetries_continuous"] = [
+                {"axis": list(map(float, s["axis"])), "offset": [float(v) * 1000.0 for v in s["offset"]]}
+                for s in self.symmetries_continuous
+            ]
+        return entry
+
+
+@dataclass(frozen=True)
+class ObjectSetMeta:
+    """The array form of an object set: what shards store and what the model, losses and metrics read.
+
+    Objects are in ascending obj_id; the model's class index of an object is its position here.
+    """
+
+    obj_ids: np.ndarray  # (O,) int32
+    names: tuple[str, ...]
+    diameters: np.ndarray  # (O,) float32, metres
+    symmetric: np.ndarray  # (O,) bool
+    bbox_min: np.ndarray  # (O, 3) float32
+    bbox_size: np.ndarray  # (O, 3) float32
+    keypoints_ibb: np.ndarray  # (O, 32, 3) float32
+    keypoints_fps: np.ndarray  # (O, 8, 3) float32
+    model_points: np.ndarray  # (O, N_MODEL_POINTS, 3) float32
+    models_info: dict = field(default_factory=dict, repr=False)  # BOP models_info (mm), keys are str(obj_id)
+
+    @property
+    def num_objects(self) -> int:
+        return len(self.obj_ids)
+
+    @property
+    def keypoints_bb(self) -> np.ndarray:
+        return self.keypoints_ibb[:, :8]
+
+    def class_index(self, obj_ids: np.ndarray | Sequence[int]) -> np.ndarray:
+        """Map BOP obj_ids to class indices; raises ObjectSetError for ids not in the set."""
+        obj_ids = np.asarray(obj_ids, dtype=np.int64)
+        index = np.searchsorted(self.obj_ids, obj_ids)
+        valid = (index < len(self.obj_ids)) & (self.obj_ids[np.minimum(index, len(self.obj_ids) - 1)] == obj_ids)
+        if not np.all(valid):
+            raise ObjectSetError(f"object ids {sorted(set(obj_ids[~valid].tolist()))} are not in the object set "
+                                 f"{self.obj_ids.tolist()}")
+        return index
+
+    def keypoints(self, representation: str) -> np.ndarray:
+        """3D keypoints (O, K, 3) of a representation: 'ibb32', 'bb8' or 'fps8'."""
+        table = {"ibb32": self.keypoints_ibb, "bb8": self.keypoints_bb, "fps8": self.keypoints_fps}
+        if representation not in table:
+            raise ObjectSetError(f"unknown keypoint representation {representation!r}; choose one of {sorted(table)}")
+        return table[representation]
+
+
+@dataclass(frozen=True)
+class ObjectSet:
+    """Objects with meshes, in ascending obj_id."""
+
+    objects: tuple[ObjectModel, ...]
+
+    def __post_init__(self) -> None:
+        ids = [o.obj_id for o in self.objects]
+        if not ids:
+            raise ObjectSetError("the object set is empty")
+        if ids != sorted(set(ids)):
+            raise ObjectSetError(f"object ids must be unique and ascending, got {ids}")
+
+    def __len__(self) -> int:
+        return len(self.objects)
+
+    def __iter__(self):  # noqa: ANN204
+        return iter(self.objects)
+
+    @property
+    def ids(self) -> list[int]:
+        return [o.obj_id for o in self.objects]
+
+    def by_id(self, obj_id: int) -> ObjectModel:
+        for obj in self.objects:
+            if obj.obj_id == obj_id:
+                return obj
+        raise ObjectSetError(f"object id {obj_id} is not in the object set {self.ids}")
+
+    def subset(self, obj_ids: Iterable[int]) -> ObjectSet:
+        wanted = sorted(set(int(i) for i in obj_ids))
+        return ObjectSet(tuple(self.by_id(i) for i in wanted))
+
+    def meta(self) -> ObjectSetMeta:
+        objs = self.objects
+        return ObjectSetMeta(
+            obj_ids=np.array([o.obj_id for o in objs], np.int32),
+            names=tuple(o.name for o in objs),
+            diameters=np.array([o.diameter for o in objs], np.float32),
+            symmetric=np.array([o.symmetric for o in objs], bool),
+            bbox_min=np.stack([o.bbox_min for o in objs]).astype(np.float32),
+            bbox_size=np.stack([o.bbox_size for o in objs]).astype(np.float32),
+            keypoints_ibb=np.stack([o.keypoints_ibb for o in objs]).astype(np.float32),
+            keypoints_fps=np.stack([o.keypoints_fps for o in objs]).astype(np.float32),
+            model_points=np.stack([o.model_points for o in objs]).astype(np.float32),
+            models_info={str(o.obj_id): o.models_info_entry() for o in objs},
+        )
+
+
+def _transform_to_bop(transform: np.ndarray) -> list[float]:
+    bop = np.array(transform, np.float64)
+    bop[:3, 3] *= 1000.0
+    return bop.reshape(-1).tolist()
+
+
+def _transform_from_bop(values: Sequence[float], where: str) -> np.ndarray:
+    transform = np.asarray(values, np.float64)
+    if transform.size != 16:
+        raise ObjectSetError(f"{where}: a discrete symmetry must have 16 values, got {transform.size}")
+    transform = transform.reshape(4, 4)
+    transform[:3, 3] /= 1000.0
+    return transform
+
+
+def make_object_model(
+    obj_id: int,
+    name: str,
+    mesh: trimesh.Trimesh,
+    *,
+    symmetric: bool,
+    diameter: float | None = None,
+    bbox: tuple[np.ndarray, np.ndarray] | None = None,
+    symmetries_discrete: Sequence[np.ndarray] = (),
+    symmetries_continuous: Sequence[dict] = (),
+) -> ObjectModel:
+    """Build an ObjectModel from a mesh in metres whose origin is its bounding-box centre.
+
+    `bbox` (min, size) overrides the mesh bounds (BOP's models_info values are the reference for BOP data).
+    Model points and FPS keypoints are seeded by obj_id, so every process derives the same ones.
+    """
+    bounds = np.asarray(mesh.bounds, np.float64)
+    if bbox is not None:
+        bounds = np.stack([np.asarray(bbox[0], np.float64), np.asarray(bbox[0], np.float64) + bbox[1]])
+    points = sample_surface_points(mesh, N_MODEL_POINTS, seed=obj_id)
+    dense = sample_surface_points(mesh, 10 * N_MODEL_POINTS, seed=10_000 + obj_id)
+    if diameter is None:
+        hull = mesh.convex_hull.vertices
+        diameter = float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
+    return ObjectModel(
+        obj_id=obj_id,
+        name=name,
+        mesh=mesh,
+        diameter=float(diameter),
+        bbox_min=bounds[0],
+        bbox_size=bounds[1] - bounds[0],
+        symmetric=symmetric,
+        symmetries_discrete=tuple(symmetries_discrete),
+        symmetries_continuous=tuple(symmetries_continuous),
+        keypoints_fps=farthest_point_sampling(dense, N_FPS_KEYPOINTS, start=np.zeros(3)),
+        model_points=points,
+    )
+
+
+def _bbox_from_info(entry: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    keys = [f"{k}_{a}" for k in ("min", "size") for a in "xyz"]
+    if not all(k in entry for k in keys):
+        return None
+    values = np.array([float(entry[k]) for k in keys]) / 1000.0
+    return values[:3], values[3:]
+
+
+def read_models_info(models_dir: Path) -> dict[int, dict]:
+    path = Path(models_dir) / "models_info.json"
+    if not Path(models_dir).is_dir():
+        raise ObjectSetError(f"models directory {models_dir} does not exist")
+    if not path.is_file():
+        raise ObjectSetError(f"{path} is missing: a BOP models directory needs models_info.json")
+    try:
+        raw = json.loads(path.read_text())
+        return {int(k): dict(v) for k, v in raw.items()}
+    except (json.JSONDecodeError, ValueError, TypeError, AttributeError) as err:
+        raise ObjectSetError(f"{path} is not a valid BOP models_info.json: {err}") from None
+
+
+def load_bop_models(
+    models_dir: str | Path,
+    obj_ids: Iterable[int] | None = None,
+    symmetric_ids: Iterable[int] = POSECNN_SYMMETRIC_IDS,
+    names: dict[int, str] | None = None,
+) -> ObjectSet:
+    """Load a BOP models directory (models_info.json + obj_XXXXXX.ply in mm, optional textures) in metres."""
+    models_dir = Path(models_dir)
+    info = read_models_info(models_dir)
+    wanted = sorted(info) if obj_ids is None else sorted(set(int(i) for i in obj_ids))
+    unknown = [i for i in wanted if i not in info]
+    if unknown:
+        raise ObjectSetError(f"object ids {unknown} are not in {models_dir / 'models_info.json'} "
+                             f"(it has {sorted(info)})")
+    names = YCBV_NAMES if names is None else names
+    symmetric_ids = set(int(i) for i in symmetric_ids)
+    objects = []
+    for obj_id in wanted:
+        ply = models_dir / f"obj_{obj_id:06d}.ply"
+        if not ply.is_file():
+            raise ObjectSetError(f"{ply} is missing (listed in models_info.json)")
+        try:
+            mesh = trimesh.load(ply, force="mesh", process=False)
+        except Exception as err:  # trimesh raises many types for corrupt files
+            raise ObjectSetError(f"{ply} cannot be read as a mesh: {err}") from None
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ObjectSetError(f"{ply} holds no triangles")
+        mesh.apply_scale(0.001)
+        entry = info[obj_id]
+        where = f"{models_dir / 'models_info.json'} object {obj_id}"
+        objects.append(make_object_model(
+            obj_id,
+            names.get(obj_id, f"obj_{obj_id:06d}"),
+            mesh,
+            symmetric=obj_id in symmetric_ids,
+            diameter=float(entry["diameter"]) / 1000.0 if "diameter" in entry else None,
+            bbox=_bbox_from_info(entry),
+            symmetries_discrete=[_transform_from_bop(s, where) for s in entry.get("symmetries_discrete", [])],
+            symmetries_continuous=[
+                {"axis": np.asarray(s["axis"], np.float64), "offset": np.asarray(s.get("offset", [0, 0, 0])) / 1000.0}
+                for s in entry.get("symmetries_continuous", [])
+            ],
+        ))
+    return ObjectSet(tuple(objects))
+
+
+def load_object_set(
+    source: str | Path | None = None,
+    obj_ids: Iterable[int] | None = None,
+    symmetric_ids: Iterable[int] = POSECNN_SYMMETRIC_IDS,
+) -> ObjectSet:
+    """The one entry point for object sets: None or 'builtin' for the built-in stand-ins, else a BOP models dir."""
+    if source is None or str(source) == "builtin":
+        from datagen.standins import builtin_object_set
+
+        return builtin_object_set(obj_ids, symmetric_ids=symmetric_ids)
+    return load_bop_models(source, obj_ids, symmetric_ids=symmetric_ids)
