@@ -20,11 +20,27 @@ N_MODEL_POINTS = 1500
 N_FPS_KEYPOINTS = 8
 
 YCBV_NAMES: dict[int, str] = {
-    1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 4: "005_tomato_soup_can",
-    5: "006_mustard_bottle", 6: "007_tuna_fish_can", 7: "008_pudding_box", 8: "009_gelatin_box",
-    9: "010_potted_meat_can", 10: "011_banana", 11: "019_pitcher_base", 12: "021_bleach_cleanser",
-    13: "024_bowl", 14: "025_mug", 15: "035_power_drill", 16: "036_wood_block", 17: "037_scissors",
-    18: "040_large_marker", 19: "051_large_clamp", 20: "052_extra_large_clamp", 21: "061_foam_brick",
+    1: "002_master_chef_can",
+    2: "003_cracker_box",
+    3: "004_sugar_box",
+    4: "005_tomato_soup_can",
+    5: "006_mustard_bottle",
+    6: "007_tuna_fish_can",
+    7: "008_pudding_box",
+    8: "009_gelatin_box",
+    9: "010_potted_meat_can",
+    10: "011_banana",
+    11: "019_pitcher_base",
+    12: "021_bleach_cleanser",
+    13: "024_bowl",
+    14: "025_mug",
+    15: "035_power_drill",
+    16: "036_wood_block",
+    17: "037_scissors",
+    18: "040_large_marker",
+    19: "051_large_clamp",
+    20: "052_extra_large_clamp",
+    21: "061_foam_brick",
 }
 
 # Corner i of the 3D box is min + size * CORNER_BITS[i] (bits of i for x, y, z).
@@ -32,9 +48,7 @@ CORNER_BITS = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], 
 # The 12 box edges as (first corner, second corner): pairs of corners differing in one bit.
 BOX_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1], dtype=np.int32)
 # Per edge, the indices into IBB-32 of its four collinear points A, B, C, D = corner, 1/3, 2/3, corner.
-IBB_EDGE_POINTS = np.array(
-    [(a, 8 + 2 * e, 9 + 2 * e, b) for e, (a, b) in enumerate(BOX_EDGES)], dtype=np.int32
-)
+IBB_EDGE_POINTS = np.array([(a, 8 + 2 * e, 9 + 2 * e, b) for e, (a, b) in enumerate(BOX_EDGES)], dtype=np.int32)
 IBB_CROSS_RATIO = 4.0 / 3.0
 
 
@@ -149,8 +163,9 @@ class ObjectSetMeta:
         index = np.searchsorted(self.obj_ids, obj_ids)
         valid = (index < len(self.obj_ids)) & (self.obj_ids[np.minimum(index, len(self.obj_ids) - 1)] == obj_ids)
         if not np.all(valid):
-            raise ObjectSetError(f"object ids {sorted(set(obj_ids[~valid].tolist()))} are not in the object set "
-                                 f"{self.obj_ids.tolist()}")
+            raise ObjectSetError(
+                f"object ids {sorted(set(obj_ids[~valid].tolist()))} are not in the object set {self.obj_ids.tolist()}"
+            )
         return index
 
     def keypoints(self, representation: str) -> np.ndarray:
@@ -297,8 +312,9 @@ def load_bop_models(
     wanted = sorted(info) if obj_ids is None else sorted(set(int(i) for i in obj_ids))
     unknown = [i for i in wanted if i not in info]
     if unknown:
-        raise ObjectSetError(f"object ids {unknown} are not in {models_dir / 'models_info.json'} "
-                             f"(it has {sorted(info)})")
+        raise ObjectSetError(
+            f"object ids {unknown} are not in {models_dir / 'models_info.json'} (it has {sorted(info)})"
+        )
     names = YCBV_NAMES if names is None else names
     symmetric_ids = set(int(i) for i in symmetric_ids)
     objects = []
@@ -315,19 +331,24 @@ def load_bop_models(
         mesh.apply_scale(0.001)
         entry = info[obj_id]
         where = f"{models_dir / 'models_info.json'} object {obj_id}"
-        objects.append(make_object_model(
-            obj_id,
-            names.get(obj_id, f"obj_{obj_id:06d}"),
-            mesh,
-            symmetric=obj_id in symmetric_ids,
-            diameter=float(entry["diameter"]) / 1000.0 if "diameter" in entry else None,
-            bbox=_bbox_from_info(entry),
-            symmetries_discrete=[_transform_from_bop(s, where) for s in entry.get("symmetries_discrete", [])],
-            symmetries_continuous=[
-                {"axis": np.asarray(s["axis"], np.float64), "offset": np.asarray(s.get("offset", [0, 0, 0])) / 1000.0}
-                for s in entry.get("symmetries_continuous", [])
-            ],
-        ))
+        objects.append(
+            make_object_model(
+                obj_id,
+                names.get(obj_id, f"obj_{obj_id:06d}"),
+                mesh,
+                symmetric=obj_id in symmetric_ids,
+                diameter=float(entry["diameter"]) / 1000.0 if "diameter" in entry else None,
+                bbox=_bbox_from_info(entry),
+                symmetries_discrete=[_transform_from_bop(s, where) for s in entry.get("symmetries_discrete", [])],
+                symmetries_continuous=[
+                    {
+                        "axis": np.asarray(s["axis"], np.float64),
+                        "offset": np.asarray(s.get("offset", [0, 0, 0])) / 1000.0,
+                    }
+                    for s in entry.get("symmetries_continuous", [])
+                ],
+            )
+        )
     return ObjectSet(tuple(objects))
 
 
