@@ -240,6 +240,16 @@ def _transform_from_bop(values: Sequence[float], where: str) -> np.ndarray:
     return transform
 
 
+def symmetries_from_models_info(entry: dict, where: str) -> tuple[list[np.ndarray], list[dict]]:
+    """A BOP models_info entry's symmetries in metres: discrete 4x4 transforms and continuous axis/offset dicts."""
+    discrete = [_transform_from_bop(s, where) for s in entry.get("symmetries_discrete", [])]
+    continuous = [
+        {"axis": np.asarray(s["axis"], np.float64), "offset": np.asarray(s.get("offset", [0, 0, 0])) / 1000.0}
+        for s in entry.get("symmetries_continuous", [])
+    ]
+    return discrete, continuous
+
+
 def make_object_model(
     obj_id: int,
     name: str,
@@ -330,7 +340,7 @@ def load_bop_models(
             raise ObjectSetError(f"{ply} holds no triangles")
         mesh.apply_scale(0.001)
         entry = info[obj_id]
-        where = f"{models_dir / 'models_info.json'} object {obj_id}"
+        discrete, continuous = symmetries_from_models_info(entry, f"{models_dir / 'models_info.json'} object {obj_id}")
         objects.append(
             make_object_model(
                 obj_id,
@@ -339,14 +349,8 @@ def load_bop_models(
                 symmetric=obj_id in symmetric_ids,
                 diameter=float(entry["diameter"]) / 1000.0 if "diameter" in entry else None,
                 bbox=_bbox_from_info(entry),
-                symmetries_discrete=[_transform_from_bop(s, where) for s in entry.get("symmetries_discrete", [])],
-                symmetries_continuous=[
-                    {
-                        "axis": np.asarray(s["axis"], np.float64),
-                        "offset": np.asarray(s.get("offset", [0, 0, 0])) / 1000.0,
-                    }
-                    for s in entry.get("symmetries_continuous", [])
-                ],
+                symmetries_discrete=discrete,
+                symmetries_continuous=continuous,
             )
         )
     return ObjectSet(tuple(objects))
