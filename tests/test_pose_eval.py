@@ -187,9 +187,9 @@ def test_markdown_layout():
     lines = res.to_markdown().splitlines()
     assert lines[0] == "| Object | AUC ADD-S | AUC ADD(-S) | AUC ADD-S @0.1d | AUC ADD(-S) @0.1d | ADD(-S) @0.1d |"
     assert lines[1] == "|---|---:|---:|---:|---:|---:|"
-    assert lines[2] == "| 002_master_chef_can | 50.0 | 50.0 | 50.0 | 50.0 | 50.0 |"
-    assert lines[3] == "| 006_mustard_bottle | - | - | - | - | - |"
-    assert lines[4] == "| 024_bowl* | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 |"
+    assert lines[2] == "| master_chef_can | 50.0 | 50.0 | 50.0 | 50.0 | 50.0 |"
+    assert lines[3] == "| mustard_bottle | - | - | - | - | - |"
+    assert lines[4] == "| bowl* | 100.0 | 100.0 | 100.0 | 100.0 | 100.0 |"
     assert lines[5] == "| MEAN | 75.0 | 75.0 | 75.0 | 75.0 | 75.0 |"
     assert lines[6] == "| ALL (pooled) | 66.7 | 66.7 | 66.7 | 66.7 | 66.7 |"
     assert "mean over the 2 classes" in res.to_markdown()

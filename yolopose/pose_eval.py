@@ -9,6 +9,7 @@ import csv
 import io
 import json
 import os
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,7 +90,8 @@ class PoseEvalResult:
         return int(np.sum(np.isnan(self.inst_score)))
 
     def _row_label(self, c: int) -> str:
-        return self.names[c] + ("*" if self.symmetric[c] else "")
+        # The paper's tables name objects without the YCB number prefix: "bowl*", not "024_bowl*".
+        return re.sub(r"^\d+_", "", self.names[c]) + ("*" if self.symmetric[c] else "")
 
     def to_markdown(self) -> str:
         """The per-class table (rows: objects, * = symmetric; MEAN = mean over classes; ALL = pooled), one decimal."""
