@@ -1,0 +1,92 @@
+"""Image codecs for shards: RGB as JPEG / PNG, depth and label masks as 16-bit PNG, all through OpenCV (fast, and
+deterministic: the same array always gives the same bytes).
+
+OpenCV works in BGR; every function here takes and returns RGB so that the swap happens in exactly one place.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+IMAGE_ENCODINGS: tuple[str, ...] = ("jpeg", "png")
+# BOP ycbv depth_scale: one stored unit is 0.1 mm, so uint16 covers depths up to 6.5535 m.
+DEPTH_UNITS_PER_METRE = 10_000.0
+MAX_DEPTH_M = np.iinfo(np.uint16).max / DEPTH_UNITS_PER_METRE
+
+
+class CodecError(ValueError):
+    """An array that cannot be encoded, or bytes that cannot be decoded; the message says which and why."""
+
+
+def encode_image(rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> bytes:
+    """Encode an (H, W, 3) uint8 RGB image as 'jpeg' (quality 1..100) or lossless 'png'."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise CodecError(f"an image must be (H, W, 3) uint8 RGB, got shape {rgb.shape} dtype {rgb.dtype}")
+    if encoding == "jpeg":
+        if not 1 <= int(quality) <= 100:
+            raise CodecError(f"JPEG quality must be in 1..100, got {quality}")
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+        return _imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
+    if encoding == "png":
+        return _imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    raise CodecError(f"unknown image encoding {encoding!r}; choose one of {list(IMAGE_ENCODINGS)}")
+
+
+def decode_image(data: bytes | np.ndarray) -> np.ndarray:
+    """Decode JPEG / PNG bytes into an (H, W, 3) uint8 RGB image."""
+    bgr = cv2.imdecode(_as_buffer(data), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise CodecError(f"{len(_as_buffer(data))} bytes are not a decodable JPEG / PNG image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def encode_png16(array: np.ndarray) -> bytes:
+    """Encode an (H, W) uint16 array (depth units or instance labels) as a lossless 16-bit PNG."""
+    array = np.asarray(array)
+    if array.dtype != np.uint16 or array.ndim != 2:
+        raise CodecError(f"a 16-bit PNG needs an (H, W) uint16 array, got shape {array.shape} dtype {array.dtype}")
+    return _imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+
+
+def decode_png16(data: bytes | np.ndarray) -> np.ndarray:
+    """Decode a 16-bit single-channel PNG into an (H, W) uint16 array."""
+    array = cv2.imdecode(_as_buffer(data), cv2.IMREAD_UNCHANGED)
+    if array is None or array.dtype != np.uint16 or array.ndim != 2:
+        raise CodecError(f"{len(_as_buffer(data))} bytes are not a single-channel 16-bit PNG")
+    return array
+
+
+def encode_depth(depth_m: np.ndarray) -> bytes:
+    """Encode an (H, W) depth map in metres (0 = no depth) as a 16-bit PNG in units of 0.1 mm."""
+    depth_m = np.asarray(depth_m, np.float64)
+    if depth_m.ndim != 2:
+        raise CodecError(f"a depth map must be (H, W), got shape {depth_m.shape}")
+    # A silent clip would turn far surfaces into wrong, plausible depths, so out-of-range values are an error.
+    if not np.all(np.isfinite(depth_m)) or depth_m.min(initial=0.0) < 0.0 or depth_m.max(initial=0.0) > MAX_DEPTH_M:
+        raise CodecError(
+            f"depth must be finite and in [0, {MAX_DEPTH_M} m] (uint16 in 0.1 mm), "
+            f"got range [{np.nanmin(depth_m)}, {np.nanmax(depth_m)}]"
+        )
+    return encode_png16(np.rint(depth_m * DEPTH_UNITS_PER_METRE).astype(np.uint16))
+
+
+def decode_depth(data: bytes | np.ndarray) -> np.ndarray:
+    """Decode a 16-bit depth PNG (0.1 mm units) into an (H, W) float32 depth map in metres."""
+    return (decode_png16(data).astype(np.float64) / DEPTH_UNITS_PER_METRE).astype(np.float32)
+
+
+def _imencode(extension: str, array: np.ndarray, params: list[int]) -> bytes:
+    ok, buffer = cv2.imencode(extension, np.ascontiguousarray(array), params)
+    if not ok:
+        raise CodecError(f"OpenCV could not encode a {array.shape} {array.dtype} array as {extension}")
+    return buffer.tobytes()
+
+
+def _as_buffer(data: bytes | np.ndarray) -> np.ndarray:
+    return (
+        np.frombuffer(data, np.uint8)
+        if isinstance(data, bytes | bytearray | memoryview)
+        else np.asarray(data, np.uint8)
+    )

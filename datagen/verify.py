@@ -1,0 +1,251 @@
+"""Check a dataset directory against docs/shard-format.md: manifest, checksums, schema, shapes, value ranges, images.
+
+`verify_dataset` returns a list of problems, each starting with the shard file it is about; an empty list means the
+dataset is complete and every shard can be read by DatasetReader with labels inside their valid ranges.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from datagen.codecs import IMAGE_ENCODINGS, CodecError, decode_image, decode_png16
+from datagen.objects import N_FPS_KEYPOINTS, N_MODEL_POINTS
+from datagen.shards import (
+    FRAME_FIELDS,
+    INSTANCE_FIELDS,
+    SHARD_ATTRS,
+    SHARD_FORMAT,
+    SHARD_FORMAT_VERSION,
+    TEMP_MARKER,
+    DatasetError,
+    ShardRecord,
+    completed_shards,
+    file_sha256,
+    incomplete_files,
+    read_object_meta,
+)
+
+ROTATION_TOLERANCE = 1e-3
+
+
+def verify_dataset(root: Path, *, progress: bool = True) -> list[str]:
+    """All problems found in the dataset at `root` (empty list = OK)."""
+    root = Path(root)
+    try:
+        records = list(completed_shards(root).values())
+    except DatasetError as err:
+        return [str(err)]
+    problems = []
+    object_ids: dict[str, list[int]] = {}
+    for record in tqdm(records, desc=f"verify {root.name}", unit="shard", disable=not progress):
+        shard_problems, obj_ids = _verify_shard(root, record)
+        problems += [f"{record.file}: {problem}" for problem in shard_problems]
+        if obj_ids is not None:
+            object_ids[record.file] = obj_ids
+    problems += _object_set_mismatches(object_ids)
+    problems += _unlisted_files(root)
+    return problems
+
+
+def _verify_shard(root: Path, record: ShardRecord) -> tuple[list[str], list[int] | None]:
+    """Problems of one listed shard, and its object ids when they could be read."""
+    path = root / record.file
+    if not path.is_file():
+        return ["listed in the manifest but the file is missing"], None
+    problems = []
+    size = path.stat().st_size
+    if size != record.bytes:
+        problems.append(f"size is {size} bytes, the manifest says {record.bytes}")
+    if file_sha256(path) != record.sha256:
+        problems.append("sha256 checksum does not match the manifest (corrupted or replaced file)")
+    try:
+        with h5py.File(path, "r", locking=False) as shard:
+            obj_ids = _object_ids(shard, problems)
+            problems += _check_attributes(shard, record)
+            if obj_ids is not None:
+                problems += _check_contents(shard, record, obj_ids)
+    except (OSError, KeyError, RuntimeError, ValueError) as err:
+        # Damaged HDF5 structures surface as any of these from h5py.
+        problems.append(f"cannot be read as HDF5 ({type(err).__name__}: {err})")
+        return problems, None
+    return problems, obj_ids
+
+
+def _check_attributes(shard: h5py.File, record: ShardRecord) -> list[str]:
+    missing = [name for name in SHARD_ATTRS if name not in shard.attrs]
+    if missing:
+        return [f"root attributes {missing} are missing"]
+    attrs = shard.attrs
+    problems = []
+    if attrs["format"] != SHARD_FORMAT or attrs["format_version"] != SHARD_FORMAT_VERSION:
+        problems.append(
+            f"format is {attrs['format']!r} version {attrs['format_version']}, "
+            f"expected {SHARD_FORMAT!r} version {SHARD_FORMAT_VERSION}"
+        )
+    if int(attrs["shard_index"]) != record.shard_index:
+        problems.append(f"attribute shard_index is {attrs['shard_index']}, the manifest says {record.shard_index}")
+    if attrs["image_encoding"] not in IMAGE_ENCODINGS:
+        problems.append(f"image_encoding {attrs['image_encoding']!r} is not one of {list(IMAGE_ENCODINGS)}")
+    try:
+        json.loads(attrs["config"])
+    except (TypeError, json.JSONDecodeError):
+        problems.append("attribute config is not a JSON string")
+    return problems
+
+
+def _object_ids(shard: h5py.File, problems: list[str]) -> list[int] | None:
+    """The shard's object ids after checking its object set; None (and a problem) when it is unusable."""
+    if "objects" not in shard:
+        problems.append("group objects is missing")
+        return None
+    try:
+        meta = read_object_meta(shard["objects"])
+    except DatasetError as err:
+        problems.append(str(err))
+        return None
+    count = meta.num_objects
+    expected = {
+        "names": (len(meta.names),),
+        "diameters": (count,),
+        "symmetric": (count,),
+        "bbox_min": (count, 3),
+        "bbox_size": (count, 3),
+        "keypoints_ibb": (count, 32, 3),
+        "keypoints_fps": (count, N_FPS_KEYPOINTS, 3),
+        "model_points": (count, N_MODEL_POINTS, 3),
+    }
+    bad = [f"{n} {np.shape(getattr(meta, n))}" for n, shape in expected.items() if np.shape(getattr(meta, n)) != shape]
+    if meta.obj_ids.ndim != 1 or count == 0 or np.any(np.diff(meta.obj_ids) <= 0) or len(meta.names) != count:
+        bad.insert(0, f"obj_ids {meta.obj_ids.tolist()} (must be non-empty, ascending, one name each)")
+    if bad:
+        problems.append(f"object set of {count} objects has wrong shapes: {', '.join(bad)}")
+        return None
+    return meta.obj_ids.tolist()
+
+
+def _check_contents(shard: h5py.File, record: ShardRecord, obj_ids: list[int]) -> list[str]:
+    required = ["images", *FRAME_FIELDS, *INSTANCE_FIELDS]
+    missing = [name for name in required if name not in shard]
+    if missing:
+        return [f"datasets {missing} are missing"]
+    frames, instances = len(shard["scene_id"]), len(shard["obj_id"])
+    problems = _check_shapes(shard, frames, instances)
+    if frames != record.frames or instances != record.instances:
+        problems.append(
+            f"holds {frames} frames / {instances} instances, the manifest says {record.frames} / {record.instances}"
+        )
+    if problems:
+        return problems  # value checks below index with these shapes
+    counts, starts = shard["inst_count"][()], shard["inst_start"][()]
+    expected_starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    if np.any(counts < 0) or not np.array_equal(starts, expected_starts) or counts.sum() != instances:
+        return [f"inst_start / inst_count do not cover the {instances} instances exactly, in frame order"]
+    frame_of_instance = np.repeat(np.arange(frames), counts)
+    problems += _check_instance_values(shard, obj_ids, frame_of_instance)
+    problems += _check_frame_values(shard)
+    problems += _check_encoded(shard, counts)
+    return problems
+
+
+def _check_shapes(shard: h5py.File, frames: int, instances: int) -> list[str]:
+    problems = []
+    for fields, length in ((FRAME_FIELDS, frames), (INSTANCE_FIELDS, instances)):
+        for name, (dtype, trailing) in fields.items():
+            dataset = shard[name]
+            if dataset.shape != (length, *trailing) or dataset.dtype != np.dtype(dtype):
+                problems.append(
+                    f"{name} is {dataset.shape} {dataset.dtype}, expected {(length, *trailing)} {np.dtype(dtype)}"
+                )
+    for name in ("images", "depth", "mask_visib"):
+        if name in shard and shard[name].shape != (frames,):
+            problems.append(f"{name} has shape {shard[name].shape}, expected ({frames},) for {frames} frames")
+    return problems
+
+
+def _check_instance_values(shard: h5py.File, obj_ids: list[int], frame_of_instance: np.ndarray) -> list[str]:
+    arrays = {name: shard[name][()] for name in INSTANCE_FIELDS}
+    R = arrays["R"].astype(np.float64)
+    orthonormality = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2), initial=0.0)
+    determinant = np.linalg.det(R)
+    boxes_ok = np.all(arrays["bbox_obj"][:, 2:] >= 0, axis=1) & np.all(arrays["bbox_visib"][:, 2:] >= 0, axis=1)
+    finite = np.ones(len(R), bool)
+    for name in ("R", "t", "bbox_obj", "bbox_visib", "visib_fract", "keypoints_2d"):
+        finite &= np.isfinite(arrays[name]).all(axis=tuple(range(1, arrays[name].ndim)))
+    rules = {
+        "values are not finite": finite,
+        f"R is not a rotation (orthonormal with det +1 within {ROTATION_TOLERANCE})": (
+            (orthonormality <= ROTATION_TOLERANCE) & (np.abs(determinant - 1.0) <= ROTATION_TOLERANCE)
+        ),
+        "t_z is not positive (object not in front of the camera)": arrays["t"][:, 2] > 0,
+        "visib_fract is outside [0, 1]": (arrays["visib_fract"] >= 0) & (arrays["visib_fract"] <= 1),
+        "px_count_visib exceeds px_count_all or a count is negative": (
+            (arrays["px_count_visib"] <= arrays["px_count_all"]) & (arrays["px_count_visib"] >= 0)
+        ),
+        "a box has negative width or height": boxes_ok,
+        f"obj_id is not in the shard's object set {obj_ids}": np.isin(arrays["obj_id"], obj_ids),
+    }
+    return [_rule_problem(rule, ok, frame_of_instance) for rule, ok in rules.items() if not np.all(ok)]
+
+
+def _rule_problem(rule: str, ok: np.ndarray, frame_of_instance: np.ndarray) -> str:
+    bad = np.flatnonzero(~np.asarray(ok, bool))
+    first = int(bad[0])
+    return f"{rule}: {len(bad)} instances (first: instance {first}, frame {int(frame_of_instance[first])})"
+
+
+def _check_frame_values(shard: h5py.File) -> list[str]:
+    problems = []
+    K = shard["K"][()]
+    bad_K = ~(np.isfinite(K).all(axis=(1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0))
+    if np.any(bad_K):
+        problems.append(f"K is not a camera matrix (finite, fx, fy > 0) in {int(bad_K.sum())} frames")
+    sizes = shard["image_size"][()]
+    if np.any(sizes <= 0):
+        problems.append(f"image_size is not positive in {int(np.any(sizes <= 0, axis=1).sum())} frames")
+    return problems
+
+
+def _check_encoded(shard: h5py.File, counts: np.ndarray) -> list[str]:
+    """Every image (and depth / mask) decodes to the stored image size; masks label only the frame's instances."""
+    problems = []
+    sizes = shard["image_size"][()]
+    decoders = {"images": decode_image, "depth": decode_png16, "mask_visib": decode_png16}
+    for i, (height, width) in enumerate(sizes.tolist()):
+        for name in (name for name in decoders if name in shard):
+            try:
+                array = decoders[name](shard[name][i])
+            except CodecError as err:
+                problems.append(f"{name} of frame {i}: {err}")
+                continue
+            expected = (height, width, 3) if name == "images" else (height, width)
+            if array.shape != expected:
+                problems.append(f"{name} of frame {i} decodes to {array.shape}, image_size says {expected}")
+            elif name == "mask_visib" and int(array.max(initial=0)) > counts[i]:
+                problems.append(f"mask_visib of frame {i} has label {array.max()} for {counts[i]} instances")
+    return problems
+
+
+def _object_set_mismatches(object_ids: dict[str, list[int]]) -> list[str]:
+    if not object_ids:
+        return []
+    first_file, first_ids = next(iter(object_ids.items()))
+    return [
+        f"{file}: object ids {ids} differ from {first_file}'s {first_ids}"
+        for file, ids in object_ids.items()
+        if ids != first_ids
+    ]
+
+
+def _unlisted_files(root: Path) -> list[str]:
+    problems = []
+    for path in incomplete_files(root):
+        if TEMP_MARKER in path.name:
+            problems.append(f"{path.name}: incomplete (temp file of an interrupted writer, not in the manifest)")
+        else:
+            problems.append(f"{path.name}: incomplete (not in the manifest; resume regenerates it)")
+    return problems

@@ -1,0 +1,179 @@
+"""verify_dataset on real, deliberately damaged datasets: every problem is found and names its shard."""
+
+import json
+import multiprocessing
+import os
+import shutil
+import signal
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from test_shards import CONFIG, make_dataset, make_frames, make_object_set_meta, write_shard
+
+from datagen.shards import DatasetReader, ShardWriter, completed_shards, incomplete_files, init_dataset
+from datagen.summary import dataset_summary, format_summary
+from datagen.verify import verify_dataset
+
+BAD = "shard_000001.h5"
+
+
+@pytest.fixture(scope="session")
+def objects():
+    return make_object_set_meta()
+
+
+@pytest.fixture
+def dataset(tmp_path: Path, objects) -> Path:
+    root = tmp_path / "data"
+    make_dataset(root, objects, shard_frames=(3, 4))
+    return root
+
+
+def verify(root: Path) -> list[str]:
+    return verify_dataset(root, progress=False)
+
+
+def assert_only_bad_shard(problems: list[str], *fragments: str) -> None:
+    assert problems, "expected problems"
+    assert all(p.startswith(f"{BAD}: ") for p in problems), problems
+    for fragment in fragments:
+        assert any(fragment in p for p in problems), (fragment, problems)
+
+
+def edit(root: Path, edit_file) -> None:
+    with h5py.File(root / BAD, "r+") as shard:
+        edit_file(shard)
+
+
+def test_a_clean_dataset_has_no_problems(dataset: Path):
+    assert verify(dataset) == []
+
+
+def test_flipped_bytes_are_found(dataset: Path):
+    path = dataset / BAD
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 16] = bytes(b ^ 0xFF for b in data[middle : middle + 16])
+    path.write_bytes(bytes(data))
+    assert_only_bad_shard(verify(dataset), "sha256 checksum does not match")
+
+
+def test_a_truncated_file_is_found(dataset: Path):
+    path = dataset / BAD
+    path.write_bytes(path.read_bytes()[:4096])
+    assert_only_bad_shard(verify(dataset), "size is 4096 bytes", "cannot be read as HDF5")
+
+
+def test_a_wrong_keypoint_shape_is_found(dataset: Path):
+    def eight_keypoints(shard: h5py.File) -> None:
+        count = len(shard["keypoints_2d"])
+        del shard["keypoints_2d"]
+        shard.create_dataset("keypoints_2d", data=np.zeros((count, 8, 2), np.float32))
+
+    edit(dataset, eight_keypoints)
+    assert_only_bad_shard(verify(dataset), "keypoints_2d is (", "expected (", "sha256")
+
+
+def test_instance_slices_that_do_not_cover_the_instances_are_found(dataset: Path):
+    def shift(shard: h5py.File) -> None:
+        shard["inst_start"][-1] += 1
+
+    edit(dataset, shift)
+    assert_only_bad_shard(verify(dataset), "inst_start / inst_count do not cover")
+
+
+def test_a_bad_rotation_is_found_with_its_instance_and_frame(tmp_path: Path, objects):
+    frames = make_frames(0, 4)
+    frames[2].labels.R[0] *= 1.1  # frame 2 holds instances 3 and 4 (frames hold 0, 1, 2, 3 instances)
+    init_dataset(tmp_path, CONFIG)
+    write_shard(tmp_path, 0, make_frames(1, 2), objects)
+    write_shard(tmp_path, 1, frames, objects)
+    assert verify(tmp_path) == [
+        f"{BAD}: R is not a rotation (orthonormal with det +1 within 0.001): 1 instances (first: instance 1, frame 2)"
+    ]
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda labels: labels.t[:, 2].__imul__(-1), "t_z is not positive"),
+        (lambda labels: labels.visib_fract.__iadd__(1.5), "visib_fract is outside [0, 1]"),
+        (lambda labels: labels.px_count_visib.__iadd__(10_000), "px_count_visib exceeds px_count_all"),
+        (lambda labels: labels.bbox_visib[:, 3].__isub__(100), "negative width or height"),
+        (lambda labels: labels.keypoints_2d.__imul__(np.nan), "values are not finite"),
+    ],
+)
+def test_values_out_of_range_are_found(tmp_path: Path, objects, damage, message: str):
+    frames = make_frames(0, 3)
+    damage(frames[2].labels)
+    init_dataset(tmp_path, CONFIG)
+    write_shard(tmp_path, 0, make_frames(1, 1), objects)
+    write_shard(tmp_path, 1, frames, objects)
+    assert_only_bad_shard(verify(tmp_path), message, "frame 2")
+
+
+def test_unknown_object_ids_and_a_wrong_image_size_are_found(dataset: Path):
+    def damage(shard: h5py.File) -> None:
+        shard["obj_id"][0] = 42
+        shard["image_size"][1] = (10, 10)
+
+    edit(dataset, damage)
+    assert_only_bad_shard(verify(dataset), "obj_id is not in the shard's object set", "images of frame 1 decodes to")
+
+
+def test_missing_attributes_and_datasets_are_found(dataset: Path):
+    def damage(shard: h5py.File) -> None:
+        del shard.attrs["format"]
+        del shard["visib_fract"]
+
+    edit(dataset, damage)
+    assert_only_bad_shard(verify(dataset), "attributes ['format'] are missing", "datasets ['visib_fract'] are missing")
+
+
+def test_a_listed_file_that_is_missing_and_an_unlisted_shard_are_found(dataset: Path):
+    shutil.copy(dataset / BAD, dataset / "shard_000009.h5")
+    (dataset / BAD).unlink()
+    assert verify(dataset) == [
+        f"{BAD}: listed in the manifest but the file is missing",
+        "shard_000009.h5: incomplete (not in the manifest; resume regenerates it)",
+    ]
+
+
+def test_a_missing_manifest_is_one_problem(tmp_path: Path):
+    problems = verify(tmp_path)
+    assert len(problems) == 1 and "manifest.json is missing" in problems[0]
+
+
+def _write_and_get_killed(root: Path, objects) -> None:
+    writer = ShardWriter(root, 2, objects=objects, source="generated", seed=0, config=CONFIG)
+    writer.add(make_frames(5, 1)[0])
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_a_killed_writer_leaves_an_unlisted_temp_file_that_verify_reports(dataset: Path, objects):
+    child = multiprocessing.get_context("fork").Process(target=_write_and_get_killed, args=(dataset, objects))
+    child.start()
+    child.join(timeout=60)
+    assert child.exitcode == -signal.SIGKILL
+    temp = dataset / f"shard_000002.h5.tmp-{child.pid}"
+    assert temp.is_file()
+    assert sorted(completed_shards(dataset)) == [0, 1]
+    assert len(DatasetReader(dataset)) == 7
+    assert incomplete_files(dataset) == [temp]
+    assert verify(dataset) == [f"{temp.name}: incomplete (temp file of an interrupted writer, not in the manifest)"]
+
+
+def test_summary_counts_and_text(dataset: Path, objects):
+    summary = dataset_summary(dataset)
+    assert json.loads(json.dumps(summary)) == summary
+    assert (summary["shards"], summary["frames"], summary["sequences"]) == (2, 7, 2)
+    instances = sum(i % 4 for i in range(3)) + sum(i % 4 for i in range(4))
+    assert summary["instances"] == instances == sum(summary["instances_per_object"].values())
+    assert list(summary["instances_per_object"]) == list(objects.names)
+    assert sum(summary["visibility_histogram"]["counts"]) == instances
+    assert len(summary["visibility_histogram"]["bin_edges"]) == 11
+    assert summary["image_sizes"] == [{"height": 48, "width": 64, "frames": 7}]
+    text = format_summary(summary)
+    assert "7 in 2 sequences" in text and "64 x 48 px" in text and "box_5" in text
