@@ -1,0 +1,109 @@
+"""Datagen throughput on real YCB-V objects: bare color render vs a fully labeled, encoded, written frame.
+
+    python benchmarks/datagen_bench.py [--frames 500] [--backend egl]
+
+Prints medians (ms) of a bare color render of the scene and of one labeled frame (render + per-object depth passes
++ labels + JPEG encode + ShardWriter.add), measured interleaved frame by frame, their ratio (goal <= 2), frames/s,
+bytes per frame in the shard, and the resident-memory growth over the run (goal < 100 MB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from datagen.objects import load_bop_models
+from datagen.render import Renderer
+from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
+from datagen.sequence import render_sequence, sequence_rng
+from datagen.shards import ShardWriter, init_dataset
+
+DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "ycbv" / "models_bop_textured"
+OBJ_IDS = (1, 2, 5, 10, 14, 15)
+
+
+def rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError("VmRSS not found in /proc/self/status")
+
+
+def sequence_poses(objects, config, scene_id: int, n_frames: int) -> np.ndarray:
+    """The camera poses render_sequence will use for (seed 0, scene_id): the same RNG draws in the same order."""
+    rng = sequence_rng(0, scene_id)
+    scene = sample_scene(objects, config, rng)
+    return camera_trajectory(scene, config, n_frames, rng)
+
+
+def run(objects, config, camera, renderer, frames: int, sequence_length: int, out_dir: Path) -> dict:
+    """Labeled frames written to a shard, each followed by a bare color render of the same view.
+
+    Interleaving the two measurements exposes them to the same machine load (the CPU is shared).
+    """
+    init_dataset(out_dir, {"benchmark": True})
+    bare, labeled, instances, rss = [], [], 0, []
+    with ShardWriter(out_dir, 0, objects=objects.meta(), source="generated", seed=0, config={}) as writer:
+        scene_id = 0
+        while len(labeled) < frames:
+            n = min(sequence_length, frames - len(labeled))
+            poses = sequence_poses(objects, config, scene_id, n)
+            sequence = render_sequence(objects, config, camera, renderer, 0, scene_id, n)
+            for pose in poses:
+                start = time.perf_counter()
+                frame = next(sequence)
+                writer.add(frame)
+                labeled.append((time.perf_counter() - start) * 1000.0)
+                start = time.perf_counter()
+                renderer.render_color(pose, camera.K)
+                bare.append((time.perf_counter() - start) * 1000.0)
+                instances += len(frame.labels)
+                rss.append(rss_mb())
+            scene_id += 1
+        record = writer.commit()
+    return {
+        "bare": bare,
+        "labeled": labeled,
+        "instances": instances,
+        "rss": rss,
+        "bytes": record.bytes,
+        "sequences": scene_id,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--frames", type=int, default=500, help="labeled frames to render (memory is tracked over them)"
+    )
+    parser.add_argument("--sequence-length", type=int, default=50, help="frames per sequence (a new scene after each)")
+    parser.add_argument("--backend", default="egl", choices=["egl", "osmesa"])
+    parser.add_argument("--models-dir", type=Path, default=DEFAULT_MODELS)
+    args = parser.parse_args()
+
+    objects = load_bop_models(args.models_dir, OBJ_IDS)
+    config = SceneConfig(objects_per_scene=(len(OBJ_IDS), len(OBJ_IDS)))
+    camera = CameraConfig()
+    with Renderer(camera.width, camera.height, backend=args.backend) as renderer, tempfile.TemporaryDirectory() as tmp:
+        result = run(objects, config, camera, renderer, args.frames, args.sequence_length, Path(tmp))
+    bare_ms, labeled_ms = float(np.median(result["bare"][3:])), float(np.median(result["labeled"][3:]))
+    n = len(result["labeled"])
+    warm = min(10, n - 1)  # after the first frames: buffers, shaders and caches exist
+    growth = result["rss"][-1] - result["rss"][warm]
+    print(f"objects {list(OBJ_IDS)}  {camera.width}x{camera.height}  backend {args.backend}")
+    print(f"bare color render     median {bare_ms:7.1f} ms  ({n} frames)")
+    print(f"labeled frame         median {labeled_ms:7.1f} ms  ({n} frames, {result['sequences']} sequences)")
+    print(f"ratio labeled / bare  {labeled_ms / bare_ms:7.2f}  (goal <= 2.0)")
+    per_frame = result["instances"] / n
+    print(f"throughput            {1000.0 / labeled_ms:7.2f} frames/s (median), {per_frame:.1f} instances/frame")
+    print(f"shard bytes / frame   {result['bytes'] / n:9.0f}")
+    print(f"RSS growth            {growth:7.1f} MB over frames {warm}..{n - 1} (goal < 100 MB)")
+    print(f"RSS final             {result['rss'][-1]:7.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

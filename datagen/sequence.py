@@ -1,0 +1,62 @@
+"""One rendered, labeled sequence: a pure function of (dataset seed, scene_id).
+
+The RNG `default_rng(SeedSequence([seed, scene_id]))` draws the scene first, then the camera trajectory (a fixed
+number of draws: n_frames only sets how densely the same arc is sampled), so reruns reproduce every frame.
+Image ids are 0-based frame indices within the sequence (im_id = i for the i-th frame).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+from datagen.labels import compute_labels
+from datagen.objects import ObjectSet
+from datagen.render import Renderer
+from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
+from datagen.shards import Frame
+
+
+def sequence_rng(seed: int, scene_id: int) -> np.random.Generator:
+    """The generator a sequence draws everything from (the seeding contract of docs/architecture.md)."""
+    return np.random.default_rng(np.random.SeedSequence([seed, scene_id]))
+
+
+def render_sequence(
+    objects: ObjectSet,
+    scene_config: SceneConfig,
+    camera: CameraConfig,
+    renderer: Renderer,
+    seed: int,
+    scene_id: int,
+    n_frames: int,
+    *,
+    min_visib_fract: float = 0.1,
+    with_depth: bool = False,
+    with_masks: bool = False,
+) -> Iterator[Frame]:
+    """Sample one scene and camera arc and yield its n_frames labeled frames (im_id 0 .. n_frames - 1)."""
+    if (renderer.width, renderer.height) != (camera.width, camera.height):
+        raise ValueError(
+            f"the renderer is {renderer.width}x{renderer.height} but the camera is {camera.width}x{camera.height}"
+        )
+    if seed < 0 or scene_id < 0:
+        raise ValueError(f"seed and scene_id must be non-negative, got seed={seed}, scene_id={scene_id}")
+    rng = sequence_rng(seed, scene_id)
+    scene = sample_scene(objects, scene_config, rng)
+    trajectory = camera_trajectory(scene, scene_config, n_frames, rng)
+    K = camera.K  # noqa: N806
+    renderer.set_scene(scene)
+    for im_id, world_from_cam in enumerate(trajectory):
+        output = renderer.render(world_from_cam, K)
+        labels, mask_visib = compute_labels(scene, objects, world_from_cam, K, output, min_visib_fract)
+        yield Frame(
+            image=output.color,
+            K=K.copy(),
+            scene_id=int(scene_id),
+            im_id=im_id,
+            labels=labels,
+            depth=output.depth if with_depth else None,
+            mask_visib=mask_visib if with_masks else None,
+        )
