@@ -1,0 +1,179 @@
+"""PoseCriterion: paper defaults, zero at perfect predictions, empty images, normalisation, symmetric objects."""
+
+import pytest
+import torch
+import torch.distributed as dist
+import trimesh
+from pydantic import ValidationError
+
+from datagen.objects import POSECNN_SYMMETRIC_IDS, ObjectSet, make_object_model
+from yolopose.geometry import (
+    centroid_from_translation,
+    project_points,
+    rot6d_to_matrix,
+    transform_points,
+)
+from yolopose.losses import LossConfig, PoseCriterion
+
+NUM_QUERIES = 6
+SIZE = torch.tensor([480.0, 640.0])
+K = torch.tensor([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def meta():
+    objects = tuple(
+        make_object_model(
+            i,
+            f"box{i}",
+            trimesh.creation.box(extents=(0.04 + 0.01 * i, 0.06, 0.1)),
+            symmetric=i in POSECNN_SYMMETRIC_IDS,
+        )
+        for i in (1, 2, 13)
+    )
+    return ObjectSet(objects).meta()
+
+
+def make_targets(meta, sizes, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    targets = []
+    for n in sizes:
+        labels = torch.randint(0, meta.num_objects, (n,), generator=gen)
+        R = rot6d_to_matrix(torch.randn(n, 6, generator=gen))
+        t = torch.cat([torch.rand(n, 2, generator=gen) * 0.2 - 0.1, torch.rand(n, 1, generator=gen) + 0.6], 1)
+        points = torch.as_tensor(meta.keypoints_ibb)[labels]
+        keypoints = project_points(transform_points(points, R, t), K) / SIZE.flip(0)
+        centroid, _ = centroid_from_translation(t, K, SIZE)
+        boxes = torch.cat([centroid, torch.rand(n, 2, generator=gen) * 0.2 + 0.1], 1)
+        targets.append(dict(labels=labels, boxes=boxes, keypoints=keypoints, R=R, t=t, centroid=centroid, K=K))
+    return targets
+
+
+def perfect_outputs(meta, targets):
+    """Predictions equal to the targets in queries 0..n-1, confident no-object elsewhere."""
+    batch = len(targets)
+    logits = torch.full((batch, NUM_QUERIES, meta.num_objects + 1), -20.0)
+    logits[..., -1] = 20.0
+    out = {
+        "pred_logits": logits,
+        "pred_boxes": torch.full((batch, NUM_QUERIES, 4), 0.5),
+        "pred_keypoints": torch.rand(batch, NUM_QUERIES, targets[0]["keypoints"].shape[1], 2),
+        "pred_R": torch.eye(3).repeat(batch, NUM_QUERIES, 1, 1),
+        "pred_t": torch.ones(batch, NUM_QUERIES, 3),
+    }
+    for b, tgt in enumerate(targets):
+        n = len(tgt["labels"])
+        logits[b, :n] = -20.0
+        logits[b, torch.arange(n), tgt["labels"]] = 20.0
+        for key, target_key in [
+            ("pred_boxes", "boxes"),
+            ("pred_keypoints", "keypoints"),
+            ("pred_R", "R"),
+            ("pred_t", "t"),
+        ]:
+            out[key][b, :n] = tgt[target_key]
+    return {k: v.clone().requires_grad_() for k, v in out.items()}
+
+
+def test_defaults_are_the_papers():
+    config = LossConfig()
+    assert (config.no_object_weight, config.giou_weight, config.l1_weight) == (0.1, 2.0, 10.0)
+    assert (config.keypoint_l1_weight, config.cross_ratio_weight, config.pose_weight) == (1.0, 10.0, 0.05)
+    assert config.symmetric_obj_ids == (13, 16, 19, 20, 21)
+    with pytest.raises(ValidationError, match="pose_weight"):
+        LossConfig(pose_weight=-0.1)
+    with pytest.raises(ValidationError, match="Extra inputs"):
+        LossConfig(mask_weight=1.0)
+
+
+def test_perfect_predictions_have_zero_matched_losses(meta):
+    targets = make_targets(meta, [2, 1, 0])
+    losses = PoseCriterion(LossConfig(), meta)(perfect_outputs(meta, targets), targets)
+    for name in ("loss_ce", "loss_bbox", "loss_giou", "loss_kp", "loss_cr", "loss_rot", "loss_trans"):
+        assert losses[name].item() == pytest.approx(0.0, abs=1e-5), name
+
+
+def test_terms_grow_away_from_the_target_and_total_is_the_weighted_sum(meta):
+    targets = make_targets(meta, [3, 2])
+    outputs = perfect_outputs(meta, targets)
+    noisy = {k: (v + 0.05 * torch.randn_like(v)).detach() for k, v in outputs.items()}
+    noisy["pred_logits"] *= 0.1  # less confident: a non-zero class loss
+    noisy = {k: v.requires_grad_() for k, v in noisy.items()}
+    noisy["aux_outputs"] = [dict(noisy), dict(noisy)]
+    criterion = PoseCriterion(LossConfig(), meta)
+    losses = criterion(noisy, targets)
+    base = ["loss_ce", "loss_bbox", "loss_giou", "loss_kp", "loss_cr", "loss_rot", "loss_trans"]
+    assert set(losses) == {"loss"} | set(base) | {f"{n}_{i}" for n in base for i in (0, 1)}
+    assert all(losses[n].item() > 0 for n in base)
+    expected = sum(criterion.weights[n] * losses[n] * 3 for n in base)  # 3 identical layers
+    assert losses["loss"].item() == pytest.approx(expected.item(), rel=1e-5)
+    losses["loss"].backward()
+    assert all(torch.isfinite(v.grad).all() and v.grad.abs().sum() > 0 for k, v in noisy.items() if k != "aux_outputs")
+
+
+def test_matched_terms_are_normalised_by_the_number_of_objects(meta):
+    targets = make_targets(meta, [2, 1], seed=3)
+    outputs = perfect_outputs(meta, targets)
+    noisy = {k: (v + 0.05 * torch.randn_like(v)).detach() for k, v in outputs.items()}
+    doubled = {k: torch.cat([v, v]) for k, v in noisy.items()}
+    criterion = PoseCriterion(LossConfig(), meta)
+    single, double = criterion(noisy, targets), criterion(doubled, targets + targets)
+    for name in single:
+        assert double[name].item() == pytest.approx(single[name].item(), rel=1e-5), name
+
+
+def test_empty_targets_give_finite_losses_and_gradients(meta):
+    targets = make_targets(meta, [0, 0])
+    outputs = perfect_outputs(meta, make_targets(meta, [1, 1]))
+    outputs["aux_outputs"] = [{k: v * 1.0 for k, v in outputs.items()}]
+    losses = PoseCriterion(LossConfig(), meta)(outputs, targets)
+    assert all(torch.isfinite(v) for v in losses.values())
+    losses["loss"].backward()
+    assert torch.isfinite(outputs["pred_logits"].grad).all() and outputs["pred_logits"].grad.abs().sum() > 0
+
+
+def test_more_objects_than_queries_is_an_error(meta):
+    targets = make_targets(meta, [NUM_QUERIES + 1])
+    outputs = perfect_outputs(meta, make_targets(meta, [1]))
+    with pytest.raises(ValueError, match=f"{NUM_QUERIES + 1} target objects .* only {NUM_QUERIES}"):
+        PoseCriterion(LossConfig(), meta)(outputs, targets)
+
+
+def test_symmetric_objects_use_sloss(meta):
+    targets = make_targets(meta, [1], seed=5)
+    targets[0]["labels"][:] = 2  # obj_id 13, symmetric by default
+    outputs = {k: v.detach() for k, v in perfect_outputs(meta, targets).items()}
+    turn = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # a box turned 180 degrees about its z axis looks the same
+    outputs["pred_R"][0, 0] = targets[0]["R"][0] @ turn
+    with_sloss = PoseCriterion(LossConfig(), meta)(outputs, targets)["loss_rot"]
+    with_ploss = PoseCriterion(LossConfig(symmetric_obj_ids=()), meta)(outputs, targets)["loss_rot"]
+    assert with_sloss.item() < 0.1 * with_ploss.item()
+
+
+def test_cross_ratio_term_only_for_ibb32_and_keypoint_count_checked(meta):
+    targets = make_targets(meta, [2])
+    for t in targets:
+        t["keypoints"] = t["keypoints"][:, :8]
+    outputs = perfect_outputs(meta, targets)
+    outputs["pred_keypoints"] = outputs["pred_keypoints"][:, :, :8]
+    losses = PoseCriterion(LossConfig(), meta, keypoints="bb8")(outputs, targets)
+    assert "loss_cr" not in losses and losses["loss_kp"].item() == pytest.approx(0.0, abs=1e-6)
+    outputs["pred_keypoints"] = torch.rand(1, NUM_QUERIES, 32, 2)
+    with pytest.raises(ValueError, match="one representation"):
+        PoseCriterion(LossConfig(), meta)(outputs, targets)
+
+
+def test_plain_detr_outputs_get_class_and_box_terms_only(meta):
+    targets = make_targets(meta, [2])
+    outputs = {k: v for k, v in perfect_outputs(meta, targets).items() if k in ("pred_logits", "pred_boxes")}
+    assert set(PoseCriterion(LossConfig(), meta)(outputs, targets)) == {"loss", "loss_ce", "loss_bbox", "loss_giou"}
+
+
+def test_object_count_is_averaged_over_processes(meta, tmp_path):
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
+    try:
+        targets = make_targets(meta, [2, 1])
+        assert PoseCriterion._num_boxes(targets, torch.device("cpu")) == 3.0
+        assert PoseCriterion._num_boxes(make_targets(meta, [0]), torch.device("cpu")) == 1.0
+    finally:
+        dist.destroy_process_group()

@@ -1,0 +1,212 @@
+"""YOLOPose model: output contract, every variant trains end to end at 640x480, parameter counts, prediction."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from pydantic import ValidationError
+from torch import nn
+
+from datagen.objects import POSECNN_SYMMETRIC_IDS, ObjectSet, make_object_model
+from yolopose.detections import ImageDetections
+from yolopose.geometry import project_points, rot6d_to_matrix
+from yolopose.losses import LossConfig, PoseCriterion
+from yolopose.model import ModelConfig, build_model
+from yolopose.position_encoding import PositionEmbeddingSine
+
+K = torch.tensor([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
+POSE_KEYS = {"pred_keypoints", "pred_centroid", "pred_depth", "pred_rot6d", "pred_R", "pred_t"}
+
+
+@pytest.fixture(scope="module")
+def meta():
+    objects = tuple(
+        make_object_model(
+            i,
+            f"box{i}",
+            trimesh.creation.box(extents=(0.04 + 0.01 * i, 0.06, 0.1)),
+            symmetric=i in POSECNN_SYMMETRIC_IDS,
+        )
+        for i in (1, 5, 13)
+    )
+    return ObjectSet(objects).meta()
+
+
+def targets_for(n_per_image, num_keypoints=32):
+    gen = torch.Generator().manual_seed(0)
+    return [
+        dict(
+            labels=torch.randint(0, 3, (n,), generator=gen),
+            boxes=torch.rand(n, 4, generator=gen) * 0.3 + 0.2,
+            keypoints=torch.rand(n, num_keypoints, 2, generator=gen),
+            R=rot6d_to_matrix(torch.randn(n, 6, generator=gen)),
+            t=torch.rand(n, 3, generator=gen) + torch.tensor([-0.5, -0.5, 0.5]),
+        )
+        for n in n_per_image
+    ]
+
+
+def grad_norm(module: nn.Module) -> float:
+    return sum(p.grad.abs().sum().item() for p in module.parameters() if p.grad is not None)
+
+
+def forward_backward(model, meta):
+    """Forward at the paper's 640x480, batch 2; loss against 4 objects; backward. Returns the output shapes."""
+    outputs = model(torch.rand(2, 3, 480, 640), K)
+    shapes = {k: tuple(v.shape) for k, v in outputs.items() if k != "aux_outputs"}
+    assert len(outputs["aux_outputs"]) == model.config.dec_layers - 1
+    assert all({k: tuple(v.shape) for k, v in aux.items()} == shapes for aux in outputs["aux_outputs"])
+    losses = PoseCriterion(LossConfig(), meta)(outputs, targets_for([3, 1]))
+    assert torch.isfinite(losses["loss"])
+    losses["loss"].backward()
+    for name in [
+        "class_embed",
+        "bbox_embed",
+        "keypoint_embed",
+        "translation_embed",
+        "rotest",
+        "query_embed",
+        "input_proj",
+        "transformer",
+    ]:
+        assert grad_norm(model.get_submodule(name)) > 0, name
+    assert model.rotest.layers[0].weight.grad.abs().sum() > 0  # through the whole RotEst MLP
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    return shapes
+
+
+@pytest.mark.slow
+def test_full_model_trains_end_to_end_at_640x480(meta):
+    """Variant A (the paper's best) with all 6 + 6 layers; the backbone trains from layer2 on, as in DETR."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(backbone="resnet18", variant="A"), meta)
+    assert forward_backward(model, meta) == {
+        "pred_logits": (2, 20, 4),
+        "pred_boxes": (2, 20, 4),
+        "pred_keypoints": (2, 20, 32, 2),
+        "pred_centroid": (2, 20, 2),
+        "pred_depth": (2, 20, 1),
+        "pred_rot6d": (2, 20, 6),
+        "pred_R": (2, 20, 3, 3),
+        "pred_t": (2, 20, 3),
+    }
+    body = model.backbone[0].body
+    assert grad_norm(body.layer2) > 0 and grad_norm(body.layer4) > 0
+    assert not any(p.requires_grad for m in (body.conv1, body.layer1) for p in m.parameters())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["base", "B", "C"])
+def test_every_variant_trains_at_640x480(meta, variant):
+    """The other variants with a frozen backbone and a shallow transformer: the heads are what differs (CPU time)."""
+    torch.manual_seed(0)
+    config = ModelConfig(backbone="resnet18", variant=variant, train_backbone=False, enc_layers=1, dec_layers=2)
+    model = build_model(config, meta)
+    assert forward_backward(model, meta)["pred_R"] == (2, 20, 3, 3)
+    assert all(p.grad is None for p in model.backbone.parameters())
+
+
+def test_translation_is_recovered_with_the_camera(meta):
+    model = build_model(ModelConfig(backbone="resnet18", dec_layers=2, enc_layers=1), meta).eval()
+    K_small = K.clone()
+    K_small[:, :2] *= 0.25
+    with torch.no_grad():
+        out = model(torch.rand(2, 3, 120, 160), K_small)
+    uv = project_points(out["pred_t"][:, :, None], K_small[:, None])[:, :, 0]
+    torch.testing.assert_close(uv / torch.tensor([160.0, 120.0]), out["pred_centroid"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out["pred_t"][..., 2:], out["pred_depth"])
+    R = out["pred_R"]
+    torch.testing.assert_close(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), atol=1e-5, rtol=0)
+
+
+def test_empty_targets_and_too_many_objects(meta):
+    model = build_model(ModelConfig(backbone="resnet18", num_queries=3, enc_layers=1, dec_layers=2), meta)
+    images = torch.rand(2, 3, 96, 128)
+    losses = PoseCriterion(LossConfig(), meta)(model(images, K), targets_for([0, 0]))
+    assert all(torch.isfinite(v) for v in losses.values())
+    losses["loss"].backward()
+    assert grad_norm(model.class_embed) > 0
+    with pytest.raises(ValueError, match="4 target objects but the model predicts only 3"):
+        PoseCriterion(LossConfig(), meta)(model(images, K), targets_for([1, 4]))
+
+
+def test_predict_gives_image_detections_in_pixels(meta):
+    model = build_model(ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=1), meta)
+    images = torch.rand(2, 3, 96, 128)
+    detections = model.predict(images, K, score_threshold=0.0, scene_ids=[4, 4], im_ids=[7, 8])
+    assert model.training  # the mode is restored
+    assert [type(d) for d in detections] == [ImageDetections] * 2 and [d.im_id for d in detections] == [7, 8]
+    first = detections[0]
+    assert len(first) == 20 and first.keypoints_2d.shape == (20, 32, 2) and first.R.shape == (20, 3, 3)
+    assert np.all(np.diff(first.score) <= 0) and set(first.obj_id) <= set(meta.obj_ids)
+    assert first.time_s > 0
+    model.eval()
+    with torch.no_grad():
+        out = model(images, K)
+    best = out["pred_logits"][0].softmax(-1)[:, :-1].max(-1).values.argmax()
+    cx, cy, w, h = (out["pred_boxes"][0, best] * torch.tensor([128.0, 96.0, 128.0, 96.0])).tolist()
+    np.testing.assert_allclose(first.bbox[0], [cx - w / 2, cy - h / 2, w, h], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(first.t[0], out["pred_t"][0, best].numpy(), rtol=1e-5, atol=1e-6)
+    assert all(len(d) == 0 for d in model.predict(images, K, score_threshold=1.01))
+
+
+def test_plain_detr_has_class_and_box_heads_only(meta):
+    model = build_model(ModelConfig(backbone="resnet18", with_pose_heads=False, enc_layers=1, dec_layers=2), meta)
+    out = model(torch.rand(1, 3, 64, 64))
+    assert set(out) == {"pred_logits", "pred_boxes", "aux_outputs"}
+    with pytest.raises(ValueError, match="pose heads"):
+        model.predict(torch.rand(1, 3, 64, 64), K[:1])
+
+
+def test_resnet50_parameter_counts(meta):
+    """Counts without a forward pass; the variants differ only in RotEst's first layer (1024 outputs)."""
+    counts = {}
+    for variant in ["base", "A", "B", "C"]:
+        model = build_model(ModelConfig(variant=variant), meta)
+        counts[variant] = sum(p.numel() for p in model.parameters())
+    plain = build_model(ModelConfig(with_pose_heads=False), meta)
+    counts["detr"] = sum(p.numel() for p in plain.parameters())
+    assert counts["A"] - counts["base"] == 256 * 1024
+    assert counts["B"] - counts["A"] == 32 * 3 * 1024
+    assert counts["C"] - counts["base"] == (meta.num_objects + 1) * 1024
+    keypoint_head = (256 * 256 + 256) * 2 + 256 * 64 + 64
+    translation_head = (256 * 256 + 256) * 2 + 256 * 3 + 3
+    rotest = (64 * 1024 + 1024) + 4 * (1024 * 1024 + 1024) + 1024 * 6 + 6
+    assert counts["base"] - counts["detr"] == keypoint_head + translation_head + rotest
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in plain.modules())  # frozen batch norm everywhere
+
+
+def test_plain_detr_r50_has_detrs_parameter_count():
+    """DETR-R50 on COCO (91 classes + no-object, 100 queries): DETR's training log reports 41,302,368 trainable."""
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    coco = ObjectSet(tuple(make_object_model(i, f"c{i}", box, symmetric=False) for i in range(1, 92))).meta()
+    detr = build_model(ModelConfig(with_pose_heads=False, num_queries=100), coco)
+    assert sum(p.numel() for p in detr.parameters() if p.requires_grad) == 41_302_368
+
+
+def test_position_encoding_works_for_any_size():
+    features = torch.zeros(2, 8, 7, 11)
+    pos = PositionEmbeddingSine(128)(features)
+    assert pos.shape == (2, 256, 7, 11) and pos.abs().max() <= 1.0
+    # channel 0 is sin of the normalised y coordinate, channel 128 of x; the last row / column reaches 2 pi
+    torch.testing.assert_close(pos[0, 0, :, 0], torch.sin(torch.arange(1, 8) / (7 + 1e-6) * 2 * torch.pi))
+    torch.testing.assert_close(pos[0, 129, 0, :], torch.cos(torch.arange(1, 12) / (11 + 1e-6) * 2 * torch.pi))
+
+
+def test_config_validation():
+    with pytest.raises(ValidationError, match="divisible by nheads"):
+        ModelConfig(hidden_dim=250)
+    with pytest.raises(ValidationError, match="resnet50"):
+        ModelConfig(backbone="vgg16")
+    with pytest.raises(ValidationError, match="variant"):
+        ModelConfig(variant="D")
+
+
+def test_pose_geometry_stays_float32_under_autocast(meta):
+    model = build_model(ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=1), meta).eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(torch.rand(2, 3, 96, 128), K)
+    assert out["pred_logits"].dtype == torch.bfloat16
+    assert out["pred_R"].dtype == out["pred_t"].dtype == torch.float32
+    R = out["pred_R"]
+    torch.testing.assert_close(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), atol=1e-5, rtol=0)

@@ -1,0 +1,55 @@
+"""ResNet backbone with frozen batch norm, and the Joiner that adds positional encodings (after DETR).
+
+Module names mirror DETR's (`backbone.0.body.layer1.0.conv1.weight`, ...) so a DETR or torchvision ResNet checkpoint
+maps onto them key for key (yolopose.pretrained).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import torchvision
+from torch import Tensor, nn
+from torchvision.ops import FrozenBatchNorm2d
+
+from yolopose.position_encoding import PositionEmbeddingSine
+
+RESNET_CHANNELS: dict[str, int] = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
+# DETR trains layer2..layer4 only: the stem and layer1 keep their ImageNet features (and save memory).
+TRAINABLE_LAYERS = ("layer2", "layer3", "layer4")
+
+
+class Backbone(nn.Module):
+    """A torchvision ResNet up to layer4 (stride 32), batch norm frozen everywhere."""
+
+    def __init__(self, name: str, train_backbone: bool = True) -> None:
+        super().__init__()
+        if name not in RESNET_CHANNELS:
+            raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(RESNET_CHANNELS)}")
+        # weights=None always: pretrained weights come from a local checkpoint via yolopose.pretrained.
+        resnet = getattr(torchvision.models, name)(weights=None, norm_layer=FrozenBatchNorm2d)
+        names = ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4")
+        self.body = nn.Sequential(OrderedDict((n, getattr(resnet, n)) for n in names))
+        for param_name, param in self.body.named_parameters():
+            if not train_backbone or not param_name.startswith(TRAINABLE_LAYERS):
+                param.requires_grad_(False)
+        self.num_channels = RESNET_CHANNELS[name]
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.body(images)
+
+
+class Joiner(nn.Sequential):
+    """(backbone, position encoding): features (B, C, H/32, W/32) and their encodings (B, d, H/32, W/32)."""
+
+    def __init__(self, backbone: Backbone, position_embedding: PositionEmbeddingSine) -> None:
+        super().__init__(backbone, position_embedding)
+        self.num_channels = backbone.num_channels
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        features = self[0](images)
+        return features, self[1](features).to(features.dtype)
+
+
+def build_backbone(name: str, hidden_dim: int, train_backbone: bool = True) -> Joiner:
+    return Joiner(Backbone(name, train_backbone), PositionEmbeddingSine(hidden_dim // 2, normalize=True))

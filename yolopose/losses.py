@@ -1,0 +1,191 @@
+"""The Hungarian loss of YOLOPose: class NLL, box GIoU + L1, keypoint L1 + cross-ratio, PLoss / SLoss + translation L1.
+
+All terms but the class loss are on matched pairs, summed over objects and divided by the number of target objects
+in the batch (averaged over processes under torch.distributed). With `aux_loss`, every decoder layer's predictions
+get the same terms (suffix `_i` for layer i). See docs/model.md for the choices the paper leaves open.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor, nn
+from torchvision.ops import box_convert, generalized_box_iou_loss
+
+from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYMMETRIC_IDS, ObjectSetMeta
+from yolopose.geometry import squared_cross_ratio, transform_points
+from yolopose.matcher import HungarianMatcher, MatcherConfig
+
+
+class LossConfig(BaseModel):
+    """Loss weights, paper defaults (lambda_kp is not given in the paper: 1)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    class_weight: float = Field(1.0, ge=0.0)
+    no_object_weight: float = Field(0.1, ge=0.0)  # class-loss weight of the no-object class
+    giou_weight: float = Field(2.0, ge=0.0)  # alpha
+    l1_weight: float = Field(10.0, ge=0.0)  # beta: "GIoU and l1 with 2 and 10 factors"
+    keypoint_weight: float = Field(1.0, ge=0.0)  # lambda_kp
+    keypoint_l1_weight: float = Field(1.0, ge=0.0)  # gamma
+    cross_ratio_weight: float = Field(10.0, ge=0.0)  # delta; applies to IBB-32 keypoints only
+    pose_weight: float = Field(0.05, ge=0.0)  # lambda_pose, on rotation + translation
+    symmetric_obj_ids: tuple[int, ...] = POSECNN_SYMMETRIC_IDS  # SLoss for these, PLoss for the others
+    aux_loss: bool = True
+    matcher: MatcherConfig = MatcherConfig()
+
+
+def point_matching_loss(pred_R: Tensor, gt_R: Tensor, points: Tensor) -> Tensor:
+    """PLoss per object (M,): mean over model points (M, P, 3) of `||R x - R_hat x||_1` (the paper's l1 norm)."""
+    return (transform_points(points, gt_R) - transform_points(points, pred_R)).abs().sum(-1).mean(-1)
+
+
+def symmetric_point_matching_loss(pred_R: Tensor, gt_R: Tensor, points: Tensor) -> Tensor:
+    """SLoss per object (M,): mean over ground-truth points of the l1 distance to the closest predicted point.
+
+    The closest points are found without gradients, one object at a time (a P x P distance matrix each), then the
+    distances recomputed with gradients: the gradient of a min is that of its argmin, at a fraction of the memory.
+    """
+    gt_points = transform_points(points, gt_R)
+    pred_points = transform_points(points, pred_R)
+    with torch.no_grad():
+        nearest = torch.stack([torch.cdist(g, p, p=1).argmin(-1) for g, p in zip(gt_points, pred_points, strict=True)])
+    closest = torch.gather(pred_points, 1, nearest.unsqueeze(-1).expand(-1, -1, 3))
+    return (gt_points - closest).abs().sum(-1).mean(-1)
+
+
+def rotation_loss(pred_R: Tensor, gt_R: Tensor, points: Tensor, symmetric: Tensor) -> Tensor:
+    """Per object (M,): SLoss where `symmetric` (M,) is set, PLoss elsewhere."""
+    loss = point_matching_loss(pred_R, gt_R, points)
+    if symmetric.any():
+        sloss = symmetric_point_matching_loss(pred_R[symmetric], gt_R[symmetric], points[symmetric])
+        loss = loss.index_put((symmetric,), sloss)
+    return loss
+
+
+class PoseCriterion(nn.Module):
+    """Matches predictions to targets (HungarianMatcher) and computes the named loss terms and their weighted total.
+
+    Returns unweighted terms `loss_ce`, `loss_bbox`, `loss_giou` and, for models with pose heads, `loss_kp`,
+    `loss_cr` (IBB-32 only), `loss_rot`, `loss_trans`; the same with suffix `_i` for aux layer i; and `loss`, the
+    total with the weights in `self.weights` (kp: lambda_kp * gamma / delta; rot, trans: lambda_pose).
+    """
+
+    def __init__(self, config: LossConfig, meta: ObjectSetMeta, keypoints: str = "ibb32") -> None:
+        super().__init__()
+        self.config = config
+        self.num_classes = meta.num_objects
+        self.matcher = HungarianMatcher(config.matcher)
+        self.use_cross_ratio = keypoints == "ibb32" and config.cross_ratio_weight > 0
+        class_weights = torch.ones(self.num_classes + 1)
+        class_weights[-1] = config.no_object_weight
+        self.register_buffer("class_weights", class_weights, persistent=False)
+        self.register_buffer("model_points", torch.as_tensor(meta.model_points, dtype=torch.float32), persistent=False)
+        symmetric = np.isin(meta.obj_ids, np.asarray(config.symmetric_obj_ids, dtype=np.int64))
+        self.register_buffer("symmetric", torch.as_tensor(symmetric), persistent=False)
+        self.register_buffer("edge_points", torch.as_tensor(IBB_EDGE_POINTS, dtype=torch.int64), persistent=False)
+        kp, pose = config.keypoint_weight, config.pose_weight
+        self.weights = {
+            "loss_ce": config.class_weight,
+            "loss_bbox": config.l1_weight,
+            "loss_giou": config.giou_weight,
+            "loss_kp": kp * config.keypoint_l1_weight,
+            "loss_cr": kp * config.cross_ratio_weight,
+            "loss_rot": pose,
+            "loss_trans": pose,
+        }
+
+    def forward(self, outputs: dict, targets: list[dict]) -> dict[str, Tensor]:
+        num_boxes = self._num_boxes(targets, outputs["pred_logits"].device)
+        losses = self._layer_losses(outputs, targets, num_boxes)
+        total = sum(self.weights[name] * value for name, value in losses.items())
+        if self.config.aux_loss:
+            for i, aux in enumerate(outputs.get("aux_outputs", [])):
+                layer = self._layer_losses(aux, targets, num_boxes)
+                total = total + sum(self.weights[name] * value for name, value in layer.items())
+                losses.update({f"{name}_{i}": value for name, value in layer.items()})
+        losses["loss"] = total
+        return losses
+
+    def _layer_losses(self, out: dict, targets: list[dict], num_boxes: float) -> dict[str, Tensor]:
+        indices = self.matcher(out, targets)
+        query = torch.cat([src for src, _ in indices]).to(out["pred_logits"].device)
+        image = torch.cat([torch.full_like(src, b) for b, (src, _) in enumerate(indices)]).to(query.device)
+
+        def matched(key: str) -> Tensor:
+            return torch.cat([t[key][j.to(t[key].device)] for t, (_, j) in zip(targets, indices, strict=True)])
+
+        labels = matched("labels").to(query.device)
+        losses = {"loss_ce": self._class_loss(out["pred_logits"], image, query, labels)}
+        boxes, tgt_boxes = out["pred_boxes"][image, query].float(), matched("boxes").to(query.device).float()
+        losses["loss_bbox"] = F.l1_loss(boxes, tgt_boxes, reduction="sum") / num_boxes
+        losses["loss_giou"] = (
+            generalized_box_iou_loss(_xyxy(boxes), _xyxy(tgt_boxes), reduction="sum") / num_boxes
+            if len(boxes)
+            else boxes.sum()  # torchvision's GIoU loss of an empty batch is NaN
+        )
+        if "pred_R" in out:
+            losses.update(self._pose_losses(out, image, query, labels, matched, num_boxes))
+        return losses
+
+    def _class_loss(self, logits: Tensor, image: Tensor, query: Tensor, labels: Tensor) -> Tensor:
+        """Weighted NLL over all queries (unmatched ones target no-object); DETR's weighted mean, not / num_boxes."""
+        target = torch.full(logits.shape[:2], self.num_classes, dtype=torch.int64, device=logits.device)
+        target[image, query] = labels
+        return F.cross_entropy(logits.float().transpose(1, 2), target, self.class_weights)
+
+    def _pose_losses(
+        self,
+        out: dict,
+        image: Tensor,
+        query: Tensor,
+        labels: Tensor,
+        matched: Callable[[str], Tensor],
+        num_boxes: float,
+    ) -> dict[str, Tensor]:
+        device = query.device
+        keypoints = out["pred_keypoints"][image, query].float()
+        tgt_keypoints = matched("keypoints").to(device).float()
+        if tgt_keypoints.shape[1:] != keypoints.shape[1:] and len(tgt_keypoints):
+            raise ValueError(
+                f"target keypoints have shape {tuple(tgt_keypoints.shape[1:])} per object but the model predicts "
+                f"{tuple(keypoints.shape[1:])}: the data loader and ModelConfig.keypoints must use one representation"
+            )
+        losses = {"loss_kp": F.l1_loss(keypoints, tgt_keypoints.view_as(keypoints), reduction="sum") / num_boxes}
+        if self.use_cross_ratio:
+            edges = keypoints[:, self.edge_points]  # (M, 12, 4, 2): A, B, C, D of every box edge
+            ratio = squared_cross_ratio(edges[..., 0, :], edges[..., 1, :], edges[..., 2, :], edges[..., 3, :])
+            per_object = F.smooth_l1_loss(ratio, torch.full_like(ratio, IBB_CROSS_RATIO**2), reduction="none")
+            losses["loss_cr"] = per_object.mean(-1).sum() / num_boxes
+        rot = rotation_loss(
+            out["pred_R"][image, query].float(),
+            matched("R").to(device).float(),
+            self.model_points[labels],
+            self.symmetric[labels],
+        )
+        losses["loss_rot"] = rot.sum() / num_boxes
+        t = out["pred_t"][image, query].float()
+        losses["loss_trans"] = F.l1_loss(t, matched("t").to(device).float(), reduction="sum") / num_boxes
+        return losses
+
+    @staticmethod
+    def _num_boxes(targets: list[dict], device: torch.device) -> float:
+        """Target objects per process: the batch's count, averaged over processes; at least 1 (empty batches)."""
+        count = torch.tensor(float(sum(len(t["labels"]) for t in targets)), device=device)
+        if dist.is_available() and dist.is_initialized():
+            dist.all_reduce(count)
+            count = count / dist.get_world_size()
+        return max(count.item(), 1.0)
+
+
+def build_criterion(config: LossConfig, meta: ObjectSetMeta, keypoints: str = "ibb32") -> PoseCriterion:
+    return PoseCriterion(config, meta, keypoints)
+
+
+def _xyxy(boxes: Tensor) -> Tensor:
+    return box_convert(boxes, "cxcywh", "xyxy")

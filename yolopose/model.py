@@ -1,0 +1,246 @@
+"""YOLOPose: DETR (ResNet + Transformer) with keypoint, translation and RotEst heads; variants base, A, B, C.
+
+Output contract (docs/model.md): per decoder layer a dict of
+  pred_logits (B, N, O+1), pred_boxes (B, N, 4) normalised cx, cy, w, h; with pose heads also
+  pred_keypoints (B, N, K, 2) normalised, pred_centroid (B, N, 2) normalised, pred_depth (B, N, 1) metres,
+  pred_rot6d (B, N, 6), pred_R (B, N, 3, 3), pred_t (B, N, 3) metres.
+The last layer's dict is the output, with `aux_outputs` the dicts of the earlier layers.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from torch import Tensor, nn
+from torchvision.ops import box_convert
+
+from datagen.objects import ObjectSetMeta
+from yolopose.backbone import build_backbone
+from yolopose.detections import ImageDetections
+from yolopose.geometry import translation_from_centroid
+from yolopose.heads import MLP, sigmoid_with_margin
+from yolopose.rotest import RotEst
+from yolopose.transformer import Transformer
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+NUM_KEYPOINTS: dict[str, int] = {"ibb32": 32, "bb8": 8, "fps8": 8}
+
+
+class ModelConfig(BaseModel):
+    """Architecture hyperparameters; defaults are the paper's (ResNet50, 6 + 6 layers, d = 256, N = 20, IBB-32)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    backbone: Literal["resnet18", "resnet34", "resnet50", "resnet101"] = "resnet50"
+    train_backbone: bool = True
+    hidden_dim: int = Field(256, gt=0)
+    nheads: int = Field(8, gt=0)
+    enc_layers: int = Field(6, ge=1)
+    dec_layers: int = Field(6, ge=1)
+    dim_feedforward: int = Field(2048, gt=0)
+    dropout: float = Field(0.1, ge=0.0, lt=1.0)
+    num_queries: int = Field(20, ge=1)
+    head_layers: int = Field(3, ge=1)
+    with_pose_heads: bool = True  # False: plain DETR (class + box), for comparisons
+    keypoints: Literal["ibb32", "bb8", "fps8"] = "ibb32"
+    variant: Literal["base", "A", "B", "C"] = "base"
+    rotest_hidden_dim: int = Field(1024, gt=0)
+    rotest_layers: int = Field(6, ge=1)
+    rotest_dropout: float = Field(0.5, ge=0.0, lt=1.0)
+    # Keypoints and centroids are predicted in (-margin, 1 + margin) of the image size (truncated objects).
+    coordinate_margin: float = Field(0.5, ge=0.0)
+
+    @model_validator(mode="after")
+    def _check_dims(self) -> ModelConfig:
+        if self.hidden_dim % self.nheads:
+            raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by nheads {self.nheads}")
+        if self.hidden_dim % 4:
+            raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by 4 (sine encoding of y and x)")
+        return self
+
+    @property
+    def num_keypoints(self) -> int:
+        return NUM_KEYPOINTS[self.keypoints]
+
+
+class YOLOPose(nn.Module):
+    """Module names mirror DETR's (backbone, input_proj, transformer, query_embed, class_embed, bbox_embed)."""
+
+    def __init__(self, config: ModelConfig, meta: ObjectSetMeta) -> None:
+        super().__init__()
+        self.config = config
+        self.meta = meta
+        d, num_classes = config.hidden_dim, meta.num_objects
+        self.backbone = build_backbone(config.backbone, d, config.train_backbone)
+        self.input_proj = nn.Conv2d(self.backbone.num_channels, d, kernel_size=1)
+        self.transformer = Transformer(
+            d, config.nheads, config.enc_layers, config.dec_layers, config.dim_feedforward, config.dropout
+        )
+        self.query_embed = nn.Embedding(config.num_queries, d)
+        self.class_embed = nn.Linear(d, num_classes + 1)
+        self.bbox_embed = MLP(d, d, 4, config.head_layers)
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        if config.with_pose_heads:
+            self._add_pose_heads(config, meta)
+
+    def _add_pose_heads(self, config: ModelConfig, meta: ObjectSetMeta) -> None:
+        d, k = config.hidden_dim, config.num_keypoints
+        self.keypoint_embed = MLP(d, d, 2 * k, config.head_layers)
+        # One head for PoseCNN's decoupled translation: projected centroid (2) and depth t_z (1).
+        self.translation_embed = MLP(d, d, 3, config.head_layers)
+        self.rotest = RotEst(
+            rotest_input_dim(config, meta.num_objects),
+            config.rotest_hidden_dim,
+            config.rotest_layers,
+            config.rotest_dropout,
+        )
+        if config.variant == "B":
+            # Derived from meta, so not saved: checkpoints stay DETR-shaped and meta travels with them anyway.
+            table = torch.as_tensor(meta.keypoints(config.keypoints), dtype=torch.float32).flatten(1)
+            self.register_buffer("canonical_keypoints", table, persistent=False)
+
+    def forward(self, images: Tensor, K: Tensor | None = None) -> dict:
+        """images (B, 3, H, W) in [0, 1]; K (B, 3, 3) for the resized images (needed with pose heads)."""
+        features, pos = self.backbone((images - self.pixel_mean) / self.pixel_std)
+        hs = self.transformer(self.input_proj(features), self.query_embed.weight, pos)
+        per_layer = self._heads(hs, K, images.shape[-2:])
+        outputs = {name: value[-1] for name, value in per_layer.items()}
+        outputs["aux_outputs"] = [{name: value[i] for name, value in per_layer.items()} for i in range(len(hs) - 1)]
+        return outputs
+
+    def _heads(self, hs: Tensor, K: Tensor | None, image_hw: torch.Size) -> dict[str, Tensor]:
+        """All heads on all decoder layers at once: hs (L, B, N, d) -> dict of (L, B, N, ...)."""
+        logits = self.class_embed(hs)
+        out = {"pred_logits": logits, "pred_boxes": self.bbox_embed(hs).sigmoid()}
+        if not self.config.with_pose_heads:
+            return out
+        if K is None:
+            raise ValueError("a model with pose heads needs the camera matrices K (B, 3, 3) to recover translations")
+        margin = self.config.coordinate_margin
+        keypoints = sigmoid_with_margin(self.keypoint_embed(hs), margin)
+        translation = self.translation_embed(hs)
+        centroid = sigmoid_with_margin(translation[..., :2], margin)
+        # softplus: positive depths in metres, linear (not exploding like exp) for large raw outputs.
+        depth = F.softplus(translation[..., 2:])
+        rot6d, rotation = self.rotest(self._rotest_input(keypoints, hs, logits))
+        image_size = torch.tensor(tuple(image_hw), device=hs.device)
+        # float32 even under autocast: K^-1 and its product in bfloat16 would cost ~0.4% of the depth (4 mm at 1 m).
+        with torch.autocast(hs.device.type, enabled=False):
+            t = translation_from_centroid(centroid.float(), depth.float(), K.float()[:, None], image_size)
+        shape = keypoints.shape[:-1]
+        out.update(
+            pred_keypoints=keypoints.view(*shape, -1, 2),
+            pred_centroid=centroid,
+            pred_depth=depth,
+            pred_rot6d=rot6d,
+            pred_R=rotation,
+            pred_t=t,
+        )
+        return out
+
+    def _rotest_input(self, keypoints: Tensor, hs: Tensor, logits: Tensor) -> Tensor:
+        """Variant inputs: keypoints; A + embedding; B + embedding + canonical 3D keypoints; C + class probabilities.
+
+        Nothing is detached: the paper trains end to end, so the pose loss also shapes keypoints and embeddings.
+        B takes the class-probability-weighted mean of the object classes' 3D keypoints (softmax over the O object
+        classes only): differentiable, and equal to the predicted class's points once the classifier is confident.
+        """
+        parts = [keypoints]
+        variant = self.config.variant
+        if variant in ("A", "B"):
+            parts.append(hs)
+        if variant == "B":
+            parts.append(logits[..., :-1].softmax(-1) @ self.canonical_keypoints)
+        if variant == "C":
+            parts.append(logits.softmax(-1))
+        return torch.cat(parts, dim=-1)
+
+    @torch.no_grad()
+    def predict(
+        self,
+        images: Tensor,
+        K: Tensor,
+        score_threshold: float = 0.5,
+        scene_ids: list[int] | None = None,
+        im_ids: list[int] | None = None,
+    ) -> list[ImageDetections]:
+        """Detections per image (eval mode, no gradients), in pixels of the input images; time_s per image."""
+        was_training = self.training
+        self.eval()
+        start = time.perf_counter()
+        outputs = self(images, K)
+        elapsed = time.perf_counter() - start
+        self.train(was_training)
+        sizes = torch.tensor([tuple(images.shape[-2:])] * len(images), device=images.device)
+        return postprocess(outputs, K, sizes, self.meta, score_threshold, scene_ids, im_ids, elapsed / len(images))
+
+
+def rotest_input_dim(config: ModelConfig, num_classes: int) -> int:
+    k = config.num_keypoints
+    extra = {"base": 0, "A": config.hidden_dim, "B": config.hidden_dim + 3 * k, "C": num_classes + 1}
+    return 2 * k + extra[config.variant]
+
+
+def build_model(config: ModelConfig, meta: ObjectSetMeta) -> YOLOPose:
+    return YOLOPose(config, meta)
+
+
+def postprocess(
+    outputs: dict,
+    K: Tensor,
+    image_sizes: Tensor,
+    meta: ObjectSetMeta,
+    score_threshold: float = 0.5,
+    scene_ids: list[int] | None = None,
+    im_ids: list[int] | None = None,
+    time_s: float = 0.0,
+) -> list[ImageDetections]:
+    """Model outputs -> ImageDetections per image, sorted by score, at image_sizes (B, 2) (h, w) with cameras K.
+
+    The class is the most probable object class (no-object excluded) and the score its probability. Boxes and
+    keypoints are scaled to image_sizes and t is recomputed with K, so the caller may pass the original image
+    size and camera instead of the resized ones. scene_id / im_id default to 0.
+    """
+    if "pred_R" not in outputs:
+        raise ValueError("postprocess needs a model with pose heads (ModelConfig.with_pose_heads=True)")
+    scores, labels = outputs["pred_logits"].softmax(-1)[..., :-1].max(-1)
+    batch = len(scores)
+    scene_ids = [0] * batch if scene_ids is None else scene_ids
+    im_ids = [0] * batch if im_ids is None else im_ids
+    obj_ids = torch.as_tensor(meta.obj_ids.astype(np.int64), device=labels.device)
+    detections = []
+    for b in range(batch):
+        keep = torch.nonzero(scores[b] >= score_threshold).squeeze(1)
+        keep = keep[scores[b, keep].argsort(descending=True)]
+        size = image_sizes[b].to(torch.float32)
+        wh = size.flip(-1)
+        boxes = box_convert(outputs["pred_boxes"][b, keep].float() * wh.repeat(2), "cxcywh", "xywh")
+        t = translation_from_centroid(
+            outputs["pred_centroid"][b, keep].float(), outputs["pred_depth"][b, keep].float(), K[b].float(), size
+        )
+        detections.append(
+            ImageDetections(
+                scene_id=int(scene_ids[b]),
+                im_id=int(im_ids[b]),
+                obj_id=_numpy(obj_ids[labels[b, keep]], np.int32),
+                score=_numpy(scores[b, keep], np.float32),
+                bbox=_numpy(boxes, np.float32),
+                R=_numpy(outputs["pred_R"][b, keep], np.float32),
+                t=_numpy(t, np.float32),
+                keypoints_2d=_numpy(outputs["pred_keypoints"][b, keep] * wh, np.float32),
+                time_s=time_s,
+            )
+        )
+    return detections
+
+
+def _numpy(x: Tensor, dtype: type) -> np.ndarray:
+    # via float64: exact for ids and scores, and works for half / bfloat16 outputs numpy cannot hold.
+    return x.detach().cpu().double().numpy().astype(dtype)

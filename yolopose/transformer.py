@@ -1,0 +1,117 @@
+"""DETR's encoder-decoder Transformer: post-norm layers, positional encodings added to queries and keys in every layer.
+
+Parameter names (`encoder.layers.0.self_attn.in_proj_weight`, `decoder.norm.weight`, ...) are DETR's, so its COCO
+checkpoint loads key for key. Tensors are batch-first: (B, S, d).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import Tensor, nn
+
+
+class Transformer(nn.Module):
+    def __init__(
+        self,
+        d_model: int = 256,
+        nhead: int = 8,
+        num_encoder_layers: int = 6,
+        num_decoder_layers: int = 6,
+        dim_feedforward: int = 2048,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        enc_layer = TransformerEncoderLayer(d_model, nhead, dim_feedforward, dropout)
+        dec_layer = TransformerDecoderLayer(d_model, nhead, dim_feedforward, dropout)
+        self.encoder = TransformerEncoder(enc_layer, num_encoder_layers)
+        self.decoder = TransformerDecoder(dec_layer, num_decoder_layers, nn.LayerNorm(d_model))
+        self.d_model = d_model
+        for p in self.parameters():
+            if p.dim() > 1:
+                nn.init.xavier_uniform_(p)
+
+    def forward(self, src: Tensor, query_embed: Tensor, pos: Tensor) -> Tensor:
+        """Decoder outputs of every layer (L, B, N, d) for features src (B, d, h, w), queries (N, d), pos like src."""
+        batch = src.shape[0]
+        src = src.flatten(2).transpose(1, 2)
+        pos = pos.flatten(2).transpose(1, 2)
+        query_pos = query_embed.unsqueeze(0).expand(batch, -1, -1)
+        memory = self.encoder(src, pos)
+        # Object queries enter as positional embeddings only; the decoder's content starts at zero (as in DETR).
+        return self.decoder(query_pos.new_zeros(query_pos.shape), memory, pos, query_pos)
+
+
+class TransformerEncoder(nn.Module):
+    def __init__(self, layer: TransformerEncoderLayer, num_layers: int) -> None:
+        super().__init__()
+        self.layers = _clones(layer, num_layers)
+
+    def forward(self, src: Tensor, pos: Tensor) -> Tensor:
+        for layer in self.layers:
+            src = layer(src, pos)
+        return src
+
+
+class TransformerDecoder(nn.Module):
+    """Returns the normed output of every layer: the heads predict on each for the auxiliary losses."""
+
+    def __init__(self, layer: TransformerDecoderLayer, num_layers: int, norm: nn.LayerNorm) -> None:
+        super().__init__()
+        self.layers = _clones(layer, num_layers)
+        self.norm = norm
+
+    def forward(self, tgt: Tensor, memory: Tensor, pos: Tensor, query_pos: Tensor) -> Tensor:
+        outputs = []
+        for layer in self.layers:
+            tgt = layer(tgt, memory, pos, query_pos)
+            outputs.append(self.norm(tgt))
+        return torch.stack(outputs)
+
+
+class TransformerEncoderLayer(nn.Module):
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(d_model, nhead, dropout=dropout, batch_first=True)
+        self.linear1 = nn.Linear(d_model, dim_feedforward)
+        self.dropout = nn.Dropout(dropout)
+        self.linear2 = nn.Linear(dim_feedforward, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+
+    def forward(self, src: Tensor, pos: Tensor) -> Tensor:
+        q = k = src + pos
+        src = self.norm1(src + self.dropout1(self.self_attn(q, k, src, need_weights=False)[0]))
+        ffn = self.linear2(self.dropout(self.linear1(src).relu()))
+        return self.norm2(src + self.dropout2(ffn))
+
+
+class TransformerDecoderLayer(nn.Module):
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(d_model, nhead, dropout=dropout, batch_first=True)
+        self.multihead_attn = nn.MultiheadAttention(d_model, nhead, dropout=dropout, batch_first=True)
+        self.linear1 = nn.Linear(d_model, dim_feedforward)
+        self.dropout = nn.Dropout(dropout)
+        self.linear2 = nn.Linear(dim_feedforward, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.norm3 = nn.LayerNorm(d_model)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+        self.dropout3 = nn.Dropout(dropout)
+
+    def forward(self, tgt: Tensor, memory: Tensor, pos: Tensor, query_pos: Tensor) -> Tensor:
+        q = k = tgt + query_pos
+        tgt = self.norm1(tgt + self.dropout1(self.self_attn(q, k, tgt, need_weights=False)[0]))
+        attended = self.multihead_attn(tgt + query_pos, memory + pos, memory, need_weights=False)[0]
+        tgt = self.norm2(tgt + self.dropout2(attended))
+        ffn = self.linear2(self.dropout(self.linear1(tgt).relu()))
+        return self.norm3(tgt + self.dropout3(ffn))
+
+
+def _clones(module: nn.Module, n: int) -> nn.ModuleList:
+    return nn.ModuleList(copy.deepcopy(module) for _ in range(n))
