@@ -210,3 +210,14 @@ def test_pose_geometry_stays_float32_under_autocast(meta):
     assert out["pred_R"].dtype == out["pred_t"].dtype == torch.float32
     R = out["pred_R"]
     torch.testing.assert_close(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), atol=1e-5, rtol=0)
+
+
+def test_inference_skips_auxiliary_layers_with_the_same_final_outputs(meta):
+    model = build_model(ModelConfig(backbone="resnet18", variant="A", enc_layers=1, dec_layers=3), meta).eval()
+    images = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        full = model(images, K[:1], with_aux=True)
+        final_only = model(images, K[:1])
+    assert "aux_outputs" not in final_only and len(full["aux_outputs"]) == 2
+    for name, value in final_only.items():
+        torch.testing.assert_close(value, full[name])

@@ -106,13 +106,20 @@ class YOLOPose(nn.Module):
             table = torch.as_tensor(meta.keypoints(config.keypoints), dtype=torch.float32).flatten(1)
             self.register_buffer("canonical_keypoints", table, persistent=False)
 
-    def forward(self, images: Tensor, K: Tensor | None = None) -> dict:
-        """images (B, 3, H, W) in [0, 1]; K (B, 3, 3) for the resized images (needed with pose heads)."""
+    def forward(self, images: Tensor, K: Tensor | None = None, with_aux: bool | None = None) -> dict:
+        """images (B, 3, H, W) in [0, 1]; K (B, 3, 3) for the resized images (needed with pose heads).
+
+        `aux_outputs` (the earlier decoder layers, for the auxiliary losses) are computed in training mode only unless
+        `with_aux` says otherwise: inference needs the last layer alone, and running RotEst on all six layers would
+        cost more than all the other heads together.
+        """
+        with_aux = self.training if with_aux is None else with_aux
         features, pos = self.backbone((images - self.pixel_mean) / self.pixel_std)
         hs = self.transformer(self.input_proj(features), self.query_embed.weight, pos)
-        per_layer = self._heads(hs, K, images.shape[-2:])
+        per_layer = self._heads(hs if with_aux else hs[-1:], K, images.shape[-2:])
         outputs = {name: value[-1] for name, value in per_layer.items()}
-        outputs["aux_outputs"] = [{name: value[i] for name, value in per_layer.items()} for i in range(len(hs) - 1)]
+        if with_aux:
+            outputs["aux_outputs"] = [{name: value[i] for name, value in per_layer.items()} for i in range(len(hs) - 1)]
         return outputs
 
     def _heads(self, hs: Tensor, K: Tensor | None, image_hw: torch.Size) -> dict[str, Tensor]:
