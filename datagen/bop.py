@@ -27,6 +27,7 @@ from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from tqdm import tqdm
 
+from datagen.atomic import write_text_atomic
 from datagen.codecs import decode_image, encode_depth
 from datagen.labels import project_points
 from datagen.objects import ObjectSetMeta, load_bop_models, read_models_info
@@ -61,13 +62,7 @@ def load_json(path: Path) -> Any:
 def save_json(path: Path, content: dict) -> None:
     """Write a JSON object in bop_toolkit's layout (one top-level entry per line), via a temp file and a rename."""
     lines = [f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True)}" for k, v in content.items()]
-    _write_text_atomic(Path(path), "{\n" + ",\n".join(lines) + "\n}\n")
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(Path(path), "{\n" + ",\n".join(lines) + "\n}\n")
 
 
 def _image_keyed(raw: Any, path: Path) -> dict[int, Any]:
@@ -222,7 +217,7 @@ def camera_info(K: np.ndarray, width: int, height: int, depth_scale: float) -> d
 
 def save_camera(path: Path, camera: dict) -> None:
     """Write camera.json (the camera_info form)."""
-    _write_text_atomic(Path(path), json.dumps(camera, indent=2, sort_keys=True) + "\n")
+    write_text_atomic(Path(path), json.dumps(camera, indent=2, sort_keys=True) + "\n")
 
 
 def models_info_json(models_info: dict) -> dict:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from datagen.atomic import write_bytes_atomic
 from datagen.objects import IBB_EDGE_POINTS, ObjectSetMeta
 from datagen.shards import DatasetReader, Frame
 
@@ -84,12 +84,8 @@ def write_contact_sheet(
     if not ok:
         raise ValueError(f"could not encode a {sheet.shape} contact sheet as PNG")
     out_png = Path(out_png)
-    tmp = out_png.with_name(f"{out_png.name}.tmp-{os.getpid()}")
     try:
-        tmp.write_bytes(encoded.tobytes())
-        os.replace(tmp, out_png)
+        write_bytes_atomic(out_png, encoded.tobytes())
     except OSError as err:
         raise OSError(f"cannot write contact sheet {out_png}: {err.strerror}") from None
-    finally:
-        tmp.unlink(missing_ok=True)
     return out_png

@@ -7,12 +7,12 @@ on every row of an image, -1 if unknown). Images without detections have no rows
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
+from datagen.atomic import write_text_atomic
 from yolopose.detections import ImageDetections
 
 BOP19_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
@@ -55,10 +55,7 @@ def write_bop_results_csv(path: str | Path, detections: Iterable[ImageDetections
     lines = [BOP19_HEADER]
     for det in detections:
         lines += format_bop_rows(det)
-    # A reader never sees a half-written file: write a temp file beside it, then rename over the target.
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def _floats(text: str, count: int, where: str, field: str) -> np.ndarray:

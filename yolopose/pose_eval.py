@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -17,6 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
+from datagen.atomic import write_bytes_atomic
 from datagen.objects import ObjectSetMeta
 from yolopose.detections import ImageDetections
 from yolopose.metrics import AUC_MAX_THRESHOLD, accuracy_at, accuracy_curve, add_error, adds_error, auc
@@ -185,9 +185,9 @@ class PoseEvalResult:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         paths = [out_dir / name for name in ("table.md", "table.csv", "metrics.json", "accuracy_curve.png")]
-        _replace_atomic(paths[0], self.to_markdown().encode())
-        _replace_atomic(paths[1], self.to_csv().encode())
-        _replace_atomic(paths[2], (json.dumps(self.to_json(), indent=2, allow_nan=False) + "\n").encode())
+        write_bytes_atomic(paths[0], self.to_markdown().encode())
+        write_bytes_atomic(paths[1], self.to_csv().encode())
+        write_bytes_atomic(paths[2], (json.dumps(self.to_json(), indent=2, allow_nan=False) + "\n").encode())
         self._plot_curves(paths[3])
         return paths
 
@@ -217,15 +217,7 @@ class PoseEvalResult:
         fig.tight_layout()
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=100)
-        _replace_atomic(path, buf.getvalue())
-
-
-def _replace_atomic(path: Path, data: bytes) -> None:
-    # A reader never sees a half-written file: write a temp file beside it, then rename over the target.
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+        write_bytes_atomic(path, buf.getvalue())
 
 
 def _match_image(labels: PoseLabels, dets: ImageDetections | None) -> np.ndarray:
