@@ -1,4 +1,4 @@
-"""Shared fixtures: the real YCB-V data in ../shared (tests that need it skip with a clear reason where it is absent)."""
+"""Shared fixtures: the real YCB-V data in ../shared (tests that need it skip, saying why, where it is absent)."""
 
 from pathlib import Path
 
@@ -10,7 +10,7 @@ SHARED_YCBV = Path(__file__).resolve().parents[1].parent / "shared" / "ycbv"
 @pytest.fixture(scope="session")
 def ycbv_dir() -> Path:
     if not SHARED_YCBV.is_dir():
-        pytest.skip(f"real YCB-V reference data not found at {SHARED_YCBV} (the ../shared folder beside the repository)")
+        pytest.skip(f"real YCB-V reference data not found at {SHARED_YCBV} (../shared beside the repository)")
     return SHARED_YCBV
 
 
