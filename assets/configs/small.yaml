@@ -1,0 +1,42 @@
+# CPU scale: ResNet18, 96 x 128 input, 2 + 2 transformer layers with d = 64, a small RotEst. Used by the demo
+# (pipelines/demo.py), the overfit benchmark and the tests; the optimizer and losses are the paper's.
+model:
+  backbone: resnet18
+  hidden_dim: 64
+  nheads: 4
+  enc_layers: 2
+  dec_layers: 2
+  dim_feedforward: 128
+  dropout: 0.0
+  num_queries: 20
+  head_layers: 3
+  keypoints: ibb32
+  variant: base
+  rotest_hidden_dim: 128
+  rotest_layers: 3
+  rotest_dropout: 0.0
+data:
+  sources:
+    - path: data/small
+  input_size: [96, 128]
+  keypoints: ibb32
+  augment:
+    enabled: false
+loader:
+  batch_size: 8
+  workers: 0
+optim:
+  lr: 1.0e-4
+  backbone_lr: 1.0e-5
+  weight_decay: 1.0e-4
+  grad_clip: 0.1
+schedule:
+  epochs: 20
+  lr_drop_epochs: [15]
+  eval_every: 5
+run:
+  dir: runs/small
+  device: cpu
+  amp: false
+  log_every: 5
+  progress: true

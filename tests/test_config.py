@@ -1,0 +1,111 @@
+"""TrainConfig: the shipped YAML files, dotted overrides, and one-line errors that name the field."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from yolopose.config import ConfigError, TrainConfig, load_train_config
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "assets" / "configs" / "paper.yaml"
+SMALL = ROOT / "assets" / "configs" / "small.yaml"
+
+
+def test_paper_config_is_the_papers_setting():
+    config = load_train_config(PAPER)
+    assert config.model.backbone == "resnet50" and config.model.num_queries == 20
+    assert (config.optim.lr, config.optim.backbone_lr, config.optim.weight_decay) == (1e-4, 1e-5, 1e-4)
+    assert config.optim.grad_clip == 0.1 and config.loader.batch_size == 32
+    assert config.schedule.epochs == 200 and config.schedule.lr_drop_epochs == [150]
+    assert config.schedule.lr_drop_factor == 0.1
+    assert config.data.input_size == (480, 640) and config.run.amp
+    assert config.loss.pose_weight == 0.05 and config.loss.cross_ratio_weight == 10.0
+
+
+def test_small_config_loads_and_is_cpu_scale():
+    config = load_train_config(SMALL)
+    assert config.model.backbone == "resnet18" and config.run.device == "cpu"
+    assert max(config.data.input_size) <= 160
+
+
+def test_overrides_parse_yaml_values_and_reach_nested_fields():
+    config = load_train_config(
+        SMALL,
+        [
+            "optim.lr=2e-4",
+            "schedule.lr_drop_epochs=[3, 5]",
+            "schedule.epochs=8",
+            "data.sources.0.path=/somewhere/else",
+            "data.input_size=[48,64]",
+            "run.amp=false",
+            "val.data.sources=[{path: /val}]",
+            "val.data.input_size=[48,64]",
+        ],
+    )
+    assert config.optim.lr == 2e-4 and config.schedule.lr_drop_epochs == [3, 5]
+    assert str(config.data.sources[0].path) == "/somewhere/else" and config.data.input_size == (48, 64)
+    assert config.run.amp is False and str(config.val.data.sources[0].path) == "/val"
+
+
+def test_config_round_trips_through_json():
+    config = load_train_config(SMALL, ["optim.lr=3e-4"])
+    assert TrainConfig.model_validate_json(config.model_dump_json()) == config
+
+
+@pytest.mark.parametrize(
+    ("overrides", "expected"),
+    [
+        (["optim.lr=-1"], "optim.lr: Input should be greater than 0 (got -1)"),
+        (["optim.learning_rate=1"], "optim.learning_rate: Extra inputs are not permitted"),
+        (["model.backbone=vgg"], "model.backbone: Input should be 'resnet18'"),
+        (["schedule.lr_drop_epochs=[5, 3]"], "schedule.lr_drop_epochs: lr_drop_epochs must be positive, ascending"),
+        (["model.keypoints=bb8"], "model.keypoints='bb8' differs from data.keypoints='ibb32'"),
+        (["loader.batch_size=many"], "loader.batch_size: Input should be a valid integer"),
+        (["optim.lr"], "override 'optim.lr' is not of the form dotted.key=value"),
+        (["optim.lr.x=1"], "optim.lr is a value, not a section"),
+        (["data.sources.3.path=x"], "data.sources.3 needs a list index below 1"),
+    ],
+)
+def test_errors_are_one_line_and_name_the_field(overrides, expected):
+    with pytest.raises(ConfigError) as info:
+        load_train_config(SMALL, overrides)
+    message = str(info.value)
+    assert "\n" not in message
+    assert expected in message
+    if "override" not in expected and "is a value" not in expected and "list index" not in expected:
+        assert message.startswith(str(SMALL))
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_train_config(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML") as info:
+        load_train_config(bad)
+    assert "\n" not in str(info.value)
+    listing = tmp_path / "list.yaml"
+    listing.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="top level must be a mapping"):
+        load_train_config(listing)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    with pytest.raises(ConfigError, match="data: Field required"):
+        load_train_config(empty)
+
+
+def test_cli_bad_config_is_one_line_exit_2_and_writes_nothing(tmp_path):
+    run_dir = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "yolopose.cli", "train", str(SMALL), "optim.lr=0", f"run.dir={run_dir}"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0
+    assert result.stderr.startswith("yolopose: error: ") and "optim.lr" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not run_dir.exists()

@@ -1,0 +1,80 @@
+"""Two-process DDP on CPU (gloo) with a real `torchrun --nproc_per_node 2`.
+
+Checks: the parameters stay identical across ranks; the logged loss of a 2 x 2 run equals that of one process with a
+batch of 4 over the same images (the loss normalisation, number of target objects and class-loss mean, is global);
+distributed evaluation gathers every val image; only rank 0 writes.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.test_train import SMALL, TINY, make_dataset, train_losses
+from yolopose.config import load_train_config
+from yolopose.train import train
+
+# Dropout off (masks differ per rank by design) and the no-object weight at 1, so the class loss is a plain mean
+# over queries and a mean of per-rank means equals the global mean exactly.
+SAME_MATH = ["model.dropout=0.0", "model.rotest_dropout=0.0", "loss.no_object_weight=1.0", "schedule.max_steps=3"]
+
+WORKER = """
+import json, sys
+import torch
+import torch.distributed as dist
+from yolopose.config import load_train_config
+from yolopose.distributed import init_distributed
+from yolopose.train import Trainer
+
+config = load_train_config(sys.argv[1], sys.argv[3:])
+env = init_distributed("cpu")
+trainer = Trainer(config, env)
+result = trainer.fit()
+flat = torch.cat([p.detach().flatten() for p in trainer.model.module.parameters()])
+gathered = [torch.zeros_like(flat) for _ in range(env.world_size)]
+dist.all_gather(gathered, flat)
+if env.rank == 0:
+    report = {"max_param_diff": float((gathered[0] - gathered[1]).abs().max()), "world_size": env.world_size,
+              "last_eval": result.last_eval, "step": result.progress.step}
+    open(sys.argv[2], "w").write(json.dumps(report))
+dist.destroy_process_group()
+"""
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("ddp") / "shards")
+
+
+def test_two_process_gloo_ddp_matches_one_process(dataset, tmp_path):
+    common = [*TINY, *SAME_MATH, f"data.sources.0.path={dataset}", f"val.data.sources=[{{path: {dataset}}}]",
+              "val.data.input_size=[48,64]", "val.score_threshold=0.0", "schedule.eval_every=1"]  # fmt: skip
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    report_path = tmp_path / "report.json"
+    ddp_dir, single_dir = tmp_path / "ddp", tmp_path / "single"
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    ddp = subprocess.run(
+        [*torchrun, str(script), str(SMALL), str(report_path), *common, "loader.batch_size=4", f"run.dir={ddp_dir}"],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    report = json.loads(report_path.read_text())
+    assert report["world_size"] == 2 and report["step"] == 3
+    assert report["max_param_diff"] == 0.0
+    # Epoch 0 (2 steps of 2 x 2 images) ended with an evaluation over all 8 frames gathered from both ranks.
+    assert report["last_eval"] is not None and 0.0 <= report["last_eval"]["auc_adds"] <= 100.0
+
+    train(load_train_config(SMALL, [*common, "loader.batch_size=4", f"run.dir={single_dir}"]))  # one process
+    ddp_losses, single_losses = train_losses(ddp_dir), train_losses(single_dir)
+    assert sorted(ddp_losses) == sorted(single_losses) == [1, 2, 3]
+    # Step 1 is before any update: the same images give the same global loss to float rounding.
+    assert ddp_losses[1] == pytest.approx(single_losses[1], rel=1e-5)
+    for step in (2, 3):
+        assert ddp_losses[step] == pytest.approx(single_losses[step], rel=1e-3)
+    assert sorted(p.name for p in ddp_dir.iterdir()) == sorted(p.name for p in single_dir.iterdir())

@@ -1,0 +1,109 @@
+"""`yolopose evaluate` and `yolopose predict` on a real checkpoint and real shards: the files, their content, errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.test_train import SMALL, TINY, make_dataset
+from yolopose.cli import main
+from yolopose.config import load_train_config
+from yolopose.train import LAST, train
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("evaluate")
+    data = make_dataset(root / "shards", sequences=2, frames=3)
+    config = load_train_config(SMALL, [*TINY, f"data.sources.0.path={data}", f"run.dir={root / 'run'}",
+                                       "schedule.max_steps=2"])  # fmt: skip
+    train(config)
+    return root / "run" / LAST, data
+
+
+def test_evaluate_writes_tables_metrics_curve_and_bop_csv(trained, tmp_path, capsys):
+    checkpoint, data = trained
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(checkpoint), str(data), "--out", str(out), "--score-threshold", "0.0",
+                 "--workers", "0", "--device", "cpu"]) == 0  # fmt: skip
+    assert "AUC ADD-S" in capsys.readouterr().out
+    names = {"table.md", "table.csv", "metrics.json", "accuracy_curve.png", "results_bop19.csv"}
+    assert {p.name for p in out.iterdir()} == names
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["n_images"] == 6 and metrics["score_threshold"] == 0.0
+    assert metrics["cardinality_error"] is not None
+    assert metrics["inference_time_ms"]["images"] == 4  # the first 2 batches (of 1) are timing warm-up
+    rows = (out / "results_bop19.csv").read_text().splitlines()
+    assert rows[0] == "scene_id,im_id,obj_id,score,R,t,time"
+    assert len(rows) > 1 and all(len(r.split(",")) == 7 for r in rows[1:])
+    assert "MEAN" in (out / "table.md").read_text()
+
+
+def test_predict_on_shards_writes_json_and_overlays(trained, tmp_path):
+    checkpoint, data = trained
+    out = tmp_path / "pred"
+    assert main(["predict", str(checkpoint), str(data), "--out", str(out), "--max-frames", "2",
+                 "--score-threshold", "0.0", "--device", "cpu"]) == 0  # fmt: skip
+    jsons = sorted(out.glob("*.json"))
+    assert len(jsons) == 2 and len(list(out.glob("*.png"))) == 2
+    record = json.loads(jsons[0].read_text())
+    assert record["detections"], "a threshold of 0 keeps every query's best class"
+    det = record["detections"][0]
+    assert det["obj_id"] in (1, 2, 3) and len(det["keypoints_2d"]) == 32
+    assert np.allclose(np.asarray(det["R"]) @ np.asarray(det["R"]).T, np.eye(3), atol=1e-4)
+    overlay = cv2.imread(str(out / f"{record['image']}.png"))
+    assert overlay.shape[0] >= 480  # small images are drawn upscaled
+    greenish = (overlay[..., 1] > 150) & (overlay[..., 0] < 100) & (overlay[..., 2] < 100)
+    blueish = (overlay[..., 0] > 200) & (overlay[..., 1] < 150) & (overlay[..., 2] < 100)
+    assert greenish.sum() > 50 and blueish.sum() > 50  # ground truth in green, predictions in blue
+
+
+def test_predict_on_image_files_needs_a_camera(trained, tmp_path):
+    checkpoint, _ = trained
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "frame.png"), np.full((96, 128, 3), 127, np.uint8))
+    out = tmp_path / "pred"
+    assert main(["predict", str(checkpoint), str(images), "--out", str(out), "--device", "cpu"]) == 2
+    assert not out.exists()
+    camera = ["--camera", "213.4", "213.5", "62.6", "48.3", "--score-threshold", "0.0"]
+    assert main(["predict", str(checkpoint), str(images), "--out", str(out), *camera, "--device", "cpu"]) == 0
+    assert json.loads((out / "frame.json").read_text())["image"] == "frame"
+    assert (out / "frame.png").is_file()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["evaluate", "{tmp}/missing.pt", "{data}", "--out", "{tmp}/out"], "does not exist"),
+        (["evaluate", "{ckpt}", "{tmp}", "--out", "{tmp}/out"], "manifest"),
+        (["predict", "{ckpt}", "{tmp}/nothing", "--out", "{tmp}/out"], "does not exist"),
+        (["evaluate", "{ckpt}", "{data}", "--out", "{tmp}/out", "--score-threshold", "2"], "--score-threshold"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(trained, tmp_path, capsys, args, message):
+    checkpoint, data = trained
+    assert main([a.format(tmp=tmp_path, data=data, ckpt=checkpoint) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("yolopose: error: ") and err.count("\n") == 1 and message in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_process_reports_bad_input_without_traceback(trained, tmp_path):
+    checkpoint, _ = trained
+    argv = ["evaluate", str(checkpoint), str(tmp_path), "--out", str(tmp_path / "out")]
+    result = subprocess.run([sys.executable, "-m", "yolopose.cli", *argv], capture_output=True, text=True)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_usage_errors_are_one_line_exit_2(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["evaluate", "ckpt.pt", "data"])  # --out missing
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--out" in err

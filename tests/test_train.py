@@ -1,0 +1,148 @@
+"""The training loop on real generated shards: the loss falls, resume is exact after SIGKILL, SIGTERM saves and exits.
+
+Runs go through the real CLI in real subprocesses; the model is the small config shrunk further (48 x 64 input,
+d = 32, 1 + 1 layers) so a step takes well under a second on a CPU.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
+from datagen.scene import CameraConfig
+from yolopose.config import load_train_config
+from yolopose.logger import read_metrics
+from yolopose.train import LAST, train
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ROOT / "assets" / "configs" / "small.yaml"
+TINY = [
+    "data.input_size=[48,64]",
+    "model.hidden_dim=32",
+    "model.nheads=2",
+    "model.enc_layers=1",
+    "model.dec_layers=1",
+    "model.dim_feedforward=64",
+    "model.rotest_hidden_dim=64",
+    "model.rotest_layers=2",
+    "loader.batch_size=2",
+    "optim.backbone_lr=0",  # a frozen backbone: most of a CPU step is its backward and AdamW update
+    "run.log_every=1",
+    "run.progress=false",
+]
+# Dropout and augmentation on: resume must restore the torch RNG and the per-draw augmentation seeds.
+RANDOM = ["model.dropout=0.1", "model.rotest_dropout=0.5", "data.augment.enabled=true"]
+
+
+def make_dataset(out_dir: Path, sequences: int = 2, frames: int = 4) -> Path:
+    """A few real rendered frames of three built-in objects at 128 x 96."""
+    config = GeneratorConfig(
+        num_sequences=sequences,
+        frames_per_sequence=frames,
+        sequences_per_shard=1,
+        obj_ids=[1, 2, 3],
+        camera=scale_camera(CameraConfig(), 128, 96),
+    )
+    generate_dataset(config, out_dir, progress=False)
+    return out_dir
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("data") / "shards")
+
+
+def cli_args(dataset: Path, run_dir: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "yolopose.cli", "train", str(SMALL), *TINY, f"data.sources.0.path={dataset}",
+            f"run.dir={run_dir}", *extra]  # fmt: skip
+
+
+def train_losses(run_dir: Path) -> dict[int, float]:
+    return {r["step"]: r["loss"] for r in read_metrics(run_dir / "metrics.jsonl", "train")}
+
+
+def wait_for_step(proc: subprocess.Popen, run_dir: Path, step: int, timeout: float = 150.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"the run ended early: {proc.stderr.read()}"
+        metrics = run_dir / "metrics.jsonl"
+        if metrics.is_file() and max(train_losses(run_dir), default=0) >= step:
+            return
+        time.sleep(0.05)
+    proc.kill()
+    raise AssertionError(f"step {step} was not reached in {timeout} s")
+
+
+def test_short_training_run_decreases_the_loss(dataset, tmp_path):
+    config = load_train_config(
+        SMALL, [*TINY, f"data.sources.0.path={dataset}", f"run.dir={tmp_path / 'run'}", "optim.lr=5e-4",
+                "schedule.epochs=3", "schedule.lr_drop_epochs=[2]", f"val.data.sources=[{{path: {dataset}}}]",
+                "val.data.input_size=[48,64]", "val.score_threshold=0.0", "schedule.eval_every=3"],
+    )  # fmt: skip
+    result = train(config)
+    losses = train_losses(tmp_path / "run")
+    assert sorted(losses) == list(range(1, 13))  # 8 frames / batch 2 = 4 steps per epoch, 3 epochs
+    first, last = sum(losses[s] for s in (1, 2, 3, 4)) / 4, sum(losses[s] for s in (9, 10, 11, 12)) / 4
+    assert last < 0.7 * first, (first, last)
+    assert result.last_eval is not None and 0.0 <= result.last_eval["auc_adds"] <= 100.0
+    assert (tmp_path / "run" / LAST).is_file() and (tmp_path / "run" / "best.pt").is_file()
+    assert any((tmp_path / "run" / "tensorboard").iterdir())
+    lr = [r["lr_main"] for r in read_metrics(tmp_path / "run" / "metrics.jsonl", "train")]
+    assert lr[7] == pytest.approx(5e-4) and lr[8] == pytest.approx(5e-5)  # dropped at epoch 2 (step 9)
+
+
+def test_resume_after_sigkill_continues_identically(dataset, tmp_path):
+    # 4 steps per epoch, 3 epochs; checkpoints every 5 steps and at epoch ends, so the kill after step 6 resumes
+    # from step 5, in the middle of epoch 1, and the learning-rate drop after epoch 1 happens after the resume.
+    extra = [*RANDOM, "schedule.epochs=3", "schedule.lr_drop_epochs=[2]", "schedule.checkpoint_every_steps=5"]
+    train(load_train_config(SMALL, cli_args(dataset, tmp_path / "a", *extra)[5:]))  # uninterrupted, in this process
+    expected = train_losses(tmp_path / "a")
+    assert sorted(expected) == list(range(1, 13))
+
+    killed = subprocess.Popen(cli_args(dataset, tmp_path / "b", *extra), stderr=subprocess.PIPE, text=True)
+    wait_for_step(killed, tmp_path / "b", 6)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    saved = torch.load(tmp_path / "b" / LAST, weights_only=True)["training"]["progress"]
+    assert saved["step"] in (5, 6, 7) and 0 < saved["batch"] < 4
+
+    resumed = subprocess.run(cli_args(dataset, tmp_path / "b", *extra), capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    # The records the killed run logged after its checkpoint were dropped: one record per step, in order.
+    assert [r["step"] for r in read_metrics(tmp_path / "b" / "metrics.jsonl", "train")] == list(range(1, 13))
+    got = train_losses(tmp_path / "b")
+    for step in range(1, 13):
+        assert got[step] == pytest.approx(expected[step], abs=1e-6, rel=1e-6), step
+
+
+def test_sigterm_finishes_the_step_saves_and_exits_cleanly(dataset, tmp_path):
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        cli_args(dataset, run_dir, "schedule.epochs=50", "loader.workers=1"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wait_for_step(proc, run_dir, 3)
+    os.kill(proc.pid, signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    assert "preempted" in stderr and "Traceback" not in stderr
+    assert stdout.startswith("preempted at epoch")
+    progress = torch.load(run_dir / LAST, weights_only=True)["training"]["progress"]
+    assert progress["step"] == max(train_losses(run_dir))
+    assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]
+
+
+def test_resume_with_an_extended_schedule_applies_its_new_drop(dataset, tmp_path):
+    base = [*TINY, f"data.sources.0.path={dataset}", f"run.dir={tmp_path / 'run'}", "optim.lr=1e-4"]
+    train(load_train_config(SMALL, [*base, "schedule.epochs=1", "schedule.lr_drop_epochs=[5]"]))
+    train(load_train_config(SMALL, [*base, "schedule.epochs=2", "schedule.lr_drop_epochs=[1]"]))  # resumes last.pt
+    lr = {r["step"]: r["lr_main"] for r in read_metrics(tmp_path / "run" / "metrics.jsonl", "train")}
+    assert lr[4] == pytest.approx(1e-4) and lr[5] == pytest.approx(1e-5) and sorted(lr) == list(range(1, 9))

@@ -1,0 +1,161 @@
+"""Training checkpoints: atomic writes, loadable with `torch.load(path, weights_only=True)`.
+
+Everything stored is a tensor, a number, a string or a list/dict of those: the config as a JSON string, the object set
+as arrays, RNG states as tensors. Nothing is pickled as an object, so a checkpoint is safe to load from anywhere and
+does not break when a class is renamed.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from datagen.atomic import open_atomic
+from datagen.objects import ObjectSetMeta
+from yolopose.config import TrainConfig, config_from_json
+from yolopose.model import YOLOPose, build_model
+
+CHECKPOINT_FORMAT = "yolopose-checkpoint"
+CHECKPOINT_VERSION = 1
+_META_ARRAYS = (
+    "obj_ids",
+    "diameters",
+    "symmetric",
+    "bbox_min",
+    "bbox_size",
+    "keypoints_ibb",
+    "keypoints_fps",
+    "model_points",
+)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or is not a yolopose checkpoint; the message names the file."""
+
+
+def atomic_save(state: dict, path: str | Path) -> None:
+    """Write durably (fsync) to a temp file, then rename: a kill or power loss leaves the old checkpoint or the new."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open_atomic(path, fsync=True) as handle:
+        torch.save(state, handle)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Load and check a checkpoint with the safe (weights-only) unpickler."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises many types for truncated or foreign files
+        raise CheckpointError(f"{path} cannot be read as a checkpoint: {str(err).splitlines()[0]}") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a yolopose checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
+    return state
+
+
+def meta_to_state(meta: ObjectSetMeta) -> dict:
+    """The object set as tensors and strings, so evaluate / predict / export need no shards to rebuild the model."""
+    state: dict[str, Any] = {name: torch.from_numpy(np.ascontiguousarray(getattr(meta, name))) for name in _META_ARRAYS}
+    state["names"] = list(meta.names)
+    state["models_info"] = json.dumps(meta.models_info)
+    return state
+
+
+def meta_from_state(state: dict) -> ObjectSetMeta:
+    arrays = {name: state[name].numpy() for name in _META_ARRAYS}
+    return ObjectSetMeta(names=tuple(state["names"]), models_info=json.loads(state["models_info"]), **arrays)
+
+
+def capture_rng_state() -> dict:
+    """This process's python, numpy, torch (and CUDA) generator states as tensors and numbers."""
+    version, mt_state, gauss = random.getstate()
+    _, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    state = {
+        "python_version": int(version),
+        "python_state": torch.tensor(mt_state, dtype=torch.int64),
+        "python_gauss": float("nan") if gauss is None else float(gauss),
+        "numpy_keys": torch.from_numpy(np_keys.astype(np.int64)),
+        "numpy_pos": int(np_pos),
+        "numpy_has_gauss": int(np_has_gauss),
+        "numpy_gauss": float(np_gauss),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: dict) -> None:
+    gauss = state["python_gauss"]
+    random.setstate(
+        (state["python_version"], tuple(state["python_state"].tolist()), None if np.isnan(gauss) else gauss)
+    )
+    np.random.set_state(
+        (
+            "MT19937",
+            state["numpy_keys"].numpy().astype(np.uint32),
+            state["numpy_pos"],
+            state["numpy_has_gauss"],
+            state["numpy_gauss"],
+        )
+    )
+    torch.set_rng_state(state["torch"].cpu())
+    if "cuda" in state and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
+
+
+def unwrap_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The plain module under DistributedDataParallel and torch.compile wrappers (its state_dict has clean keys)."""
+    while True:
+        if isinstance(model, torch.nn.parallel.DistributedDataParallel):
+            model = model.module
+        elif hasattr(model, "_orig_mod"):
+            model = model._orig_mod
+        else:
+            return model
+
+
+def build_checkpoint(
+    *,
+    model: torch.nn.Module,
+    config_json: str,
+    meta: ObjectSetMeta,
+    training: dict | None = None,
+) -> dict:
+    """A checkpoint dict; `training` holds optimizer / scheduler / scaler / counters / RNG states for resume."""
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "config": config_json,
+        "meta": meta_to_state(meta),
+        "model": unwrap_model(model).state_dict(),
+    }
+    if training is not None:
+        state["training"] = training
+    return state
+
+
+def load_trained_model(
+    path: str | Path, device: str | torch.device = "cpu"
+) -> tuple[YOLOPose, TrainConfig, ObjectSetMeta]:
+    """The model of a checkpoint in eval mode on `device`, with its TrainConfig and object set."""
+    state = load_checkpoint(path)
+    config = config_from_json(state["config"])
+    meta = meta_from_state(state["meta"])
+    model = build_model(config.model, meta)
+    missing, unexpected = model.load_state_dict(state["model"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{path}: the weights do not fit the model of its config "
+            f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
+    return model.to(device).eval(), config, meta

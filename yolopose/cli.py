@@ -1,0 +1,161 @@
+"""`yolopose`: train, evaluate, predict, export. Thin: parse, validate, call; usage in docs/training.md.
+
+Bad input (a config field, a missing file, a checkpoint that is not one) prints one line `yolopose: error: ...` and
+exits with status 2 before anything is written. Under torchrun every process runs this same command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from datagen.objects import ObjectSetError
+from datagen.shards import DatasetError
+from yolopose.checkpoint import CheckpointError
+from yolopose.config import ConfigError, load_train_config
+from yolopose.data import DataError
+from yolopose.evaluate import evaluate_checkpoint, summary_line
+from yolopose.export import export_checkpoint
+from yolopose.predict import predict_path
+from yolopose.train import TrainingError, train
+
+EXIT_BAD_INPUT = 2
+EXIT_TRAINING_FAILED = 1
+# What bad input raises in this package and in datagen; anything else is a bug and keeps its traceback.
+INPUT_ERRORS = (ConfigError, CheckpointError, DataError, DatasetError, ObjectSetError, FileNotFoundError, ValueError)
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """Usage errors as one line like every other bad input (argparse would print the usage block first)."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _OneLineParser(prog="yolopose", description="YOLOPose V2: train, evaluate, predict, export.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    train = commands.add_parser("train", help="train (or resume) a run from a YAML config")
+    train.add_argument("config", type=Path, help="YAML file (e.g. assets/configs/paper.yaml)")
+    train.add_argument("overrides", nargs="*", help="dotted.key=value, e.g. optim.lr=2e-4 run.dir=runs/x")
+    train.add_argument("--resume", type=Path, help="checkpoint to resume (default: RUN_DIR/last.pt if it exists)")
+
+    evaluate = commands.add_parser("evaluate", help="AUC tables, cardinality error, ms/frame and BOP CSV")
+    evaluate.add_argument("checkpoint", type=Path)
+    evaluate.add_argument("data_dir", type=Path, help="dataset directory of shards")
+    evaluate.add_argument("--out", type=Path, required=True, help="output directory")
+    evaluate.add_argument("--score-threshold", type=float, default=0.5)
+    evaluate.add_argument("--batch-size", type=int, default=1, help="1 gives the paper's ms/frame")
+    evaluate.add_argument("--workers", type=int, default=2)
+    evaluate.add_argument("--max-frames", type=int, help="an evenly spaced subset of the frames")
+    evaluate.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+
+    predict = commands.add_parser("predict", help="per-image JSON detections and overlay PNGs")
+    predict.add_argument("checkpoint", type=Path)
+    predict.add_argument("input", type=Path, help="dataset directory of shards, an image file or a folder of images")
+    predict.add_argument("--out", type=Path, required=True, help="output directory")
+    predict.add_argument("--camera", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                         help="intrinsics of plain image files (shards carry their own)")  # fmt: skip
+    predict.add_argument("--score-threshold", type=float, default=0.5)
+    predict.add_argument("--max-frames", type=int, help="shards: an evenly spaced subset of the frames")
+    predict.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+
+    export = commands.add_parser("export", help="ONNX export, checked against PyTorch with onnxruntime")
+    export.add_argument("checkpoint", type=Path)
+    export.add_argument("output", type=Path, help="OUT.onnx")
+    export.add_argument("--opset", type=int, default=17)
+    export.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
+    return parser
+
+
+def _train(args: argparse.Namespace) -> int:
+    config = load_train_config(args.config, args.overrides)
+    if args.resume is not None and not args.resume.is_file():
+        raise FileNotFoundError(f"--resume {args.resume} does not exist")
+    result = train(config, resume=args.resume)
+    if os.environ.get("RANK", "0") == "0":  # under torchrun: one summary, not one per process
+        state = "preempted" if result.preempted else "finished"
+        print(f"{state} at epoch {result.progress.epoch}, step {result.progress.step}; checkpoints in {result.run_dir}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    _check_positive(batch_size=args.batch_size, max_frames=args.max_frames)
+    _check_threshold(args.score_threshold)
+    result = evaluate_checkpoint(
+        args.checkpoint,
+        args.data_dir,
+        args.out,
+        batch_size=args.batch_size,
+        workers=args.workers,
+        score_threshold=args.score_threshold,
+        max_frames=args.max_frames,
+        device=args.device,
+    )
+    print(summary_line(result))
+    print(f"wrote {args.out}/table.md, table.csv, metrics.json, accuracy_curve.png, results_bop19.csv")
+    return 0
+
+
+def _predict(args: argparse.Namespace) -> int:
+    _check_positive(max_frames=args.max_frames)
+    _check_threshold(args.score_threshold)
+    written = predict_path(
+        args.checkpoint,
+        args.input,
+        args.out,
+        camera=args.camera,
+        score_threshold=args.score_threshold,
+        max_frames=args.max_frames,
+        device=args.device,
+    )
+    print(f"wrote detections and overlays of {written} images to {args.out}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    report = export_checkpoint(args.checkpoint, args.output, opset=args.opset, check=not args.no_check)
+    print(report)
+    return 0
+
+
+def _check_positive(**values: int | None) -> None:
+    for name, value in values.items():
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+
+
+def _check_threshold(value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"--score-threshold must be within 0..1, got {value}")
+
+
+COMMANDS = {"train": _train, "evaluate": _evaluate, "predict": _predict, "export": _export}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except TrainingError as err:
+        print(f"yolopose: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_TRAINING_FAILED
+    except INPUT_ERRORS as err:
+        print(f"yolopose: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _one_line(err: Exception) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,207 @@
+"""The training config: one typed tree (model, loss, data, val, optim, schedule, run) from YAML plus overrides.
+
+`yolopose train CONFIG.yaml optim.lr=2e-4 data.input_size=[96,128]` loads the file, applies each `dotted.key=value`
+(the value is parsed as YAML, so numbers, booleans, null and lists work), then validates the whole tree once. Every
+error is a single line that names the file and the field.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from yolopose.data import DataConfig
+from yolopose.losses import LossConfig
+from yolopose.model import ModelConfig
+
+
+class ConfigError(ValueError):
+    """A config file or override that cannot be used; the message is one line naming the file and the field."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class OptimConfig(_Strict):
+    """AdamW with the backbone in its own parameter group (the paper: lr 1e-4, backbone 1e-5, weight decay 1e-4)."""
+
+    lr: float = Field(1e-4, gt=0)
+    backbone_lr: float = Field(1e-5, ge=0, description="0 freezes the backbone")
+    weight_decay: float = Field(1e-4, ge=0)
+    betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float = Field(0.1, ge=0, description="max global gradient norm; 0 disables clipping")
+
+
+class ScheduleConfig(_Strict):
+    """Epoch-based step schedule: the learning rate is multiplied by lr_drop_factor at each drop epoch."""
+
+    epochs: int = Field(200, gt=0)
+    lr_drop_epochs: list[int] = Field(default_factory=lambda: [150])
+    lr_drop_factor: float = Field(0.1, gt=0, le=1)
+    max_steps: int | None = Field(None, gt=0, description="stop after this many optimizer steps in total")
+    eval_every: int = Field(10, ge=0, description="epochs between evaluations on val; 0 never")
+    checkpoint_every_steps: int = Field(0, ge=0, description="also save last.pt every n steps; 0: each epoch end")
+
+    @field_validator("lr_drop_epochs")
+    @classmethod
+    def _ascending_drops(cls, value: list[int]) -> list[int]:
+        # Drops at or after `epochs` are allowed (never reached): shortening a run needs no second override.
+        if any(e <= 0 for e in value) or value != sorted(set(value)):
+            raise ValueError(f"lr_drop_epochs must be positive, ascending and unique, got {value}")
+        return value
+
+
+class ValConfig(_Strict):
+    """Periodic evaluation during training: a data config (never augmented) and the detection score threshold."""
+
+    data: DataConfig
+    score_threshold: float = Field(0.5, ge=0, le=1)
+
+
+class LoaderConfig(_Strict):
+    batch_size: int = Field(32, gt=0, description="global batch: split evenly over the processes")
+    workers: int = Field(4, ge=0, description="DataLoader worker processes per training process")
+
+
+class RunConfig(_Strict):
+    dir: str = Field("runs/train", min_length=1, description="checkpoints, metrics.jsonl, tensorboard/")
+    seed: int = Field(0, ge=0)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    amp: bool = Field(True, description="mixed precision (autocast); used on CUDA only")
+    amp_dtype: Literal["float16", "bfloat16"] = Field("float16", description="float16 adds a GradScaler")
+    compile: bool = Field(False, description="torch.compile the model")
+    deterministic: bool = Field(False, description="deterministic algorithms (bit-identical resume, slower on GPU)")
+    log_every: int = Field(10, gt=0, description="steps between train log records")
+    progress: bool = Field(True, description="tqdm progress bar on rank 0")
+
+
+class TrainConfig(_Strict):
+    """The whole run; `model.keypoints` must equal `data.keypoints` (one representation end to end)."""
+
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    pretrained: str | None = Field(None, description="DETR COCO or torchvision ResNet checkpoint for a fresh run")
+    loss: LossConfig = Field(default_factory=LossConfig)
+    data: DataConfig
+    val: ValConfig | None = None
+    loader: LoaderConfig = Field(default_factory=LoaderConfig)
+    optim: OptimConfig = Field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
+    run: RunConfig = Field(default_factory=RunConfig)
+
+    @model_validator(mode="after")
+    def _one_keypoint_representation(self) -> TrainConfig:
+        if self.model.keypoints != self.data.keypoints:
+            raise ValueError(
+                f"model.keypoints={self.model.keypoints!r} differs from data.keypoints={self.data.keypoints!r}"
+            )
+        if self.val is not None and self.val.data.keypoints != self.data.keypoints:
+            raise ValueError(f"val.data.keypoints={self.val.data.keypoints!r} differs from data.keypoints")
+        return self
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """'a.b.c=value' -> (['a', 'b', 'c'], parsed YAML value)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {text!r} is not of the form dotted.key=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as err:
+        raise ConfigError(f"override {text!r}: the value is not valid YAML ({_first_line(err)})") from None
+    return key.split("."), value
+
+
+def apply_override(tree: dict, keys: list[str], value: Any, text: str) -> None:
+    """Set tree[k1][k2]... = value, creating sections that the file left out; list items by index."""
+    node: Any = tree
+    for depth, key in enumerate(keys[:-1]):
+        node = _child(node, key, keys[: depth + 1], text)
+    last = keys[-1]
+    if isinstance(node, list):
+        node[_list_index(node, last, keys, text)] = value
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise ConfigError(f"override {text!r}: {'.'.join(keys[:-1])} is a value, not a section")
+
+
+def _child(node: Any, key: str, path: list[str], text: str) -> Any:
+    if isinstance(node, list):
+        return node[_list_index(node, key, path, text)]
+    if not isinstance(node, dict):
+        raise ConfigError(f"override {text!r}: {'.'.join(path[:-1])} is a value, not a section")
+    if node.get(key) is None:  # a section the file left out (or set to null)
+        node[key] = {}
+    return node[key]
+
+
+def _list_index(node: list, key: str, path: list[str], text: str) -> int:
+    if not key.isdigit() or int(key) >= len(node):
+        raise ConfigError(f"override {text!r}: {'.'.join(path)} needs a list index below {len(node)}")
+    return int(key)
+
+
+def format_validation_error(err: ValidationError, source: str) -> str:
+    """The first problem as 'source: field.path: message (got value)', plus how many more there are."""
+    errors = err.errors(include_url=False)
+    first = errors[0]
+    loc = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    message = first["msg"].removeprefix("Value error, ")
+    # A whole section as the input (model-level checks) would only repeat the config: show values only.
+    shown = "input" in first and first["type"] != "missing" and not isinstance(first["input"], dict)
+    got = f" (got {_short(first['input'])})" if shown else ""
+    more = f" [and {len(errors) - 1} more problem(s)]" if len(errors) > 1 else ""
+    return f"{source}: {loc}: {message}{got}{more}"
+
+
+def load_config_tree(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        tree = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid YAML ({_first_line(err)})") from None
+    if tree is None:
+        return {}
+    if not isinstance(tree, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(tree).__name__}")
+    return tree
+
+
+def load_train_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> TrainConfig:
+    """Read a YAML config, apply `dotted.key=value` overrides, validate; raises ConfigError (one line)."""
+    tree = load_config_tree(path)
+    for text in overrides:
+        keys, value = parse_override(text)
+        apply_override(tree, keys, value, text)
+    return validate_train_config(tree, source=str(path))
+
+
+def validate_train_config(tree: dict, source: str = "config") -> TrainConfig:
+    try:
+        return TrainConfig.model_validate(tree)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, source)) from None
+
+
+def config_from_json(text: str) -> TrainConfig:
+    """The config stored in a checkpoint (a JSON string)."""
+    try:
+        return TrainConfig.model_validate_json(text)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, "checkpoint config")) from None
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _first_line(err: Exception) -> str:
+    lines = str(err).strip().splitlines()
+    return " ".join(line.strip() for line in lines[:2]) if lines else type(err).__name__

@@ -1,0 +1,168 @@
+"""Run a trained model over shards: AUC ADD-S / ADD(-S) tables, cardinality error, ms/frame and a BOP19 results CSV.
+
+`collect_predictions` is shared with the training loop's periodic evaluation; `evaluate_checkpoint` is the
+`yolopose evaluate CKPT DATA_DIR --out DIR` command. Outputs (docs/training.md): table.md, table.csv, metrics.json,
+accuracy_curve.png (yolopose.pose_eval) and results_bop19.csv (yolopose.bop_results).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from datagen.objects import ObjectSetMeta
+from yolopose.bop_results import write_bop_results_csv
+from yolopose.checkpoint import load_trained_model
+from yolopose.config import TrainConfig
+from yolopose.data import DataConfig, DataError, SourceConfig, build_loader
+from yolopose.detections import ImageDetections
+from yolopose.distributed import select_device
+from yolopose.model import YOLOPose, postprocess
+from yolopose.pose_eval import PoseEvalResult, evaluate_poses
+
+BOP_RESULTS_NAME = "results_bop19.csv"
+# The first batches pay for lazy initialisation (cuDNN autotuning, allocator growth): not part of ms/frame.
+TIMING_WARMUP_BATCHES = 2
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """The labels evaluation reads (yolopose.pose_eval.PoseLabels) of one image, as served by the loader."""
+
+    obj_id: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
+    """Mixed precision on CUDA when a dtype is given; a no-op elsewhere."""
+    if dtype is None or device.type != "cuda":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type="cuda", dtype=dtype)
+
+
+def _synchronize(device: torch.device) -> None:
+    # CUDA kernels run asynchronously: without this the clock would only measure the kernel launches.
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.no_grad()
+def collect_predictions(
+    model: YOLOPose,
+    loader: Iterable,
+    device: torch.device,
+    *,
+    score_threshold: float = 0.0,
+    amp_dtype: torch.dtype | None = None,
+    warmup_batches: int = TIMING_WARMUP_BATCHES,
+) -> tuple[list[tuple[int, int, GroundTruth]], list[ImageDetections]]:
+    """Ground truth and detections of every image of an evaluation loader (poses are resize-invariant).
+
+    Each image's time_s is its share of its batch's forward + postprocess time; -1 (unknown) for warm-up batches.
+    """
+    was_training = model.training
+    model.eval()
+    ground_truth, detections = [], []
+    for batch_index, (images, K, targets) in enumerate(loader):
+        images, K = images.to(device, non_blocking=True), K.to(device, non_blocking=True)
+        _synchronize(device)
+        start = time.perf_counter()
+        with autocast(device, amp_dtype):
+            outputs = model(images, K)
+        sizes = torch.stack([t["image_size"] for t in targets]).to(device)
+        scene_ids = [int(t["scene_id"]) for t in targets]
+        im_ids = [int(t["im_id"]) for t in targets]
+        dets = postprocess(outputs, K, sizes, model.meta, score_threshold, scene_ids, im_ids)
+        _synchronize(device)
+        per_image = (time.perf_counter() - start) / len(images) if batch_index >= warmup_batches else -1.0
+        for target, det in zip(targets, dets, strict=True):
+            gt = GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy())
+            ground_truth.append((det.scene_id, det.im_id, gt))
+            detections.append(_with_time(det, per_image))
+    model.train(was_training)
+    return ground_truth, detections
+
+
+def _with_time(det: ImageDetections, time_s: float) -> ImageDetections:
+    return ImageDetections(
+        det.scene_id, det.im_id, det.obj_id, det.score, det.bbox, det.R, det.t, det.keypoints_2d, time_s
+    )
+
+
+def evaluation_data_config(train_data: DataConfig, data_dir: str | Path, max_frames: int | None = None) -> DataConfig:
+    """One dataset directory at the training input size and keypoints, every instance kept, no augmentation."""
+    return DataConfig(
+        sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames)],
+        input_size=train_data.input_size,
+        keypoints=train_data.keypoints,
+        augment={"enabled": False},
+    )
+
+
+def check_object_set(data_objects: ObjectSetMeta, model_objects: ObjectSetMeta, where: str) -> None:
+    """The model's class index is a position in its object set: data with other ids would be scored wrongly."""
+    if not np.array_equal(data_objects.obj_ids, model_objects.obj_ids):
+        raise DataError(
+            f"{where} has objects {data_objects.obj_ids.tolist()} but the model was trained on "
+            f"{model_objects.obj_ids.tolist()}"
+        )
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    batch_size: int = 1,
+    workers: int = 0,
+    score_threshold: float = 0.5,
+    max_frames: int | None = None,
+    device: str = "auto",
+) -> PoseEvalResult:
+    """Evaluate a checkpoint on a dataset directory and write the tables, curves and BOP CSV into out_dir.
+
+    Everything is checked (checkpoint, data, object set) before out_dir is created, so bad input writes nothing.
+    """
+    torch_device = select_device(device, 0)
+    model, config, meta = load_trained_model(checkpoint, torch_device)
+    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames)
+    check_object_set(loader.dataset.objects, meta, str(data_dir))
+    amp_dtype = amp_dtype_of(config) if torch_device.type == "cuda" else None
+    ground_truth, detections = collect_predictions(model, loader, torch_device, amp_dtype=amp_dtype)
+    result = evaluate_poses(ground_truth, detections, meta, score_threshold)
+    out_dir = Path(out_dir)
+    result.write(out_dir)
+    write_bop_results_csv(out_dir / BOP_RESULTS_NAME, [d.above(score_threshold) for d in detections])
+    return result
+
+
+def evaluation_loader(
+    config: TrainConfig, data_dir: str | Path, batch_size: int, workers: int, max_frames: int | None = None
+) -> DataLoader:
+    data = evaluation_data_config(config.data, data_dir, max_frames)
+    return build_loader(data, batch_size=batch_size, workers=workers, train=False)
+
+
+def amp_dtype_of(config: TrainConfig) -> torch.dtype | None:
+    """The autocast dtype a run trained with (None: full precision)."""
+    if not config.run.amp:
+        return None
+    return torch.bfloat16 if config.run.amp_dtype == "bfloat16" else torch.float16
+
+
+def summary_line(result: PoseEvalResult) -> str:
+    """One line for logs and the CLI: the paper's MEAN row plus cardinality and timing."""
+    mean = result.class_mean
+    return (
+        f"AUC ADD-S {mean['auc_adds']:.1f}  AUC ADD(-S) {mean['auc_add_s']:.1f}  "
+        f"(class mean over {int(np.sum(result.n_instances > 0))} objects, {result.n_images} images)  "
+        f"cardinality error {result.cardinality_error:.2f}  {result.time_ms_mean:.1f} ms/frame"
+    )

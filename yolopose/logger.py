@@ -1,0 +1,74 @@
+"""Run logs: one JSON object per line in `metrics.jsonl` (for scripts) and TensorBoard scalars (for people).
+
+Only rank 0 writes; other ranks get a logger that does nothing, so the loop can log unconditionally. Each record is
+flushed at once, so a preempted or killed run keeps everything logged before it died.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+from torch.utils.tensorboard import SummaryWriter
+
+from datagen.atomic import write_text_atomic
+
+
+class RunLogger:
+    """Writes `{"kind": ..., "step": ..., "epoch": ..., "time": ..., **values}` lines and `kind/name` scalars."""
+
+    def __init__(self, run_dir: str | Path, enabled: bool = True, resume_step: int | None = None) -> None:
+        """`resume_step`: drop records logged after that step by the run that died, so the log reads as one run."""
+        self.enabled = enabled
+        self._file = None
+        self._writer = None
+        if enabled:
+            run_dir = Path(run_dir)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            path = run_dir / "metrics.jsonl"
+            if resume_step is not None and path.is_file():
+                _truncate_after(path, resume_step)
+            self._file = open(path, "a", encoding="utf-8")  # closed in close()
+            self._writer = SummaryWriter(
+                log_dir=str(run_dir / "tensorboard"), purge_step=None if resume_step is None else resume_step + 1
+            )
+
+    def log(self, kind: str, step: int, epoch: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        clean = {k: float(v) for k, v in values.items()}
+        record = {"kind": kind, "step": int(step), "epoch": int(epoch), "time": time.time(), **clean}
+        # NaN / inf are not JSON: write null so every line stays parseable by strict readers.
+        line = json.dumps(
+            {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in record.items()}
+        )
+        self._file.write(line + "\n")
+        self._file.flush()
+        for name, value in clean.items():
+            self._writer.add_scalar(f"{kind}/{name}", value, global_step=step)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._writer.close()
+            self._file = None
+            self._writer = None
+
+
+def _truncate_after(path: Path, step: int) -> None:
+    kept = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            if json.loads(line)["step"] <= step:
+                kept.append(line + "\n")
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue  # a line cut short by the kill
+    write_text_atomic(path, "".join(kept))
+
+
+def read_metrics(path: str | Path, kind: str | None = None) -> list[dict]:
+    """The records of a metrics.jsonl, optionally only those of one kind ('train', 'epoch', 'eval')."""
+    records = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    return [r for r in records if kind is None or r["kind"] == kind]

@@ -1,0 +1,222 @@
+"""Prediction on shards or image files: one JSON of detections and one overlay PNG per image.
+
+Overlays follow the paper's figures: ground truth (shards only) in green, predictions in blue. Each object is drawn
+as the contour (convex hull) of its model points projected with the pose, plus its 3D box: for a prediction the box
+edges run through the predicted 2D keypoints (IBB-32: the 4 collinear points of every edge; BB-8: the corners), for
+the ground truth through the projected corners. The model sees the image resized to its input size; detections and
+drawings are in the pixels of the original image.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from datagen.atomic import write_bytes_atomic
+from datagen.codecs import decode_image
+from datagen.objects import BOX_EDGES, IBB_EDGE_POINTS, ObjectSetMeta
+from datagen.shards import MANIFEST_NAME, DatasetReader, FrameLabels
+from yolopose.augment import resize_affine, warp_image
+from yolopose.checkpoint import load_trained_model
+from yolopose.detections import ImageDetections
+from yolopose.distributed import select_device
+from yolopose.evaluate import check_object_set
+from yolopose.model import YOLOPose, postprocess
+
+GT_COLOUR = (40, 200, 40)  # RGB
+PRED_COLOUR = (40, 90, 255)
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+# Overlays of small images are drawn on an upscaled copy, so lines and labels stay legible.
+MIN_OVERLAY_HEIGHT = 480
+
+
+@dataclass(frozen=True)
+class InputImage:
+    """One image to predict: RGB pixels, its camera, ids, a file stem for the outputs and ground truth if known."""
+
+    name: str
+    image: np.ndarray
+    K: np.ndarray
+    scene_id: int
+    im_id: int
+    labels: FrameLabels | None
+
+
+def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+    """Object points (P, 3) in pixels (P, 2), or None when any lies behind the camera (no meaningful drawing)."""
+    cam = points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+    if np.any(cam[:, 2] <= 1e-6):
+        return None
+    uvw = cam @ np.asarray(K, np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def _polyline(canvas: np.ndarray, points: np.ndarray, scale: float, colour: tuple, closed: bool, width: int) -> None:
+    pts = np.round((points + 0.5) * scale - 0.5).astype(np.int32)
+    cv2.polylines(canvas, [pts], closed, colour, width, cv2.LINE_AA)
+
+
+def draw_object(
+    canvas: np.ndarray, scale: float, contour_px: np.ndarray | None, box_px: np.ndarray, colour: tuple
+) -> None:
+    """Contour of the projected model points and the 3D box through 2D keypoints (32: IBB edges, 8: corners)."""
+    if contour_px is not None:
+        hull = cv2.convexHull(contour_px.astype(np.float32)).reshape(-1, 2)
+        _polyline(canvas, hull, scale, colour, closed=True, width=2)
+    edges = IBB_EDGE_POINTS if len(box_px) == 32 else BOX_EDGES if len(box_px) == 8 else ()
+    for edge in edges:
+        _polyline(canvas, box_px[edge], scale, colour, closed=False, width=1)
+    for point in np.round((box_px + 0.5) * scale - 0.5).astype(int):
+        cv2.circle(canvas, (int(point[0]), int(point[1])), 2, colour, -1, cv2.LINE_AA)
+
+
+def draw_overlay(
+    image: np.ndarray, K: np.ndarray, meta: ObjectSetMeta, detections: ImageDetections, labels: FrameLabels | None
+) -> np.ndarray:
+    """The image (RGB) with ground truth in green and detections in blue, upscaled if small."""
+    scale = max(1, int(np.ceil(MIN_OVERLAY_HEIGHT / image.shape[0])))
+    canvas = cv2.resize(image, (image.shape[1] * scale, image.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+    canvas = np.ascontiguousarray(canvas)
+    if labels is not None:
+        for c, R, t in zip(meta.class_index(labels.obj_id), labels.R, labels.t, strict=True):
+            corners = project(meta.keypoints_bb[c], R, t, K)
+            if corners is not None:
+                draw_object(canvas, scale, project(meta.model_points[c], R, t, K), corners, GT_COLOUR)
+    classes = meta.class_index(detections.obj_id)
+    for k, c in enumerate(classes):
+        contour = project(meta.model_points[c], detections.R[k], detections.t[k], K)
+        draw_object(canvas, scale, contour, detections.keypoints_2d[k], PRED_COLOUR)
+        x, y = (np.asarray(detections.bbox[k][:2]) * scale).astype(int)
+        label = f"{meta.names[c]} {detections.score[k]:.2f}"
+        cv2.putText(canvas, label, (int(x), max(int(y) - 4, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, PRED_COLOUR, 1,
+                    cv2.LINE_AA)  # fmt: skip
+    return canvas
+
+
+def detections_json(det: ImageDetections, meta: ObjectSetMeta, name: str, K: np.ndarray) -> dict:
+    """Detections in the image's pixels, poses in metres (object to camera, OpenCV frame), BOP obj ids."""
+    classes = meta.class_index(det.obj_id)
+    return {
+        "image": name,
+        "scene_id": det.scene_id,
+        "im_id": det.im_id,
+        "K": np.asarray(K, np.float64).tolist(),
+        "time_s": det.time_s,
+        "detections": [
+            {
+                "obj_id": int(det.obj_id[k]),
+                "name": meta.names[int(c)],
+                "score": float(det.score[k]),
+                "bbox_xywh": det.bbox[k].astype(float).tolist(),
+                "R": det.R[k].astype(float).tolist(),
+                "t_m": det.t[k].astype(float).tolist(),
+                "keypoints_2d": det.keypoints_2d[k].astype(float).tolist(),
+            }
+            for k, c in enumerate(classes)
+        ],
+    }
+
+
+@torch.no_grad()
+def predict_image(
+    model: YOLOPose, item: InputImage, input_hw: tuple[int, int], device: torch.device, score_threshold: float
+) -> ImageDetections:
+    """Resize as the loader does (K follows), run the model, and express the detections in the original image."""
+    affine = resize_affine(item.image.shape[:2], input_hw)
+    resized = warp_image(item.image, affine, input_hw)
+    images = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1).float().div(255.0)[None].to(device)
+    K_input = torch.as_tensor(affine.camera(np.asarray(item.K, np.float64)), dtype=torch.float32)[None].to(device)
+    start = time.perf_counter()
+    outputs = model(images, K_input)
+    elapsed = time.perf_counter() - start
+    # postprocess scales boxes and keypoints to the size given and redoes t with the camera given: the original's.
+    size = torch.tensor([item.image.shape[:2]], device=device)
+    K_orig = torch.as_tensor(item.K, dtype=torch.float32)[None].to(device)
+    return postprocess(outputs, K_orig, size, model.meta, score_threshold, [item.scene_id], [item.im_id], elapsed)[0]
+
+
+def shard_inputs(reader: DatasetReader, max_frames: int | None) -> Iterator[InputImage]:
+    indices = np.arange(len(reader))
+    if max_frames is not None and max_frames < len(indices):
+        indices = indices[np.linspace(0, len(indices) - 1, max_frames).round().astype(int)]
+    for i in indices.tolist():
+        scene_id, im_id, K, labels = reader.labels(i)
+        image = decode_image(reader.image_bytes(i))
+        yield InputImage(f"{scene_id:06d}_{im_id:06d}", image, K, scene_id, im_id, labels)
+
+
+def file_inputs(paths: list[Path], K: np.ndarray) -> Iterator[InputImage]:
+    for im_id, path in enumerate(paths):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"{path} cannot be read as an image")
+        yield InputImage(path.stem, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), K, 0, im_id, None)
+
+
+def image_files(path: Path) -> list[Path]:
+    """The image file itself, or the images of a folder (sorted); checked to be readable before anything is written."""
+    files = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files or files[0].suffix.lower() not in IMAGE_SUFFIXES:
+        raise ValueError(f"{path} is neither a dataset directory ({MANIFEST_NAME}) nor an image or folder of images")
+    unreadable = [str(f) for f in files if not cv2.haveImageReader(str(f))]
+    if unreadable:
+        raise ValueError(f"{unreadable[0]} cannot be read as an image")
+    return files
+
+
+def camera_matrix(camera: list[float] | tuple[float, ...]) -> np.ndarray:
+    fx, fy, cx, cy = (float(v) for v in camera)
+    if fx <= 0 or fy <= 0:
+        raise ValueError(f"--camera focal lengths must be positive, got fx={fx}, fy={fy}")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def predict_path(
+    checkpoint: str | Path,
+    input_path: str | Path,
+    out_dir: str | Path,
+    *,
+    camera: list[float] | None = None,
+    score_threshold: float = 0.5,
+    max_frames: int | None = None,
+    device: str = "auto",
+) -> int:
+    """Write NAME.json and NAME.png per input image into out_dir; returns the number of images.
+
+    Inputs are checked (checkpoint, input kind, camera, object set) before out_dir is created.
+    """
+    input_path = Path(input_path)
+    if not input_path.exists():
+        raise FileNotFoundError(f"input {input_path} does not exist")
+    torch_device = select_device(device, 0)
+    model, config, meta = load_trained_model(checkpoint, torch_device)
+    if (input_path / MANIFEST_NAME).is_file():
+        reader = DatasetReader(input_path)
+        check_object_set(reader.objects, meta, str(input_path))
+        inputs = shard_inputs(reader, max_frames)
+    else:
+        files = image_files(input_path)
+        if camera is None:
+            raise ValueError("image files carry no intrinsics: pass --camera FX FY CX CY")
+        inputs = file_inputs(files, camera_matrix(camera))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    count = 0
+    for item in inputs:
+        det = predict_image(model, item, tuple(config.data.input_size), torch_device, score_threshold)
+        record = detections_json(det, meta, item.name, item.K)
+        write_bytes_atomic(out_dir / f"{item.name}.json", (json.dumps(record, indent=1) + "\n").encode())
+        overlay = draw_overlay(item.image, item.K, meta, det, item.labels)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise RuntimeError(f"PNG encoding of the overlay of {item.name} failed")
+        write_bytes_atomic(out_dir / f"{item.name}.png", png.tobytes())
+        count += 1
+    return count

@@ -1,0 +1,508 @@
+"""The training loop: AdamW with a separate backbone learning rate, step schedule, clipping, AMP, DDP, checkpoints.
+
+One `Trainer` per process. Launch with `yolopose train CONFIG` (one process) or under torchrun (one process per GPU;
+docs/training.md). Resume is exact: a checkpoint holds model, optimizer, scheduler, scaler, the position inside the
+epoch and every rank's RNG states, and the data order and augmentation are pure functions of (seed, epoch, draw), so
+a run that was killed and resumed logs the same per-step losses as one that never stopped (bit-identical on CPU; on
+GPU with run.deterministic). SIGTERM / SIGUSR1 (cluster preemption) finish the current step, save last.pt and
+return normally (exit status 0); rerunning the same command resumes from last.pt.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import signal
+import sys
+import threading
+import time
+from bisect import bisect_right
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Sampler
+from tqdm import tqdm
+
+from datagen.atomic import write_text_atomic
+from datagen.objects import ObjectSetMeta
+from yolopose.checkpoint import (
+    atomic_save,
+    build_checkpoint,
+    capture_rng_state,
+    load_checkpoint,
+    restore_rng_state,
+    unwrap_model,
+)
+from yolopose.config import TrainConfig
+from yolopose.data import build_loader
+from yolopose.distributed import DistEnv, all_reduce_sum, cleanup_distributed, init_distributed
+from yolopose.evaluate import amp_dtype_of, autocast, check_object_set, collect_predictions, summary_line
+from yolopose.logger import RunLogger
+from yolopose.losses import build_criterion
+from yolopose.model import build_model
+from yolopose.pose_eval import evaluate_poses
+from yolopose.pretrained import load_pretrained
+
+LAST = "last.pt"
+BEST = "best.pt"
+CONFIG_NAME = "config.json"
+PREEMPT_SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
+# The metric that picks best.pt when a val set is configured (the paper's headline number, class mean).
+BEST_METRIC = "auc_add_s"
+
+
+class TrainingError(RuntimeError):
+    """The run cannot go on (e.g. the loss became non-finite); the message says where."""
+
+
+@dataclass
+class Progress:
+    """Where the run is: `epoch` in progress, `batch` batches of it done, and that epoch's loss so far."""
+
+    epoch: int = 0
+    batch: int = 0
+    step: int = 0
+    best: float = -math.inf  # larger is better: val AUC ADD(-S), or minus the epoch's mean loss without val
+    epoch_loss_sum: float = 0.0
+    epoch_loss_steps: int = 0
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    run_dir: Path
+    progress: Progress
+    preempted: bool
+    last_eval: dict[str, float] | None
+
+
+@dataclass
+class _Window:
+    """Loss-term sums, images and seconds since the last train log record."""
+
+    sums: dict[str, torch.Tensor] = field(default_factory=dict)
+    steps: int = 0
+    images: int = 0
+    seconds: float = 0.0
+
+    def add(self, terms: dict[str, torch.Tensor], images: int, seconds: float) -> None:
+        for name, value in terms.items():
+            self.sums[name] = self.sums[name] + value.float() if name in self.sums else value.float()
+        self.steps += 1
+        self.images += images
+        self.seconds += seconds
+
+
+class SkipSampler(Sampler):
+    """The keys of a sampler after its first `skip`: resuming mid-epoch without loading the skipped images."""
+
+    def __init__(self, sampler: Sampler, skip: int) -> None:
+        self.sampler, self.skip = sampler, skip
+
+    def __len__(self) -> int:
+        return max(len(self.sampler) - self.skip, 0)
+
+    def __iter__(self) -> Iterator:
+        keys = iter(self.sampler)
+        for _ in range(self.skip):
+            next(keys, None)
+        return keys
+
+
+def loader_skipping(loader: DataLoader, batches: int) -> DataLoader:
+    """A loader like `loader` (dataset, sampler and its epoch, workers) that starts `batches` batches into the epoch."""
+    return DataLoader(
+        loader.dataset,
+        batch_size=loader.batch_size,
+        sampler=SkipSampler(loader.sampler, batches * loader.batch_size),
+        num_workers=loader.num_workers,
+        collate_fn=loader.collate_fn,
+        worker_init_fn=loader.worker_init_fn,
+        generator=loader.generator,
+        drop_last=loader.drop_last,
+    )
+
+
+class _WorkerIgnoresPreemption:
+    """Loader worker init: a cluster signals the whole process group, and a worker that died of it would crash the
+    main process at its next batch instead of letting it finish the step and save. The main process stops workers."""
+
+    def __init__(self, inner: Callable[[int], None] | None) -> None:
+        self.inner = inner
+
+    def __call__(self, worker_id: int) -> None:
+        for sig in PREEMPT_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
+        if self.inner is not None:
+            self.inner(worker_id)
+
+
+def param_groups(model: nn.Module, lr: float, backbone_lr: float) -> list[dict]:
+    """DETR's two groups: the backbone at its own (lower) rate, everything else at lr; frozen parameters left out."""
+    backbone, rest = [], []
+    for name, param in model.named_parameters():
+        if param.requires_grad:
+            (backbone if name.startswith("backbone.") else rest).append(param)
+    groups = [{"params": rest, "lr": lr, "name": "main"}]
+    if backbone:
+        groups.append({"params": backbone, "lr": backbone_lr, "name": "backbone"})
+    return groups
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+class Trainer:
+    """Builds every component of a run from its TrainConfig and runs (or resumes) the loop."""
+
+    def __init__(self, config: TrainConfig, env: DistEnv, resume: str | Path | None = None) -> None:
+        self.config, self.env, self.device = config, env, env.device
+        self.run_dir = Path(config.run.dir)
+        if config.loader.batch_size % env.world_size:
+            raise ValueError(
+                f"loader.batch_size={config.loader.batch_size} is not divisible by the {env.world_size} processes"
+            )
+        if config.run.deterministic:
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        elif self.device.type == "cuda":
+            # One fixed input size: let cuDNN pick its fastest kernels once; TF32 matmuls outside autocast.
+            torch.backends.cudnn.benchmark = True
+            torch.set_float32_matmul_precision("high")
+        seed_everything(config.run.seed)  # the same initial weights on every rank
+        self.loader = self._build_train_loader()
+        self.meta: ObjectSetMeta = self.loader.dataset.objects
+        self.val_loader = self._build_val_loader()
+        self.model = self._build_model()
+        self.criterion = build_criterion(config.loss, self.meta, config.model.keypoints).to(self.device)
+        optim = config.optim
+        self.optimizer = torch.optim.AdamW(
+            param_groups(unwrap_model(self.model), optim.lr, optim.backbone_lr),
+            lr=optim.lr,
+            betas=optim.betas,
+            weight_decay=optim.weight_decay,
+        )
+        schedule = config.schedule
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=schedule.lr_drop_epochs, gamma=schedule.lr_drop_factor
+        )
+        self.amp_dtype = amp_dtype_of(config) if self.device.type == "cuda" else None
+        # bfloat16 has float32's range: only float16 needs loss scaling.
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self.progress = Progress()
+        self._resume_rng: dict | None = None
+        checkpoint = Path(resume) if resume is not None else self._last_checkpoint()
+        if checkpoint is not None:
+            # Loaded on the CPU (RNG states must be CPU tensors); load_state_dict copies the rest to the device.
+            self._load_training_state(load_checkpoint(checkpoint), checkpoint)
+        else:
+            self._init_fresh()
+        self.logger = RunLogger(self.run_dir, env.is_main, resume_step=self.progress.step if checkpoint else None)
+        self._window = _Window()
+        self._stop = threading.Event()  # set by the preemption signal handler
+        self.last_eval: dict[str, float] | None = None
+
+    # --- construction -------------------------------------------------------------------------------------------
+
+    def _build_train_loader(self) -> DataLoader:
+        config = self.config
+        loader = build_loader(
+            config.data,
+            batch_size=config.loader.batch_size // self.env.world_size,
+            workers=config.loader.workers,
+            seed=config.run.seed,
+            rank=self.env.rank,
+            world_size=self.env.world_size,
+            train=True,
+        )
+        if len(loader) == 0:
+            raise ValueError(
+                f"an epoch has fewer draws than one batch of {config.loader.batch_size}: "
+                "lower loader.batch_size or raise data.epoch_length"
+            )
+        loader.worker_init_fn = _WorkerIgnoresPreemption(loader.worker_init_fn)
+        return loader
+
+    def _build_val_loader(self) -> DataLoader | None:
+        if self.config.val is None or self.config.schedule.eval_every == 0:
+            return None
+        loader = build_loader(
+            self.config.val.data,
+            batch_size=self.config.loader.batch_size // self.env.world_size,
+            workers=self.config.loader.workers,
+            rank=self.env.rank,
+            world_size=self.env.world_size,
+            train=False,
+        )
+        check_object_set(loader.dataset.objects, self.meta, "val.data")
+        return loader
+
+    def _build_model(self) -> nn.Module:
+        model = build_model(self.config.model, self.meta)
+        if self.config.optim.backbone_lr == 0:
+            model.backbone.requires_grad_(False)
+        model.to(self.device)
+        if self.env.is_distributed:
+            model = DistributedDataParallel(
+                model, device_ids=[self.device.index] if self.device.type == "cuda" else None
+            )
+        if self.config.run.compile:
+            model = torch.compile(model)
+        return model
+
+    def _last_checkpoint(self) -> Path | None:
+        """The run directory's last.pt when it exists: rerunning a preempted command resumes it."""
+        last = self.run_dir / LAST
+        return last if last.is_file() else None
+
+    def _init_fresh(self) -> None:
+        if self.config.pretrained is not None:
+            report = load_pretrained(unwrap_model(self.model), self.config.pretrained)
+            if self.env.is_main:
+                tqdm.write(report.summary(), file=sys.stderr)
+        # Different dropout masks per rank; rank 0's stream is that of a single-process run.
+        torch.manual_seed(self.config.run.seed + self.env.rank)
+
+    def _load_training_state(self, state: dict, path: Path) -> None:
+        if "training" not in state:
+            raise ValueError(f"{path} holds weights only (no optimizer state): it cannot be resumed")
+        try:
+            unwrap_model(self.model).load_state_dict(state["model"])
+        except RuntimeError:
+            raise ValueError(f"{path} does not fit the model of this config (was model.* changed?)") from None
+        saved = state["training"]
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.scheduler.load_state_dict(saved["scheduler"])
+        self.progress = Progress(**saved["progress"])
+        self._apply_configured_schedule()
+        self.scaler.load_state_dict(saved["scaler"])
+        rng = saved["rng"]
+        # Restored once the resumed epoch's loader iterator exists, so that building it cannot shift the streams.
+        if len(rng) == self.env.world_size:
+            self._resume_rng = rng[self.env.rank]
+        else:  # another world size: the streams cannot continue, start fresh ones that differ from the old
+            torch.manual_seed(self.config.run.seed + self.env.rank + 1_000_003 * self.progress.step)
+
+    def _apply_configured_schedule(self) -> None:
+        """Learning rates from this run's config at the resumed epoch: a resumed run may extend or reshape the
+        schedule (more epochs, other drops, another base lr); with the checkpoint's own config nothing changes."""
+        optim, schedule = self.config.optim, self.config.schedule
+        base = {"main": optim.lr, "backbone": optim.backbone_lr}
+        factor = schedule.lr_drop_factor ** bisect_right(schedule.lr_drop_epochs, self.progress.epoch)
+        for group in self.optimizer.param_groups:
+            group["initial_lr"] = base[group["name"]]
+            group["lr"] = base[group["name"]] * factor
+        self.scheduler.base_lrs = [group["initial_lr"] for group in self.optimizer.param_groups]
+        self.scheduler.milestones = Counter(schedule.lr_drop_epochs)
+        self.scheduler.gamma = schedule.lr_drop_factor
+
+    # --- the loop -----------------------------------------------------------------------------------------------
+
+    def fit(self) -> TrainResult:
+        previous_handlers = self._install_signal_handlers()
+        if self.env.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(self.run_dir / CONFIG_NAME, self.config.model_dump_json(indent=2) + "\n")
+        try:
+            while self.progress.epoch < self.config.schedule.epochs and not self._reached_max_steps():
+                finished = self._train_epoch()
+                if not finished:  # stopped inside the epoch: preemption or max_steps
+                    self._save(LAST)
+                    break
+                self._end_epoch()
+        finally:
+            self.logger.close()
+            for sig, handler in previous_handlers.items():
+                signal.signal(sig, handler)
+        preempted = self._stop.is_set()
+        if preempted and self.env.is_main:
+            tqdm.write(
+                f"preempted: saved {self.run_dir / LAST} at step {self.progress.step}; rerun to resume", file=sys.stderr
+            )
+        return TrainResult(self.run_dir, self.progress, preempted, self.last_eval)
+
+    def _reached_max_steps(self) -> bool:
+        limit = self.config.schedule.max_steps
+        return limit is not None and self.progress.step >= limit
+
+    def _train_epoch(self) -> bool:
+        """Run the rest of the current epoch; False if it stopped early (preemption, max_steps)."""
+        self.model.train()
+        self.loader.sampler.set_epoch(self.progress.epoch)
+        loader = loader_skipping(self.loader, self.progress.batch) if self.progress.batch else self.loader
+        batches = iter(loader)
+        if self._resume_rng is not None:
+            restore_rng_state(self._resume_rng)
+            self._resume_rng = None
+        show = self.env.is_main and self.config.run.progress
+        with tqdm(
+            total=len(self.loader), initial=self.progress.batch, desc=f"epoch {self.progress.epoch}", disable=not show
+        ) as bar:
+            tick = time.perf_counter()
+            for images, K, targets in batches:
+                terms = self._step(images, K, targets)
+                self.progress.batch += 1
+                self.progress.step += 1
+                # Wall time per step including data loading: the throughput a run really gets.
+                now = time.perf_counter()
+                self._window.add(terms, len(images) * self.env.world_size, now - tick)
+                tick = now
+                stop = self._sync_flags(terms["loss"])
+                if self.progress.step % self.config.run.log_every == 0:
+                    means = self._flush_window()
+                    bar.set_postfix(loss=f"{means['loss']:.4f}", img_s=f"{means['images_per_s']:.1f}")
+                bar.update(1)
+                if stop or self._reached_max_steps():
+                    self._flush_window()
+                    return self.progress.batch >= len(self.loader) and not stop
+                if self._checkpoint_due():
+                    self._flush_window()
+                    self._save(LAST)
+        self._flush_window()
+        return True
+
+    def _step(self, images: torch.Tensor, K: torch.Tensor, targets: list[dict]) -> dict[str, torch.Tensor]:
+        images = images.to(self.device, non_blocking=True)
+        K = K.to(self.device, non_blocking=True)
+        targets = [{k: v.to(self.device, non_blocking=True) for k, v in t.items()} for t in targets]
+        with autocast(self.device, self.amp_dtype):
+            outputs = self.model(images, K)
+        # Outside autocast: the criterion casts to float32 itself, so matching and SLoss never run in half precision.
+        losses = self.criterion(outputs, targets)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(losses["loss"]).backward()
+        if self.config.optim.grad_clip > 0:
+            self.scaler.unscale_(self.optimizer)
+            nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        return {name: value.detach() for name, value in losses.items()}
+
+    def _sync_flags(self, loss: torch.Tensor) -> bool:
+        """One small all-reduce per step, so every rank stops together (preemption) or fails together (NaN)."""
+        flags = torch.stack([torch.tensor(float(self._stop.is_set()), device=self.device), (~loss.isfinite()).float()])
+        stop, nonfinite = all_reduce_sum(flags).tolist()
+        if nonfinite:
+            raise TrainingError(
+                f"the loss became non-finite at step {self.progress.step} (epoch {self.progress.epoch}); "
+                "lower optim.lr or check the data"
+            )
+        if stop > 0:  # another rank was signalled: stop here too
+            self._stop.set()
+        return stop > 0
+
+    def _checkpoint_due(self) -> bool:
+        every = self.config.schedule.checkpoint_every_steps
+        return every > 0 and self.progress.step % every == 0 and self.progress.batch < len(self.loader)
+
+    def _flush_window(self) -> dict[str, float]:
+        """Log the window's loss terms (mean over its steps and all ranks), learning rates and global images/s."""
+        window, self._window = self._window, _Window()
+        if not window.steps:
+            return {}
+        names = sorted(window.sums)
+        values = all_reduce_sum(torch.stack([window.sums[n] for n in names])) / (window.steps * self.env.world_size)
+        means = dict(zip(names, values.tolist(), strict=True))
+        self.progress.epoch_loss_sum += means["loss"] * window.steps
+        self.progress.epoch_loss_steps += window.steps
+        means["images_per_s"] = window.images / max(window.seconds, 1e-9)
+        for group in self.optimizer.param_groups:
+            means[f"lr_{group['name']}"] = group["lr"]
+        if self.scaler.is_enabled():
+            means["amp_scale"] = self.scaler.get_scale()
+        self.logger.log("train", self.progress.step, self.progress.epoch, means)
+        return means
+
+    def _end_epoch(self) -> None:
+        progress, schedule = self.progress, self.config.schedule
+        epoch = progress.epoch
+        epoch_loss = progress.epoch_loss_sum / max(progress.epoch_loss_steps, 1)
+        self.logger.log("epoch", progress.step, epoch, {"loss": epoch_loss, "lr": self.optimizer.param_groups[0]["lr"]})
+        self.scheduler.step()
+        score = -epoch_loss
+        last_epoch = epoch + 1 == schedule.epochs or self._reached_max_steps()
+        if self.val_loader is not None and ((epoch + 1) % schedule.eval_every == 0 or last_epoch):
+            score = self.evaluate(epoch)[BEST_METRIC]
+        self.progress = Progress(epoch + 1, 0, progress.step, progress.best)
+        improved = math.isfinite(score) and score > progress.best
+        if improved:
+            self.progress.best = score
+        self._save(LAST)
+        if improved:
+            self._save(BEST)
+
+    # --- evaluation and checkpoints -----------------------------------------------------------------------------
+
+    def evaluate(self, epoch: int) -> dict[str, float]:
+        """Every rank predicts its share of val; rank 0 scores all of it; the class-mean metrics reach every rank."""
+        model = unwrap_model(self.model)
+        part = collect_predictions(model, self.val_loader, self.device, amp_dtype=self.amp_dtype)
+        parts = [part]
+        if self.env.is_distributed:
+            parts = [None] * self.env.world_size
+            dist.all_gather_object(parts, part)
+        shared: list[dict[str, float] | None] = [None]
+        if self.env.is_main:
+            result = evaluate_poses(
+                [gt for gts, _ in parts for gt in gts],
+                [det for _, dets in parts for det in dets],
+                self.meta,
+                self.config.val.score_threshold,
+            )
+            shared[0] = {**result.class_mean, "cardinality_error": result.cardinality_error}
+            self.logger.log("eval", self.progress.step, epoch, shared[0])
+            if self.config.run.progress:
+                tqdm.write(f"eval after epoch {epoch}: {summary_line(result)}", file=sys.stderr)
+        if self.env.is_distributed:
+            dist.broadcast_object_list(shared, src=0)
+        self.last_eval = shared[0]
+        return shared[0]
+
+    def _save(self, name: str) -> None:
+        """Rank 0 writes; the RNG states of all ranks are gathered first so each rank resumes its own streams."""
+        rng = [capture_rng_state()]
+        if self.env.is_distributed:
+            rng = [None] * self.env.world_size
+            dist.all_gather_object(rng, capture_rng_state())
+        if not self.env.is_main:
+            return
+        progress = self.progress
+        training = {
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "progress": {k: getattr(progress, k) for k in Progress.__dataclass_fields__},
+            "rng": rng,
+        }
+        state = build_checkpoint(
+            model=self.model, config_json=self.config.model_dump_json(), meta=self.meta, training=training
+        )
+        atomic_save(state, self.run_dir / name)
+
+    def _install_signal_handlers(self) -> dict:
+        """Preemption signals set a flag checked after every step; returns the handlers they replace."""
+        stop = self._stop
+
+        def request_stop(signum: int, frame: object) -> None:
+            stop.set()
+
+        return {sig: signal.signal(sig, request_stop) for sig in PREEMPT_SIGNALS}
+
+
+def train(config: TrainConfig, resume: str | Path | None = None) -> TrainResult:
+    """Train (or resume) a run in this process, joining the torchrun job if there is one."""
+    env = init_distributed(config.run.device)
+    try:
+        return Trainer(config, env, resume).fit()
+    finally:
+        cleanup_distributed()
