@@ -120,8 +120,7 @@ def test_targets_follow_the_contract(datasets):
     dataset = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]))
     assert len(dataset) == 12
     image, target = dataset[1]
-    assert image.shape == (3, 480, 640) and image.dtype == torch.float32
-    assert 0.0 <= image.min() and image.max() <= 1.0
+    assert image.shape == (3, 480, 640) and image.dtype == torch.uint8
     n = len(target["labels"])
     shapes = {
         "labels": (n,),

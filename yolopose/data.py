@@ -146,10 +146,8 @@ class PoseDataset(Dataset):
         target = self._target(labels, affine, K)
         target["scene_id"] = torch.tensor(scene_id, dtype=torch.int64)
         target["im_id"] = torch.tensor(im_id, dtype=torch.int64)
-        # numpy, not torch, converts: torch's elementwise kernels crawl when its threads compete for busy cores.
-        chw = np.ascontiguousarray(image.transpose(2, 0, 1))
-        tensor = torch.from_numpy(np.multiply(chw, np.float32(1.0 / 255.0), dtype=np.float32))
-        return tensor, target
+        # uint8, not float: a quarter of the bytes from worker processes and to the GPU; the model converts.
+        return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))), target
 
     def read(self, frame: int) -> tuple[int, int, np.ndarray, FrameLabels, np.ndarray]:
         """scene_id, im_id, K, labels and the decoded RGB image of frame `frame` of the reader."""

@@ -107,13 +107,15 @@ class YOLOPose(nn.Module):
             self.register_buffer("canonical_keypoints", table, persistent=False)
 
     def forward(self, images: Tensor, K: Tensor | None = None, with_aux: bool | None = None) -> dict:
-        """images (B, 3, H, W) in [0, 1]; K (B, 3, 3) for the resized images (needed with pose heads).
+        """images (B, 3, H, W) uint8, or float in [0, 1]; K (B, 3, 3) for the resized images (needed with pose heads).
 
         `aux_outputs` (the earlier decoder layers, for the auxiliary losses) are computed in training mode only unless
         `with_aux` says otherwise: inference needs the last layer alone, and running RotEst on all six layers would
         cost more than all the other heads together.
         """
         with_aux = self.training if with_aux is None else with_aux
+        if images.dtype == torch.uint8:  # the loader's images: converted here, on the device, not in its workers
+            images = images.float().div_(255.0)
         features, pos = self.backbone((images - self.pixel_mean) / self.pixel_std)
         hs = self.transformer(self.input_proj(features), self.query_embed.weight, pos)
         per_layer = self._heads(hs if with_aux else hs[-1:], K, images.shape[-2:])
