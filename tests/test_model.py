@@ -221,3 +221,17 @@ def test_inference_skips_auxiliary_layers_with_the_same_final_outputs(meta):
     assert "aux_outputs" not in final_only and len(full["aux_outputs"]) == 2
     for name, value in final_only.items():
         torch.testing.assert_close(value, full[name])
+
+
+def test_backbone_from_scratch_trains_every_layer_with_batch_norm(meta):
+    pretrained_style = build_model(ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=1), meta)
+    scratch = build_model(
+        ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=1, backbone_from_scratch=True), meta
+    )
+    body = dict(scratch.backbone[0].body.named_parameters())
+    assert all(p.requires_grad for p in body.values())
+    assert isinstance(scratch.backbone[0].body.bn1, nn.BatchNorm2d)
+    assert not pretrained_style.backbone[0].body.conv1.weight.requires_grad
+    # Same state names (but batch norm's counter): a checkpoint of either kind loads into the other's weights.
+    scratch_keys = {k for k in scratch.state_dict() if not k.endswith("num_batches_tracked")}
+    assert set(pretrained_style.state_dict()) == scratch_keys

@@ -20,18 +20,25 @@ TRAINABLE_LAYERS = ("layer2", "layer3", "layer4")
 
 
 class Backbone(nn.Module):
-    """A torchvision ResNet up to layer4 (stride 32), batch norm frozen everywhere."""
+    """A torchvision ResNet up to layer4 (stride 32).
 
-    def __init__(self, name: str, train_backbone: bool = True) -> None:
+    DETR's setting (the default) starts from pretrained weights: batch norm frozen everywhere, stem and layer1 frozen.
+    `from_scratch` is for runs without pretrained weights (offline CPU runs): frozen batch norm would then be an
+    identity over random statistics and the frozen stem random filters, so every layer trains, with ordinary batch norm.
+    """
+
+    def __init__(self, name: str, train_backbone: bool = True, from_scratch: bool = False) -> None:
         super().__init__()
         if name not in RESNET_CHANNELS:
             raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(RESNET_CHANNELS)}")
         # weights=None always: pretrained weights come from a local checkpoint via yolopose.pretrained.
-        resnet = getattr(torchvision.models, name)(weights=None, norm_layer=FrozenBatchNorm2d)
+        norm_layer = nn.BatchNorm2d if from_scratch else FrozenBatchNorm2d
+        resnet = getattr(torchvision.models, name)(weights=None, norm_layer=norm_layer)
         names = ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4")
         self.body = nn.Sequential(OrderedDict((n, getattr(resnet, n)) for n in names))
         for param_name, param in self.body.named_parameters():
-            if not train_backbone or not param_name.startswith(TRAINABLE_LAYERS):
+            trainable = from_scratch or param_name.startswith(TRAINABLE_LAYERS)
+            if not train_backbone or not trainable:
                 param.requires_grad_(False)
         self.num_channels = RESNET_CHANNELS[name]
 
@@ -51,5 +58,6 @@ class Joiner(nn.Sequential):
         return features, self[1](features).to(features.dtype)
 
 
-def build_backbone(name: str, hidden_dim: int, train_backbone: bool = True) -> Joiner:
-    return Joiner(Backbone(name, train_backbone), PositionEmbeddingSine(hidden_dim // 2, normalize=True))
+def build_backbone(name: str, hidden_dim: int, train_backbone: bool = True, from_scratch: bool = False) -> Joiner:
+    backbone = Backbone(name, train_backbone, from_scratch)
+    return Joiner(backbone, PositionEmbeddingSine(hidden_dim // 2, normalize=True))

@@ -39,6 +39,8 @@ class ModelConfig(BaseModel):
 
     backbone: Literal["resnet18", "resnet34", "resnet50", "resnet101"] = "resnet50"
     train_backbone: bool = True
+    # No pretrained weights (e.g. offline CPU runs): train every backbone layer with ordinary batch norm.
+    backbone_from_scratch: bool = False
     hidden_dim: int = Field(256, gt=0)
     nheads: int = Field(8, gt=0)
     enc_layers: int = Field(6, ge=1)
@@ -77,7 +79,7 @@ class YOLOPose(nn.Module):
         self.config = config
         self.meta = meta
         d, num_classes = config.hidden_dim, meta.num_objects
-        self.backbone = build_backbone(config.backbone, d, config.train_backbone)
+        self.backbone = build_backbone(config.backbone, d, config.train_backbone, config.backbone_from_scratch)
         self.input_proj = nn.Conv2d(self.backbone.num_channels, d, kernel_size=1)
         self.transformer = Transformer(
             d, config.nheads, config.enc_layers, config.dec_layers, config.dim_feedforward, config.dropout
