@@ -55,6 +55,7 @@ def overrides(data: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
         f"run.dir={run_dir}",
         "run.progress=false",
         "run.log_every=1000",
+        *args.overrides,
     ]
 
 
@@ -90,6 +91,7 @@ def main() -> None:
     parser.add_argument("--drop-at", type=int, help="epoch at which the learning rate drops x0.1 (default: never)")
     parser.add_argument("--goal", type=float, default=70.0)
     parser.add_argument("--max-minutes", type=float, default=60.0)
+    parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides, e.g. loss.cross_ratio_weight=0")
     args = parser.parse_args()
 
     data = make_data(args.out, args.models, args.obj_ids, args.sequences, args.frames)
