@@ -6,14 +6,14 @@ import torch.distributed as dist
 import trimesh
 from pydantic import ValidationError
 
-from datagen.objects import POSECNN_SYMMETRIC_IDS, ObjectSet, make_object_model
+from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYMMETRIC_IDS, ObjectSet, make_object_model
 from yolopose.geometry import (
     centroid_from_translation,
     project_points,
     rot6d_to_matrix,
     transform_points,
 )
-from yolopose.losses import LossConfig, PoseCriterion
+from yolopose.losses import CROSS_RATIO_CLAMP, LossConfig, PoseCriterion
 
 NUM_QUERIES = 6
 SIZE = torch.tensor([480.0, 640.0])
@@ -177,3 +177,18 @@ def test_object_count_is_averaged_over_processes(meta, tmp_path):
         assert PoseCriterion._num_boxes(make_targets(meta, [0]), torch.device("cpu")) == 1.0
     finally:
         dist.destroy_process_group()
+
+
+def test_cross_ratio_term_stays_bounded_for_collapsed_keypoints(meta):
+    targets = make_targets(meta, [2])
+    outputs = perfect_outputs(meta, targets)
+    with torch.no_grad():  # collapse the 1/3 point of every edge onto the 2/3 point: the raw ratio explodes
+        edges = torch.as_tensor(IBB_EDGE_POINTS, dtype=torch.long)
+        kp = outputs["pred_keypoints"]
+        kp[:, :, edges[:, 1]] = kp[:, :, edges[:, 2]] + 1e-7
+    losses = PoseCriterion(LossConfig(), meta)(outputs, targets)
+    at_clamp = (CROSS_RATIO_CLAMP - 1) * IBB_CROSS_RATIO**2 - 0.5  # smooth-L1 (beta 1) of the clamped ratio
+    assert 0 < losses["loss_cr"].item() <= at_clamp + 1e-4
+    losses["loss"].backward()
+    assert torch.isfinite(outputs["pred_keypoints"].grad).all()
+    assert outputs["pred_keypoints"].grad.abs().max() < 1e3

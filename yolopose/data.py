@@ -371,6 +371,8 @@ def build_loader(
         # Workers need no init: torch seeds random / numpy / torch per worker, augmentation draws from per-sample
         # RNGs, and each worker opens its own HDF5 handles. (cv2.setNumThreads in a forked worker deadlocks.)
         persistent_workers=workers > 0,
+        # Page-locked batches let the training loop's non_blocking copies to the GPU overlap with compute.
+        pin_memory=torch.cuda.is_available(),
         generator=torch.Generator().manual_seed(seed),
         drop_last=train,
     )

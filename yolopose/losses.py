@@ -21,6 +21,9 @@ from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYMMETRIC_
 from yolopose.geometry import squared_cross_ratio, transform_points
 from yolopose.matcher import HungarianMatcher, MatcherConfig
 
+# Squared cross ratios above this multiple of the ideal (16/9) get no gradient (see _keypoint_losses).
+CROSS_RATIO_CLAMP = 4.0
+
 
 class LossConfig(BaseModel):
     """Loss weights, paper defaults (lambda_kp is not given in the paper: 1)."""
@@ -160,6 +163,9 @@ class PoseCriterion(nn.Module):
         if self.use_cross_ratio:
             edges = keypoints[:, self.edge_points]  # (M, 12, 4, 2): A, B, C, D of every box edge
             ratio = squared_cross_ratio(edges[..., 0, :], edges[..., 1, :], edges[..., 2, :], edges[..., 3, :])
+            # Near-coincident predicted points make the ratio and its gradient explode (seen as divergence in the
+            # overfit benchmark); past the clamp the term only says "degenerate" and leaves the fix to the L1 term.
+            ratio = ratio.clamp(max=CROSS_RATIO_CLAMP * IBB_CROSS_RATIO**2)
             per_object = F.smooth_l1_loss(ratio, torch.full_like(ratio, IBB_CROSS_RATIO**2), reduction="none")
             losses["loss_cr"] = per_object.mean(-1).sum() / num_boxes
         rot = rotation_loss(
