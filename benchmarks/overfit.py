@@ -85,7 +85,7 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=4)
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--lr", type=float, default=3e-4)
     parser.add_argument("--score-threshold", type=float, default=0.5)
     parser.add_argument("--eval-every", type=int, default=10)
     parser.add_argument("--drop-at", type=int, help="epoch at which the learning rate drops x0.1 (default: never)")

@@ -7,6 +7,7 @@ does not break when a class is renamed.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 from pathlib import Path
@@ -22,16 +23,8 @@ from yolopose.model import YOLOPose, build_model
 
 CHECKPOINT_FORMAT = "yolopose-checkpoint"
 CHECKPOINT_VERSION = 1
-_META_ARRAYS = (
-    "obj_ids",
-    "diameters",
-    "symmetric",
-    "bbox_min",
-    "bbox_size",
-    "keypoints_ibb",
-    "keypoints_fps",
-    "model_points",
-)
+# The array fields of ObjectSetMeta (names and models_info are stored as a list and a JSON string).
+_META_ARRAYS = tuple(f.name for f in dataclasses.fields(ObjectSetMeta) if f.name not in ("names", "models_info"))
 
 
 class CheckpointError(ValueError):

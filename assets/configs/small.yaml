@@ -2,6 +2,9 @@
 # (pipelines/demo.py), the overfit benchmark and the tests; the optimizer and losses are the paper's.
 model:
   backbone: resnet18
+  # No pretrained weights offline: train the whole backbone with ordinary batch norm (frozen batch norm over random
+  # statistics and a frozen random stem halved the overfit benchmark's AUC at equal epochs).
+  backbone_from_scratch: true
   hidden_dim: 64
   nheads: 4
   enc_layers: 2
