@@ -18,14 +18,7 @@ from yolopose.train import train
 
 # Dropout off (masks differ per rank by design) and the no-object weight at 1, so the class loss is a plain mean
 # over queries and a mean of per-rank means equals the global mean exactly.
-# Frozen batch norm: ordinary batch norm normalises by each process's own half batch, which no single process matches.
-SAME_MATH = [
-    "model.dropout=0.0",
-    "model.rotest_dropout=0.0",
-    "model.backbone_from_scratch=false",
-    "loss.no_object_weight=1.0",
-    "schedule.max_steps=3",
-]
+SAME_MATH = ["model.dropout=0.0", "model.rotest_dropout=0.0", "loss.no_object_weight=1.0", "schedule.max_steps=3"]
 
 WORKER = """
 import json, sys

@@ -33,6 +33,7 @@ TINY = [
     "model.rotest_layers=2",
     "loader.batch_size=2",
     "optim.backbone_lr=0",  # a frozen backbone: most of a CPU step is its backward and AdamW update
+    "model.backbone_from_scratch=false",  # frozen batch norm too, so the frozen backbone's features stay fixed
     "run.log_every=1",
     "run.progress=false",
 ]
