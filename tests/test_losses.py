@@ -3,10 +3,10 @@
 import pytest
 import torch
 import torch.distributed as dist
-import trimesh
+from conftest import box_object_meta
 from pydantic import ValidationError
 
-from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYMMETRIC_IDS, ObjectSet, make_object_model
+from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS
 from yolopose.geometry import (
     centroid_from_translation,
     project_points,
@@ -22,16 +22,7 @@ K = torch.tensor([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
 @pytest.fixture(scope="module")
 def meta():
-    objects = tuple(
-        make_object_model(
-            i,
-            f"box{i}",
-            trimesh.creation.box(extents=(0.04 + 0.01 * i, 0.06, 0.1)),
-            symmetric=i in POSECNN_SYMMETRIC_IDS,
-        )
-        for i in (1, 2, 13)
-    )
-    return ObjectSet(objects).meta()
+    return box_object_meta((1, 2, 13))
 
 
 def make_targets(meta, sizes, seed=0):

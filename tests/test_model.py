@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from conftest import box_object_meta
 from pydantic import ValidationError
 from torch import nn
 
-from datagen.objects import POSECNN_SYMMETRIC_IDS, ObjectSet, make_object_model
+from datagen.objects import ObjectSet, make_object_model
 from yolopose.detections import ImageDetections
 from yolopose.geometry import project_points, rot6d_to_matrix
 from yolopose.losses import LossConfig, PoseCriterion
@@ -20,16 +21,7 @@ POSE_KEYS = {"pred_keypoints", "pred_centroid", "pred_depth", "pred_rot6d", "pre
 
 @pytest.fixture(scope="module")
 def meta():
-    objects = tuple(
-        make_object_model(
-            i,
-            f"box{i}",
-            trimesh.creation.box(extents=(0.04 + 0.01 * i, 0.06, 0.1)),
-            symmetric=i in POSECNN_SYMMETRIC_IDS,
-        )
-        for i in (1, 5, 13)
-    )
-    return ObjectSet(objects).meta()
+    return box_object_meta((1, 5, 13))
 
 
 def targets_for(n_per_image, num_keypoints=32):
