@@ -1,6 +1,7 @@
 """ONNX export of a real checkpoint; onnxruntime matches PyTorch within 1e-4 at another batch size."""
 
 import numpy as np
+import onnx
 import onnxruntime
 import pytest
 import torch
@@ -42,6 +43,8 @@ def test_export_cli_writes_a_graph_with_parity(checkpoint, tmp_path, capsys):
     with torch.no_grad():
         expected = ExportedForward(model)(images, K)
     np.testing.assert_allclose(t, expected[4].numpy(), atol=1e-4)
+    # Standard ONNX only (no runtime-specific contrib ops), so any ONNX runtime can load the graph.
+    assert {node.domain for node in onnx.load(str(out)).graph.node} <= {"", "ai.onnx"}
 
 
 def test_export_of_a_missing_checkpoint_is_exit_2(tmp_path):

@@ -24,13 +24,6 @@ _OUTPUT_KEYS = ("pred_logits", "pred_boxes", "pred_keypoints", "pred_R", "pred_t
 PARITY_TOLERANCE = 1e-4
 
 
-def _inverse_symbolic(g: object, matrix: object) -> object:
-    # Standard ONNX has no matrix inverse (yolopose.geometry inverts K); onnxruntime's contrib op Inverse has one.
-    inverse = g.op("com.microsoft::Inverse", matrix)
-    inverse.setType(matrix.type())  # same shape and dtype: keeps shape inference (and its warnings) quiet
-    return inverse
-
-
 class ExportedForward(nn.Module):
     """The model as a function of tensors to a tuple of tensors (aux outputs dropped: inference needs none)."""
 
@@ -50,7 +43,6 @@ def export_onnx(model: nn.Module, path: str | Path, input_hw: tuple[int, int], o
     images, K = example_inputs(input_hw, batch=2)
     dynamic = {name: {0: "batch"} for name in ("images", "K", *OUTPUT_NAMES)}
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.register_custom_op_symbolic("aten::linalg_inv", _inverse_symbolic, opset)
     with warnings.catch_warnings(), open_atomic(path) as handle:
         # The TorchScript exporter warns that it is legacy; the dynamo one needs onnxscript, not a dependency here.
         warnings.simplefilter("ignore")

@@ -47,10 +47,13 @@ def translation_from_centroid(centroid: Tensor, depth: Tensor, camera: Tensor, i
     centroid (..., 2) normalised by width / height, depth (..., 1) metres (t_z), camera (..., 3, 3) and image_size
     (..., 2) as (h, w), all broadcastable; `u = cx * w`, `v = cy * h`.
     """
-    wh = image_size.flip(-1).to(centroid.dtype)
-    uv1 = torch.cat([centroid * wh, torch.ones_like(centroid[..., :1])], dim=-1)
-    ray = (torch.linalg.inv(camera) @ uv1.unsqueeze(-1)).squeeze(-1)
-    return depth * ray
+    uv = centroid * image_size.flip(-1).to(centroid.dtype)
+    # K is upper triangular, so K^-1 [u, v, 1] is back-substitution: no general inverse (which ONNX lacks).
+    fx, skew, cx = camera[..., 0, 0], camera[..., 0, 1], camera[..., 0, 2]
+    fy, cy = camera[..., 1, 1], camera[..., 1, 2]
+    y = (uv[..., 1] - cy) / fy
+    x = (uv[..., 0] - cx - skew * y) / fx
+    return depth * torch.stack([x, y, torch.ones_like(x)], dim=-1)
 
 
 def centroid_from_translation(translation: Tensor, camera: Tensor, image_size: Tensor) -> tuple[Tensor, Tensor]:
