@@ -62,11 +62,13 @@ def centroid_from_translation(translation: Tensor, camera: Tensor, image_size: T
     return uv / image_size.flip(-1).to(uv.dtype), translation[..., 2:3]
 
 
-def squared_cross_ratio(a: Tensor, b: Tensor, c: Tensor, d: Tensor, eps: float = 1e-12) -> Tensor:
+def squared_cross_ratio(a: Tensor, b: Tensor, c: Tensor, d: Tensor, eps: float = 1e-30) -> Tensor:
     """`|c-a|^2 |d-b|^2 / (|c-b|^2 |d-a|^2)` of collinear points (..., D), the form of the paper's cross-ratio loss.
 
-    Squared norms avoid square roots (whose gradient is infinite at 0); eps keeps the ratio finite when predicted
-    points coincide. Affine maps of the line (e.g. normalising x and y by different image sides) leave it unchanged.
+    Squared norms avoid square roots (whose gradient is infinite at 0); eps only guards the division by zero when
+    predicted points coincide (a larger one would bias sub-pixel edges in normalised coordinates, whose denominators
+    reach 1e-13); the loss bounds the ratio itself. Affine maps of the line (e.g. normalising x and y by different
+    image sides) leave it unchanged.
     """
     return _sq_dist(c, a) * _sq_dist(d, b) / (_sq_dist(c, b) * _sq_dist(d, a)).clamp_min(eps)
 
