@@ -15,7 +15,7 @@ import json
 import multiprocessing
 import os
 import shutil
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,17 +94,23 @@ def _scalar(value: Any, kind: type, path: Path, what: str) -> Any:
 def load_scene_gt(path: Path) -> dict[int, list[dict]]:
     """scene_gt.json -> {im_id: [{'cam_R_m2c': (3, 3), 'cam_t_m2c': (3,) mm, 'obj_id': int}, ...]}."""
     scene_gt = _image_keyed(load_json(path), path)
-    for im_id, instances in scene_gt.items():
+    for where, inst in _instances(scene_gt, path, GT_KEYS):
+        inst["cam_R_m2c"] = _array(inst["cam_R_m2c"], 9, path, f"{where} cam_R_m2c").reshape(3, 3)
+        inst["cam_t_m2c"] = _array(inst["cam_t_m2c"], 3, path, f"{where} cam_t_m2c")
+        inst["obj_id"] = _scalar(inst["obj_id"], int, path, f"{where} obj_id")
+    return scene_gt
+
+
+def _instances(content: dict[int, Any], path: Path, required: tuple[str, ...]) -> Iterator[tuple[str, dict]]:
+    """Each instance dict of a per-image file (scene_gt, scene_gt_info) with its location, checked for `required`."""
+    for im_id, instances in content.items():
         if not isinstance(instances, list):
             raise BopFormatError(f"{path}: image {im_id} must map to a list of instances")
         for k, inst in enumerate(instances):
             where = f"image {im_id} instance {k}"
-            if not isinstance(inst, dict) or any(key not in inst for key in GT_KEYS):
-                raise BopFormatError(f"{path}: {where} needs the keys {list(GT_KEYS)}")
-            inst["cam_R_m2c"] = _array(inst["cam_R_m2c"], 9, path, f"{where} cam_R_m2c").reshape(3, 3)
-            inst["cam_t_m2c"] = _array(inst["cam_t_m2c"], 3, path, f"{where} cam_t_m2c")
-            inst["obj_id"] = _scalar(inst["obj_id"], int, path, f"{where} obj_id")
-    return scene_gt
+            if not isinstance(inst, dict) or any(key not in inst for key in required):
+                raise BopFormatError(f"{path}: {where} needs the keys {list(required)}")
+            yield where, inst
 
 
 def save_scene_gt(path: Path, scene_gt: dict[int, list[dict]]) -> None:
@@ -126,19 +132,13 @@ def save_scene_gt(path: Path, scene_gt: dict[int, list[dict]]) -> None:
 def load_scene_gt_info(path: Path) -> dict[int, list[dict]]:
     """scene_gt_info.json -> {im_id: [{'bbox_obj': (4,), 'bbox_visib': (4,), 'px_count_*': int, ...}, ...]}."""
     gt_info = _image_keyed(load_json(path), path)
-    for im_id, instances in gt_info.items():
-        if not isinstance(instances, list):
-            raise BopFormatError(f"{path}: image {im_id} must map to a list of instances")
-        for k, inst in enumerate(instances):
-            where = f"image {im_id} instance {k}"
-            if not isinstance(inst, dict) or any(key not in inst for key in GT_INFO_KEYS):
-                raise BopFormatError(f"{path}: {where} needs the keys {list(GT_INFO_KEYS)}")
-            for key in ("bbox_obj", "bbox_visib"):
-                inst[key] = _array(inst[key], 4, path, f"{where} {key}")
-            for key in ("px_count_all", "px_count_visib", "px_count_valid"):
-                if key in inst:
-                    inst[key] = _scalar(inst[key], int, path, f"{where} {key}")
-            inst["visib_fract"] = _scalar(inst["visib_fract"], float, path, f"{where} visib_fract")
+    for where, inst in _instances(gt_info, path, GT_INFO_KEYS):
+        for key in ("bbox_obj", "bbox_visib"):
+            inst[key] = _array(inst[key], 4, path, f"{where} {key}")
+        for key in ("px_count_all", "px_count_visib", "px_count_valid"):
+            if key in inst:
+                inst[key] = _scalar(inst[key], int, path, f"{where} {key}")
+        inst["visib_fract"] = _scalar(inst["visib_fract"], float, path, f"{where} visib_fract")
     return gt_info
 
 
