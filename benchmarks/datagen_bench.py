@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.format.shards import ShardWriter, init_dataset
 from datagen.objects import load_bop_models
 from datagen.render import Renderer
 from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
 from datagen.sequence import render_sequence, sequence_rng
-from datagen.shards import ShardWriter, init_dataset
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "ycbv" / "models_bop_textured"
 OBJ_IDS = (1, 2, 5, 10, 14, 15)

@@ -17,9 +17,9 @@ import time
 from pathlib import Path
 
 from datagen.bop import export_bop, import_bop
+from datagen.format.shards import completed_shards
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.objects import load_bop_models
-from datagen.shards import completed_shards
 
 MODELS_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "ycbv" / "models_bop_textured"
 FRAMES_PER_SEQUENCE = 25

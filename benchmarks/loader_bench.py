@@ -20,10 +20,10 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datagen.objects import ObjectSetMeta, ibb_keypoints
-from datagen.shards import Frame, FrameLabels, ShardWriter, init_dataset
-from yolopose.augment import AugmentConfig
-from yolopose.data import DataConfig, MixedDataset, PoseDataset, SourceConfig, build_loader, project
+from datagen.format.objects import ObjectSetMeta, ibb_keypoints
+from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
+from yolopose.data.augment import AugmentConfig
+from yolopose.data.dataset import DataConfig, MixedDataset, PoseDataset, SourceConfig, build_loader, project
 
 HW = (480, 640)
 K = np.array([[1066.8, 0.0, 312.99], [0.0, 1067.5, 241.31], [0.0, 0.0, 1.0]])  # YCB-V's camera

@@ -21,10 +21,11 @@ import torch
 import trimesh
 from torch.utils.flop_counter import FlopCounterMode
 
-from datagen.objects import POSECNN_SYMMETRIC_IDS, ObjectSet, ObjectSetMeta, make_object_model
-from yolopose.geometry import rot6d_to_matrix
-from yolopose.losses import LossConfig, PoseCriterion
-from yolopose.model import ModelConfig, YOLOPose, build_model
+from datagen.format.objects import POSECNN_SYMMETRIC_IDS, ObjectSetMeta
+from datagen.objects import ObjectSet, make_object_model
+from yolopose.model.detector import ModelConfig, YOLOPose, build_model
+from yolopose.model.geometry import rot6d_to_matrix
+from yolopose.model.losses import LossConfig, PoseCriterion
 
 
 def box_meta(num_objects: int = 21) -> ObjectSetMeta:

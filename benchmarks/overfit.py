@@ -15,12 +15,12 @@ from pathlib import Path
 
 from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
 from datagen.scene import CameraConfig, SceneConfig
-from yolopose.config import load_train_config
-from yolopose.logger import read_metrics
-from yolopose.train import train
+from yolopose.config import builtin_config, load_train_config
+from yolopose.train.logger import read_metrics
+from yolopose.train.trainer import train
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = ROOT / "assets" / "configs" / "small.yaml"
+SMALL = builtin_config("small")
 MODELS = ROOT.parent / "shared" / "ycbv" / "models_bop_textured"
 
 

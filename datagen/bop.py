@@ -27,11 +27,20 @@ from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from tqdm import tqdm
 
-from datagen.atomic import write_text_atomic
-from datagen.codecs import decode_image, encode_depth
+from datagen.format.atomic import write_text_atomic
+from datagen.format.codecs import decode_image, encode_depth
+from datagen.format.objects import ObjectSetMeta, read_models_info
+from datagen.format.shards import (
+    DatasetReader,
+    Frame,
+    FrameLabels,
+    ShardRecord,
+    ShardWriter,
+    completed_shards,
+    init_dataset,
+)
 from datagen.labels import project_points
-from datagen.objects import ObjectSetMeta, load_bop_models, read_models_info
-from datagen.shards import DatasetReader, Frame, FrameLabels, ShardRecord, ShardWriter, completed_shards, init_dataset
+from datagen.objects import load_bop_models
 
 # The depth unit this project writes (0.1 mm, as BOP ycbv); import reads whatever scene_camera.json says.
 EXPORT_DEPTH_SCALE = 0.1

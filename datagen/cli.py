@@ -19,14 +19,14 @@ from pydantic import ValidationError
 
 from datagen import cli_bop
 from datagen.bop import BopFormatError
+from datagen.format.objects import ObjectSetError
+from datagen.format.shards import DatasetError, completed_shards
+from datagen.format.summary import dataset_summary, format_summary
+from datagen.format.verify import verify_dataset
 from datagen.generate import GenerationError, GeneratorConfig, generate_dataset, scale_camera
-from datagen.objects import ObjectSetError
 from datagen.preview import write_contact_sheet
 from datagen.render import RenderBackendError
 from datagen.scene import CameraConfig
-from datagen.shards import DatasetError, completed_shards
-from datagen.summary import dataset_summary, format_summary
-from datagen.verify import verify_dataset
 
 EXIT_USAGE = 2
 # The errors that bad input raises; anything else is a bug and keeps its traceback.

@@ -2,7 +2,7 @@
 
 Every shard is a pure function of (config, shard index): shard `s` holds scene ids `s*k .. s*k+k-1` and a sequence is
 a pure function of (seed, scene_id). So the number of workers, the shard range a job is given, and how often it was
-killed and resumed change nothing in the output; the manifest (written by datagen.shards) is the only record of
+killed and resumed change nothing in the output; the manifest (written by datagen.format.shards) is the only record of
 what is finished.
 """
 
@@ -22,11 +22,12 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from tqdm import tqdm
 
-from datagen.objects import ObjectSet, ObjectSetError, load_object_set
+from datagen.format.objects import ObjectSetError
+from datagen.format.shards import Frame, ShardRecord, ShardWriter, completed_shards, init_dataset
+from datagen.objects import ObjectSet, load_object_set
 from datagen.render import Renderer
 from datagen.scene import CameraConfig, SceneConfig
 from datagen.sequence import render_sequence
-from datagen.shards import Frame, ShardRecord, ShardWriter, completed_shards, init_dataset, shard_file_name
 
 # A shard is the unit of loss on a kill and of work per job; beyond this it is too coarse to resume cheaply.
 MAX_FRAMES_PER_SHARD = 10_000
@@ -141,7 +142,6 @@ def write_shard(
     on_frame: Callable[[], None] = lambda: None,
 ) -> ShardRecord:
     """Render the sequences of one shard and commit it; on any exception the writer leaves no file behind."""
-    remove_orphaned_temp_files(out_dir, shard_index)
     with ShardWriter(
         out_dir,
         shard_index,
@@ -157,17 +157,6 @@ def write_shard(
                 writer.add(frame)
                 on_frame()
         return writer.commit()
-
-
-def remove_orphaned_temp_files(out_dir: Path, shard_index: int) -> list[Path]:
-    """Delete temp files a killed writer of this shard left behind (SIGKILL gives it no chance to clean up).
-
-    Safe because a shard not yet in the manifest belongs to exactly one running job: jobs get disjoint shard ranges.
-    """
-    orphans = sorted(Path(out_dir).glob(f"{shard_file_name(shard_index)}.tmp-*"))
-    for path in orphans:
-        path.unlink(missing_ok=True)
-    return orphans
 
 
 def _sequence_frames(config: GeneratorConfig, objects: ObjectSet, renderer: Renderer, scene_id: int) -> Iterator[Frame]:

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from datagen.format.shards import FrameLabels
 from datagen.objects import ObjectSet
 from datagen.render import RenderOutput
 from datagen.scene import Scene
-from datagen.shards import FrameLabels
 
 NO_BOX = np.array([-1.0, -1.0, -1.0, -1.0], np.float32)
 MIN_DEPTH = 1e-6  # metres; points closer to (or behind) the camera plane cannot be projected

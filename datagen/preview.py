@@ -8,9 +8,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.atomic import write_bytes_atomic
-from datagen.objects import IBB_EDGE_POINTS, ObjectSetMeta
-from datagen.shards import DatasetReader, Frame
+from datagen.format.atomic import write_bytes_atomic
+from datagen.format.objects import IBB_EDGE_POINTS, ObjectSetMeta
+from datagen.format.shards import DatasetReader, Frame
 
 # One BGR colour per class index, cycled; distinct enough to tell neighbouring objects apart.
 _PALETTE = [(75, 25, 230), (75, 180, 60), (25, 225, 255), (200, 130, 0), (48, 130, 245), (180, 30, 145),

@@ -11,11 +11,11 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from datagen.format.shards import Frame
 from datagen.labels import compute_labels
 from datagen.objects import ObjectSet
 from datagen.render import Renderer
 from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
-from datagen.shards import Frame
 
 
 def sequence_rng(seed: int, scene_id: int) -> np.random.Generator:

@@ -1,7 +1,7 @@
 """Built-in stand-ins for the 21 YCB-V objects, so everything runs on a fresh machine without downloads.
 
 Each stand-in is a primitive (box, cylinder, ellipsoid, bowl) with the real object's BOP id, name, extents and
-symmetries (assets/objects/ycbv_standins.json) and a procedural texture, built here from code at load time.
+symmetries (datagen/assets/ycbv_standins.json) and a procedural texture, built here from code at load time.
 Real work uses the BOP YCB-V models: point `--objects` at a BOP models directory instead.
 """
 
@@ -16,16 +16,10 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from datagen.objects import (
-    POSECNN_SYMMETRIC_IDS,
-    ObjectModel,
-    ObjectSet,
-    ObjectSetError,
-    make_object_model,
-    symmetries_from_models_info,
-)
+from datagen.format.objects import POSECNN_SYMMETRIC_IDS, ObjectSetError, symmetries_from_models_info
+from datagen.objects import ObjectModel, ObjectSet, make_object_model
 
-STANDINS_JSON = Path(__file__).resolve().parents[1] / "assets" / "objects" / "ycbv_standins.json"
+STANDINS_JSON = Path(__file__).resolve().parent / "assets" / "ycbv_standins.json"
 TEXTURE_SIZE = 256
 SHAPES = ("box", "cylinder_z", "cylinder_y", "ellipsoid", "bowl")
 

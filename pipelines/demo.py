@@ -15,13 +15,12 @@ from pathlib import Path
 
 from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
 from datagen.scene import CameraConfig
-from yolopose.config import load_train_config
-from yolopose.evaluate import evaluate_checkpoint, summary_line
+from yolopose.config import builtin_config, load_train_config
+from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
 from yolopose.predict import predict_path
-from yolopose.train import BEST, LAST, train
+from yolopose.train.trainer import BEST, LAST, train
 
-ROOT = Path(__file__).resolve().parents[1]
-SMALL = ROOT / "assets" / "configs" / "small.yaml"
+SMALL = builtin_config("small")
 
 
 def generate(out: Path, seed: int, sequences: int, frames: int, obj_ids: list[int]) -> Path:

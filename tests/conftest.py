@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 import trimesh
 
-from datagen.objects import POSECNN_SYMMETRIC_IDS, ObjectSet, ObjectSetMeta, make_object_model
+from datagen.format.objects import POSECNN_SYMMETRIC_IDS, ObjectSetMeta
+from datagen.objects import ObjectSet, make_object_model
 
 SHARED_YCBV = Path(__file__).resolve().parents[1].parent / "shared" / "ycbv"
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from datagen.atomic import open_atomic, write_bytes_atomic, write_text_atomic
+from datagen.format.atomic import open_atomic, write_bytes_atomic, write_text_atomic
 
 
 def test_write_replaces_content_and_leaves_no_temp(tmp_path):

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from yolopose.augment import (
+from yolopose.data.augment import (
     AugmentConfig,
     GeometricConfig,
     ImageAffine,

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from yolopose.bop_results import BOP19_HEADER, BopResultsError, read_bop_results_csv, write_bop_results_csv
 from yolopose.detections import ImageDetections
+from yolopose.evaluate.bop_results import BOP19_HEADER, BopResultsError, read_bop_results_csv, write_bop_results_csv
 
 
 def make_dets(scene_id, im_id, obj_ids, Rs, ts, scores, time_s) -> ImageDetections:

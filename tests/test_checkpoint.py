@@ -1,7 +1,6 @@
 """Checkpoints: atomic, safe to load (weights_only), RNG states and object sets round-trip exactly."""
 
 import random
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,10 +19,10 @@ from yolopose.checkpoint import (
     restore_rng_state,
     unwrap_model,
 )
-from yolopose.config import load_train_config
-from yolopose.model import build_model
+from yolopose.config import builtin_config, load_train_config
+from yolopose.model.detector import build_model
 
-SMALL = Path(__file__).resolve().parents[1] / "assets" / "configs" / "small.yaml"
+SMALL = builtin_config("small")
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ import cv2
 import pytest
 from test_generate import assert_same_dataset, leftovers, manifest_shards
 
-from datagen.verify import verify_dataset
+from datagen.format.verify import verify_dataset
 
 BACKEND = "egl"
 # 3 built-in objects, 160x120 (intrinsics scaled), one sequence per shard.

@@ -2,15 +2,13 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-from yolopose.config import ConfigError, TrainConfig, load_train_config
+from yolopose.config import ConfigError, TrainConfig, builtin_config, load_train_config
 
-ROOT = Path(__file__).resolve().parents[1]
-PAPER = ROOT / "assets" / "configs" / "paper.yaml"
-SMALL = ROOT / "assets" / "configs" / "small.yaml"
+PAPER = builtin_config("paper")
+SMALL = builtin_config("small")
 
 
 def test_paper_config_is_the_papers_setting():

@@ -1,4 +1,4 @@
-"""yolopose.data over real HDF5 shards written here from synthetic frames with exactly projected labels."""
+"""yolopose.data.dataset over real HDF5 shards written here from synthetic frames with exactly projected labels."""
 
 from pathlib import Path
 
@@ -8,10 +8,10 @@ import torch
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
-from datagen.objects import ObjectSetMeta, ibb_keypoints
-from datagen.shards import Frame, FrameLabels, ShardWriter, init_dataset
-from yolopose.augment import AugmentConfig, GeometricConfig, PhotometricConfig
-from yolopose.data import (
+from datagen.format.objects import ObjectSetMeta, ibb_keypoints
+from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
+from yolopose.data.augment import AugmentConfig, GeometricConfig, PhotometricConfig
+from yolopose.data.dataset import (
     DataConfig,
     DataError,
     MixedDataset,

@@ -14,7 +14,7 @@ import pytest
 
 from tests.test_train import SMALL, TINY, make_dataset, train_losses
 from yolopose.config import load_train_config
-from yolopose.train import train
+from yolopose.train.trainer import train
 
 # Dropout off (masks differ per rank by design) and the no-object weight at 1, so the class loss is a plain mean
 # over queries and a mean of per-rank means equals the global mean exactly.
@@ -25,8 +25,8 @@ import json, sys
 import torch
 import torch.distributed as dist
 from yolopose.config import load_train_config
-from yolopose.distributed import init_distributed
-from yolopose.train import Trainer
+from yolopose.runtime import init_distributed
+from yolopose.train.trainer import Trainer
 
 config = load_train_config(sys.argv[1], sys.argv[3:])
 env = init_distributed("cpu")

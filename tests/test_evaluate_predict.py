@@ -12,7 +12,7 @@ import pytest
 from tests.test_train import SMALL, TINY, make_dataset
 from yolopose.cli import main
 from yolopose.config import load_train_config
-from yolopose.train import LAST, train
+from yolopose.train.trainer import LAST, train
 
 
 @pytest.fixture(scope="module")

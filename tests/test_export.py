@@ -11,7 +11,7 @@ from yolopose.checkpoint import load_trained_model
 from yolopose.cli import main
 from yolopose.config import load_train_config
 from yolopose.export import OUTPUT_NAMES, ExportedForward, check_parity, example_inputs
-from yolopose.train import LAST, train
+from yolopose.train.trainer import LAST, train
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from datagen.format.objects import ObjectSetError
+from datagen.format.shards import INSTANCE_FIELDS, DatasetError, DatasetReader, completed_shards
 from datagen.generate import GeneratorConfig, check_shard_range, generate_dataset, scale_camera
-from datagen.objects import ObjectSetError
 from datagen.scene import CameraConfig
-from datagen.shards import INSTANCE_FIELDS, DatasetError, DatasetReader, completed_shards
 
 SMALL_CAMERA = scale_camera(CameraConfig(), 160, 120)
 

@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, ibb_keypoints
-from yolopose.geometry import (
+from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, ibb_keypoints
+from yolopose.model.geometry import (
     centroid_from_translation,
     matrix_to_rot6d,
     project_points,
@@ -16,7 +16,7 @@ from yolopose.geometry import (
     transform_points,
     translation_from_centroid,
 )
-from yolopose.losses import point_matching_loss, symmetric_point_matching_loss
+from yolopose.model.losses import point_matching_loss, symmetric_point_matching_loss
 
 seeds = st.integers(0, 2**32 - 1)
 

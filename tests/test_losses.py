@@ -6,14 +6,14 @@ import torch.distributed as dist
 from conftest import box_object_meta
 from pydantic import ValidationError
 
-from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS
-from yolopose.geometry import (
+from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS
+from yolopose.model.geometry import (
     centroid_from_translation,
     project_points,
     rot6d_to_matrix,
     transform_points,
 )
-from yolopose.losses import CROSS_RATIO_CLAMP, LossConfig, PoseCriterion
+from yolopose.model.losses import CROSS_RATIO_CLAMP, LossConfig, PoseCriterion
 
 NUM_QUERIES = 6
 SIZE = torch.tensor([480.0, 640.0])

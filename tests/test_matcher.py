@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 from torchvision.ops import box_convert, generalized_box_iou
 
-from yolopose.matcher import HungarianMatcher, MatcherConfig
+from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
 
 def random_boxes(gen: torch.Generator, n: int) -> torch.Tensor:

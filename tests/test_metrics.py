@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from yolopose.metrics import (
+from yolopose.evaluate.metrics import (
     accuracy_at,
     accuracy_curve,
     add_error,

@@ -10,10 +10,10 @@ from torch import nn
 
 from datagen.objects import ObjectSet, make_object_model
 from yolopose.detections import ImageDetections
-from yolopose.geometry import project_points, rot6d_to_matrix
-from yolopose.losses import LossConfig, PoseCriterion
-from yolopose.model import ModelConfig, build_model
-from yolopose.position_encoding import PositionEmbeddingSine
+from yolopose.model.detector import ModelConfig, build_model
+from yolopose.model.geometry import project_points, rot6d_to_matrix
+from yolopose.model.losses import LossConfig, PoseCriterion
+from yolopose.model.position_encoding import PositionEmbeddingSine
 
 K = torch.tensor([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
 POSE_KEYS = {"pred_keypoints", "pred_centroid", "pred_depth", "pred_rot6d", "pred_R", "pred_t"}

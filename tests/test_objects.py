@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from datagen.objects import (
+from datagen.format.objects import (
     BOX_EDGES,
     IBB_CROSS_RATIO,
     IBB_EDGE_POINTS,
@@ -16,9 +16,8 @@ from datagen.objects import (
     box_corners,
     farthest_point_sampling,
     ibb_keypoints,
-    load_bop_models,
-    load_object_set,
 )
+from datagen.objects import load_bop_models, load_object_set
 from datagen.standins import STANDINS_JSON
 
 

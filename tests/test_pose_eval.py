@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datagen.objects import ObjectSetMeta
+from datagen.format.objects import ObjectSetMeta
 from yolopose.detections import ImageDetections
-from yolopose.pose_eval import COLUMNS, evaluate_poses
+from yolopose.evaluate.pose_eval import COLUMNS, evaluate_poses
 
 # Three objects: two non-symmetric with diameters 0.1 m and 0.4 m, and the symmetric bowl (id 13).
 OBJ_IDS = np.array([1, 5, 13], np.int32)
@@ -215,7 +215,7 @@ def test_csv_json_and_written_files(tmp_path):
 
 
 def test_shard_frame_labels_are_accepted():
-    from datagen.shards import INSTANCE_FIELDS, FrameLabels
+    from datagen.format.shards import INSTANCE_FIELDS, FrameLabels
 
     fields = {name: np.zeros((2, *trailing), dtype) for name, (dtype, trailing) in INSTANCE_FIELDS.items()}
     fields.update(obj_id=np.array([1, 13]), R=np.stack([R0, R0]), t=np.stack([T, T + [0.1, 0, 0]]))

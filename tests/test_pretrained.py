@@ -6,8 +6,8 @@ import torchvision
 import trimesh
 
 from datagen.objects import ObjectSet, make_object_model
-from yolopose.model import ModelConfig, build_model
-from yolopose.pretrained import load_pretrained
+from yolopose.model.detector import ModelConfig, build_model
+from yolopose.model.pretrained import load_pretrained
 
 POSE_PREFIXES = ("keypoint_embed.", "translation_embed.", "rotest.")
 

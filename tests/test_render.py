@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
+from datagen.format.objects import box_corners
 from datagen.labels import compute_labels, project_points
-from datagen.objects import box_corners, load_bop_models
+from datagen.objects import load_bop_models
 from datagen.render import RenderBackendError, Renderer
 from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
 

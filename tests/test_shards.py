@@ -14,10 +14,8 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from datagen import shards
-from datagen.codecs import CodecError, decode_image, decode_png16, encode_image
-from datagen.objects import ObjectSet, load_bop_models, make_object_model
-from datagen.shards import (
+from datagen.format.codecs import CodecError, decode_image, decode_png16, encode_image
+from datagen.format.shards import (
     INSTANCE_FIELDS,
     DatasetError,
     DatasetReader,
@@ -29,6 +27,8 @@ from datagen.shards import (
     read_object_meta,
     write_object_meta,
 )
+from datagen.format.shards import reader as shard_reader
+from datagen.objects import ObjectSet, load_bop_models, make_object_model
 
 HEIGHT, WIDTH = 48, 64
 CONFIG = {"generator": "test", "render": {"width": WIDTH, "height": HEIGHT}}
@@ -184,7 +184,7 @@ def test_random_access_and_iteration_over_shards(tmp_path: Path, objects):
 
 
 def test_reader_keeps_a_bounded_number_of_files_open(tmp_path: Path, objects, monkeypatch):
-    monkeypatch.setattr(shards, "MAX_OPEN_SHARDS", 2)
+    monkeypatch.setattr(shard_reader, "MAX_OPEN_SHARDS", 2)
     make_dataset(tmp_path, objects, shard_frames=(1, 1, 1, 1))
     reader = DatasetReader(tmp_path)
     assert [reader[i].im_id for i in (0, 1, 2, 3, 0)] == [0] * 5

@@ -16,12 +16,11 @@ import torch
 
 from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
 from datagen.scene import CameraConfig
-from yolopose.config import load_train_config
-from yolopose.logger import read_metrics
-from yolopose.train import LAST, train
+from yolopose.config import builtin_config, load_train_config
+from yolopose.train.logger import read_metrics
+from yolopose.train.trainer import LAST, train
 
-ROOT = Path(__file__).resolve().parents[1]
-SMALL = ROOT / "assets" / "configs" / "small.yaml"
+SMALL = builtin_config("small")
 TINY = [
     "data.input_size=[48,64]",
     "model.hidden_dim=32",

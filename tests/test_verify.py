@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from test_shards import CONFIG, make_dataset, make_frames, make_object_set_meta, write_shard
 
-from datagen.shards import DatasetReader, ShardWriter, completed_shards, incomplete_files, init_dataset
-from datagen.summary import dataset_summary, format_summary
-from datagen.verify import verify_dataset
+from datagen.format.shards import DatasetReader, ShardWriter, completed_shards, incomplete_files, init_dataset
+from datagen.format.summary import dataset_summary, format_summary
+from datagen.format.verify import verify_dataset
 
 BAD = "shard_000001.h5"
 

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from datagen.atomic import open_atomic
-from datagen.objects import ObjectSetMeta
+from datagen.format.atomic import open_atomic
+from datagen.format.objects import ObjectSetMeta
 from yolopose.config import TrainConfig, config_from_json
-from yolopose.model import YOLOPose, build_model
+from yolopose.model.detector import YOLOPose, build_model
 
 CHECKPOINT_FORMAT = "yolopose-checkpoint"
 CHECKPOINT_VERSION = 1

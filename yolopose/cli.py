@@ -13,15 +13,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from datagen.objects import ObjectSetError
-from datagen.shards import DatasetError
+from datagen.format.objects import ObjectSetError
+from datagen.format.shards import DatasetError
 from yolopose.checkpoint import CheckpointError
 from yolopose.config import ConfigError, load_train_config
-from yolopose.data import DataError
-from yolopose.evaluate import evaluate_checkpoint, summary_line
+from yolopose.data.dataset import DataError
+from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
 from yolopose.export import export_checkpoint
 from yolopose.predict import predict_path
-from yolopose.train import TrainingError, train
+from yolopose.train.trainer import TrainingError, train
 
 EXIT_BAD_INPUT = 2
 EXIT_TRAINING_FAILED = 1
@@ -42,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     train = commands.add_parser("train", help="train (or resume) a run from a YAML config")
-    train.add_argument("config", type=Path, help="YAML file (e.g. assets/configs/paper.yaml)")
+    train.add_argument("config", type=Path, help="YAML file, or a built-in config name: small, paper")
     train.add_argument("overrides", nargs="*", help="dotted.key=value, e.g. optim.lr=2e-4 run.dir=runs/x")
     train.add_argument("--resume", type=Path, help="checkpoint to resume (default: RUN_DIR/last.pt if it exists)")
 

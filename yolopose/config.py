@@ -13,9 +13,12 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from yolopose.data import DataConfig
-from yolopose.losses import LossConfig
-from yolopose.model import ModelConfig
+from yolopose.data.dataset import DataConfig
+from yolopose.model.detector import ModelConfig
+from yolopose.model.losses import LossConfig
+
+# Configs shipped inside the package, so a wheel install has them: `yolopose train small`.
+BUILTIN_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
 class ConfigError(ValueError):
@@ -158,10 +161,24 @@ def format_validation_error(err: ValidationError, source: str) -> str:
     return f"{source}: {loc}: {message}{got}{more}"
 
 
-def load_config_tree(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist")
+def builtin_config(name: str) -> Path:
+    """The path of a config shipped with the package (`yolopose/configs/NAME.yaml`)."""
+    return BUILTIN_CONFIG_DIR / f"{name}.yaml"
+
+
+def resolve_config_path(path_or_name: str | Path) -> Path:
+    """A config file path, or the name of a built-in config ('small', 'paper', ...), as a path that exists."""
+    path = Path(path_or_name)
+    if path.is_file():
+        return path
+    if path.suffix == "" and path.parent == Path(".") and builtin_config(path.name).is_file():
+        return builtin_config(path.name)
+    names = sorted(p.stem for p in BUILTIN_CONFIG_DIR.glob("*.yaml"))
+    raise ConfigError(f"config file {path} does not exist (built-in configs: {', '.join(names)})")
+
+
+def load_config_tree(path_or_name: str | Path) -> dict:
+    path = resolve_config_path(path_or_name)
     try:
         tree = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError) as err:
@@ -174,7 +191,10 @@ def load_config_tree(path: str | Path) -> dict:
 
 
 def load_train_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> TrainConfig:
-    """Read a YAML config, apply `dotted.key=value` overrides, validate; raises ConfigError (one line)."""
+    """Read a YAML config (a path or a built-in name), apply `dotted.key=value` overrides, validate.
+
+    Raises ConfigError (one line).
+    """
     tree = load_config_tree(path)
     for text in overrides:
         keys, value = parse_override(text)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from datagen.atomic import open_atomic
+from datagen.format.atomic import open_atomic
 from yolopose.checkpoint import load_trained_model
 
 OUTPUT_NAMES = ("logits", "boxes", "keypoints", "R", "t", "centroid", "depth")

@@ -19,16 +19,16 @@ import cv2
 import numpy as np
 import torch
 
-from datagen.atomic import write_bytes_atomic
-from datagen.codecs import decode_image
-from datagen.objects import BOX_EDGES, IBB_EDGE_POINTS, ObjectSetMeta
-from datagen.shards import MANIFEST_NAME, DatasetReader, FrameLabels
-from yolopose.augment import resize_affine, warp_image
+from datagen.format.atomic import write_bytes_atomic
+from datagen.format.codecs import decode_image
+from datagen.format.objects import BOX_EDGES, IBB_EDGE_POINTS, ObjectSetMeta
+from datagen.format.shards import MANIFEST_NAME, DatasetReader, FrameLabels
 from yolopose.checkpoint import load_trained_model
+from yolopose.data.augment import resize_affine, warp_image
 from yolopose.detections import ImageDetections
-from yolopose.distributed import select_device
-from yolopose.evaluate import check_object_set
-from yolopose.model import YOLOPose, postprocess
+from yolopose.evaluate.evaluator import check_object_set
+from yolopose.model.detector import YOLOPose, postprocess
+from yolopose.runtime import select_device
 
 GT_COLOUR = (40, 200, 40)  # RGB
 PRED_COLOUR = (40, 90, 255)

@@ -16,10 +16,10 @@ from typing import Protocol
 
 import numpy as np
 
-from datagen.atomic import write_bytes_atomic
-from datagen.objects import ObjectSetMeta
+from datagen.format.atomic import write_bytes_atomic
+from datagen.format.objects import ObjectSetMeta
 from yolopose.detections import ImageDetections
-from yolopose.metrics import AUC_MAX_THRESHOLD, accuracy_at, accuracy_curve, add_error, adds_error, auc
+from yolopose.evaluate.metrics import AUC_MAX_THRESHOLD, accuracy_at, accuracy_curve, add_error, adds_error, auc
 
 # The @0.1d metrics: the threshold is this fraction of the object's diameter.
 RELATIVE_THRESHOLD = 0.1

@@ -1,7 +1,7 @@
 """ResNet backbone with frozen batch norm, and the Joiner that adds positional encodings (after DETR).
 
 Module names mirror DETR's (`backbone.0.body.layer1.0.conv1.weight`, ...) so a DETR or torchvision ResNet checkpoint
-maps onto them key for key (yolopose.pretrained).
+maps onto them key for key (yolopose.model.pretrained).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import torchvision
 from torch import Tensor, nn
 from torchvision.ops import FrozenBatchNorm2d
 
-from yolopose.position_encoding import PositionEmbeddingSine
+from yolopose.model.position_encoding import PositionEmbeddingSine
 
 RESNET_CHANNELS: dict[str, int] = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
 # DETR trains layer2..layer4 only: the stem and layer1 keep their ImageNet features (and save memory).
@@ -31,7 +31,7 @@ class Backbone(nn.Module):
         super().__init__()
         if name not in RESNET_CHANNELS:
             raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(RESNET_CHANNELS)}")
-        # weights=None always: pretrained weights come from a local checkpoint via yolopose.pretrained.
+        # weights=None always: pretrained weights come from a local checkpoint via yolopose.model.pretrained.
         norm_layer = nn.BatchNorm2d if from_scratch else FrozenBatchNorm2d
         resnet = getattr(torchvision.models, name)(weights=None, norm_layer=norm_layer)
         names = ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4")

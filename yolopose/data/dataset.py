@@ -18,10 +18,10 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
-from datagen.codecs import decode_image
-from datagen.objects import ObjectSetMeta
-from datagen.shards import DatasetReader, FrameLabels
-from yolopose.augment import (
+from datagen.format.codecs import decode_image
+from datagen.format.objects import ObjectSetMeta
+from datagen.format.shards import DatasetReader, FrameLabels
+from yolopose.data.augment import (
     AugmentConfig,
     ImageAffine,
     clip_boxes,

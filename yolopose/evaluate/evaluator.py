@@ -2,7 +2,7 @@
 
 `collect_predictions` is shared with the training loop's periodic evaluation; `evaluate_checkpoint` is the
 `yolopose evaluate CKPT DATA_DIR --out DIR` command. Outputs (docs/training.md): table.md, table.csv, metrics.json,
-accuracy_curve.png (yolopose.pose_eval) and results_bop19.csv (yolopose.bop_results).
+accuracy_curve.png (yolopose.evaluate.pose_eval) and results_bop19.csv (yolopose.evaluate.bop_results).
 """
 
 from __future__ import annotations
@@ -17,15 +17,15 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from datagen.objects import ObjectSetMeta
-from yolopose.bop_results import write_bop_results_csv
+from datagen.format.objects import ObjectSetMeta
 from yolopose.checkpoint import load_trained_model
 from yolopose.config import TrainConfig
-from yolopose.data import DataConfig, DataError, SourceConfig, build_loader
+from yolopose.data.dataset import DataConfig, DataError, SourceConfig, build_loader
 from yolopose.detections import ImageDetections
-from yolopose.distributed import select_device
-from yolopose.model import YOLOPose, postprocess
-from yolopose.pose_eval import PoseEvalResult, evaluate_poses
+from yolopose.evaluate.bop_results import write_bop_results_csv
+from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
+from yolopose.model.detector import YOLOPose, postprocess
+from yolopose.runtime import select_device
 
 BOP_RESULTS_NAME = "results_bop19.csv"
 # The first batches pay for lazy initialisation (cuDNN autotuning, allocator growth): not part of ms/frame.
@@ -34,7 +34,7 @@ TIMING_WARMUP_BATCHES = 2
 
 @dataclass(frozen=True)
 class GroundTruth:
-    """The labels evaluation reads (yolopose.pose_eval.PoseLabels) of one image, as served by the loader."""
+    """The labels evaluation reads (yolopose.evaluate.pose_eval.PoseLabels) of one image, as served by the loader."""
 
     obj_id: np.ndarray
     R: np.ndarray

@@ -1,7 +1,7 @@
 # YOLOPose V2 as in the paper (Hyperparameters section): ResNet50 DETR, N = 20 queries, IBB-32 keypoints, RotEst,
 # AdamW lr 1e-4 (backbone 1e-5), weight decay 1e-4, 150 epochs then 50 at lr x 0.1, batch 32, gradient clip 0.1,
 # 640 x 480 input, mixed precision on GPU. Meant for a GPU cluster (docs/training.md):
-#   torchrun --nproc_per_node 8 -m yolopose.cli train assets/configs/paper.yaml data.sources.0.path=/data/ycbv_train
+#   torchrun --nproc_per_node 8 -m yolopose.cli train paper data.sources.0.path=/data/ycbv_train
 # Set `pretrained` to a local DETR COCO checkpoint (detr-r50-e632da11.pth), as the paper starts from COCO weights.
 model:
   backbone: resnet50

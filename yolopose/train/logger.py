@@ -13,7 +13,7 @@ from pathlib import Path
 
 from torch.utils.tensorboard import SummaryWriter
 
-from datagen.atomic import write_text_atomic
+from datagen.format.atomic import write_text_atomic
 
 
 class RunLogger:

@@ -13,22 +13,18 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from datagen.codecs import IMAGE_ENCODINGS, CodecError, decode_image, decode_png16
-from datagen.objects import N_FPS_KEYPOINTS, N_MODEL_POINTS
-from datagen.shards import (
-    FRAME_FIELDS,
+from datagen.format.codecs import IMAGE_ENCODINGS, CodecError, decode_image, decode_png16
+from datagen.format.objects import N_FPS_KEYPOINTS, N_MODEL_POINTS
+from datagen.format.shards import (
     INSTANCE_FIELDS,
-    SHARD_ATTRS,
-    SHARD_FORMAT,
-    SHARD_FORMAT_VERSION,
-    TEMP_MARKER,
     DatasetError,
     ShardRecord,
     completed_shards,
-    file_sha256,
     incomplete_files,
     read_object_meta,
 )
+from datagen.format.shards.schema import FRAME_FIELDS, SHARD_ATTRS, SHARD_FORMAT, SHARD_FORMAT_VERSION, TEMP_MARKER
+from datagen.format.shards.writer import file_sha256
 
 ROTATION_TOLERANCE = 1e-3
 

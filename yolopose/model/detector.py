@@ -19,13 +19,13 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
 from torchvision.ops import box_convert
 
-from datagen.objects import ObjectSetMeta
-from yolopose.backbone import build_backbone
+from datagen.format.objects import ObjectSetMeta
 from yolopose.detections import ImageDetections
-from yolopose.geometry import translation_from_centroid
-from yolopose.heads import MLP, sigmoid_with_margin
-from yolopose.rotest import RotEst
-from yolopose.transformer import Transformer
+from yolopose.model.backbone import build_backbone
+from yolopose.model.geometry import translation_from_centroid
+from yolopose.model.heads import MLP, sigmoid_with_margin
+from yolopose.model.rotest import RotEst
+from yolopose.model.transformer import Transformer
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -17,9 +17,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 from torchvision.ops import box_convert, generalized_box_iou_loss
 
-from datagen.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYMMETRIC_IDS, ObjectSetMeta
-from yolopose.geometry import squared_cross_ratio, transform_points
-from yolopose.matcher import HungarianMatcher, MatcherConfig
+from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYMMETRIC_IDS, ObjectSetMeta
+from yolopose.model.geometry import squared_cross_ratio, transform_points
+from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
 # Squared cross ratios above this multiple of the ideal (16/9) get no gradient (see _keypoint_losses).
 CROSS_RATIO_CLAMP = 4.0

@@ -31,8 +31,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
-from datagen.atomic import write_text_atomic
-from datagen.objects import ObjectSetMeta
+from datagen.format.atomic import write_text_atomic
+from datagen.format.objects import ObjectSetMeta
 from yolopose.checkpoint import (
     atomic_save,
     build_checkpoint,
@@ -42,14 +42,14 @@ from yolopose.checkpoint import (
     unwrap_model,
 )
 from yolopose.config import TrainConfig
-from yolopose.data import build_loader
-from yolopose.distributed import DistEnv, all_reduce_sum, cleanup_distributed, init_distributed
-from yolopose.evaluate import amp_dtype_of, autocast, check_object_set, collect_predictions, summary_line
-from yolopose.logger import RunLogger
-from yolopose.losses import build_criterion
-from yolopose.model import build_model
-from yolopose.pose_eval import evaluate_poses
-from yolopose.pretrained import load_pretrained
+from yolopose.data.dataset import build_loader
+from yolopose.evaluate.evaluator import amp_dtype_of, autocast, check_object_set, collect_predictions, summary_line
+from yolopose.evaluate.pose_eval import evaluate_poses
+from yolopose.model.detector import build_model
+from yolopose.model.losses import build_criterion
+from yolopose.model.pretrained import load_pretrained
+from yolopose.runtime import DistEnv, all_reduce_sum, cleanup_distributed, init_distributed
+from yolopose.train.logger import RunLogger
 
 LAST = "last.pt"
 BEST = "best.pt"

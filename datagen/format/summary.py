@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.shards import DatasetReader, FrameLabels
+from datagen.format.shards import DatasetReader, FrameLabels
 
 VISIBILITY_BINS = 10
 _BAR_WIDTH = 40

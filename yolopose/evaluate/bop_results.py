@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.atomic import write_text_atomic
+from datagen.format.atomic import write_text_atomic
 from yolopose.detections import ImageDetections
 
 BOP19_HEADER = "scene_id,im_id,obj_id,score,R,t,time"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from yolopose.geometry import rot6d_to_matrix
+from yolopose.model.geometry import rot6d_to_matrix
 
 IDENTITY_6D = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
 
@@ -14,7 +14,7 @@ class RotEst(nn.Module):
     """`num_layers` linear layers (hidden `hidden_dim`, ReLU and dropout between) -> 6D rotation (Zhou et al.).
 
     The input is the per-query feature vector the model's variant assembles (keypoints, plus embedding / canonical
-    3D keypoints / class probabilities); see yolopose.model.
+    3D keypoints / class probabilities); see yolopose.model.detector.
     """
 
     def __init__(self, input_dim: int, hidden_dim: int = 1024, num_layers: int = 6, dropout: float = 0.5) -> None:

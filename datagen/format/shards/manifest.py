@@ -1,0 +1,142 @@
+"""The dataset manifest: `manifest.json` lists the complete shards and holds the dataset config.
+
+A shard is listed only after it was written, fsynced and renamed into place, so anything the manifest lists is
+complete and anything else is an interrupted write. Updates hold an fcntl lock (also across machines on NFS).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict
+from pathlib import Path
+
+from datagen.format.atomic import write_text_atomic
+from datagen.format.shards.schema import (
+    DATASET_FORMAT,
+    DATASET_FORMAT_VERSION,
+    LOCK_NAME,
+    MANIFEST_NAME,
+    DatasetError,
+    ShardRecord,
+    json_normalised,
+)
+
+# fcntl locks exclude other processes only; this excludes other threads of the same process.
+_MANIFEST_THREAD_LOCK = threading.Lock()
+
+
+def init_dataset(dataset_dir: Path, config: dict) -> None:
+    """Create a dataset directory with its manifest, or check that an existing one was made with the same config."""
+    dataset_dir = Path(dataset_dir)
+    config = json_normalised(config, f"the config of dataset {dataset_dir}")
+    try:
+        dataset_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise DatasetError(f"cannot create dataset directory {dataset_dir}: {err.strerror}") from None
+    with manifest_lock(dataset_dir):
+        if (dataset_dir / MANIFEST_NAME).exists():
+            differences = _config_differences(read_manifest(dataset_dir).get("config"), config)
+            if differences:
+                raise DatasetError(
+                    f"dataset {dataset_dir} was made with a different config: differs in keys {differences}"
+                )
+            return
+        _write_manifest(
+            dataset_dir,
+            {"format": DATASET_FORMAT, "version": DATASET_FORMAT_VERSION, "config": config, "shards": []},
+        )
+
+
+def dataset_config(dataset_dir: Path) -> dict:
+    """The dataset-level config stored in the manifest by init_dataset."""
+    return read_manifest(Path(dataset_dir))["config"]
+
+
+def completed_shards(dataset_dir: Path) -> dict[int, ShardRecord]:
+    """The shards the manifest lists as complete, by shard index."""
+    return {record.shard_index: record for record in manifest_records(Path(dataset_dir))}
+
+
+def incomplete_files(dataset_dir: Path) -> list[Path]:
+    """Shard and shard temp files that the manifest does not list: interrupted (or still running) writes."""
+    dataset_dir = Path(dataset_dir)
+    listed = {record.file for record in manifest_records(dataset_dir)}
+    return [path for path in sorted(dataset_dir.glob("shard_*.h5*")) if path.name not in listed]
+
+
+def manifest_records(dataset_dir: Path) -> list[ShardRecord]:
+    manifest = read_manifest(dataset_dir)
+    path = dataset_dir / MANIFEST_NAME
+    try:
+        records = [ShardRecord(**entry) for entry in manifest["shards"]]
+    except (TypeError, KeyError) as err:
+        raise DatasetError(f"{path} has a malformed shard entry: {err}") from None
+    return sorted(records, key=lambda r: r.shard_index)
+
+
+def read_manifest(dataset_dir: Path) -> dict:
+    path = dataset_dir / MANIFEST_NAME
+    if not path.is_file():
+        raise DatasetError(f"{path} is missing: not a dataset directory (create one with init_dataset)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{path} cannot be read as JSON: {err}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != DATASET_FORMAT:
+        raise DatasetError(f"{path} is not a {DATASET_FORMAT} manifest")
+    if manifest.get("version") != DATASET_FORMAT_VERSION:
+        raise DatasetError(f"{path} has version {manifest.get('version')}, this code reads {DATASET_FORMAT_VERSION}")
+    if not isinstance(manifest.get("shards"), list) or "config" not in manifest:
+        raise DatasetError(f"{path} needs a 'shards' list and a 'config'")
+    return manifest
+
+
+def _write_manifest(dataset_dir: Path, manifest: dict) -> None:
+    """Replace the manifest atomically and durably (callers hold the manifest lock)."""
+    text = json.dumps(manifest, indent=1, sort_keys=True) + "\n"
+    try:
+        write_text_atomic(dataset_dir / MANIFEST_NAME, text, fsync=True)
+    except OSError as err:
+        raise DatasetError(f"cannot write {dataset_dir / MANIFEST_NAME}: {err.strerror}") from None
+
+
+def add_to_manifest(dataset_dir: Path, record: ShardRecord) -> None:
+    manifest = read_manifest(dataset_dir)
+    others = [entry for entry in manifest["shards"] if entry.get("shard_index") != record.shard_index]
+    manifest["shards"] = sorted([*others, asdict(record)], key=lambda entry: entry["shard_index"])
+    _write_manifest(dataset_dir, manifest)
+
+
+@contextmanager
+def manifest_lock(dataset_dir: Path) -> Iterator[None]:
+    """Exclusive lock for manifest updates: POSIX (fcntl) locks also work across machines on NFS."""
+    path = dataset_dir / LOCK_NAME
+    with _MANIFEST_THREAD_LOCK:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise DatasetError(f"cannot write to dataset directory {dataset_dir}: {err.strerror}") from None
+        try:
+            fcntl.lockf(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # closing releases the lock
+
+
+def _config_differences(old: object, new: object, path: str = "") -> list[str]:
+    """Dotted keys where two JSON configs differ (the whole config, '<root>', if they are not both dicts)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        differences = []
+        for key in sorted(set(old) | set(new)):
+            key_path = f"{path}.{key}" if path else str(key)
+            if key not in old or key not in new:
+                differences.append(key_path)
+            else:
+                differences += _config_differences(old[key], new[key], key_path)
+        return differences
+    return [] if old == new else [path or "<root>"]
