@@ -6,6 +6,7 @@ flushed at once, so a preempted or killed run keeps everything logged before it 
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import time
@@ -13,7 +14,7 @@ from pathlib import Path
 
 from torch.utils.tensorboard import SummaryWriter
 
-from datagen.format.atomic import write_text_atomic
+from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 
 
 class RunLogger:
@@ -72,3 +73,40 @@ def read_metrics(path: str | Path, kind: str | None = None) -> list[dict]:
     """The records of a metrics.jsonl, optionally only those of one kind ('train', 'epoch', 'eval')."""
     records = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
     return [r for r in records if kind is None or r["kind"] == kind]
+
+
+def plot_learning_curve(metrics_path: str | Path, out_png: str | Path) -> Path:
+    """Training loss and held-out AUC (ADD-S, ADD(-S)) against wall minutes, from a run's metrics.jsonl, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = read_metrics(metrics_path)
+    if not records:
+        raise ValueError(f"{metrics_path} holds no records")
+    start = records[0]["time"]
+    epochs = [r for r in records if r["kind"] == "epoch" and r.get("loss") is not None]
+    evals = [r for r in records if r["kind"] == "eval"]
+    figure, loss_axis = plt.subplots(figsize=(7, 4))
+    loss_axis.plot(_minutes(epochs, start), [r["loss"] for r in epochs], color="tab:gray", label="training loss")
+    loss_axis.set_xlabel("wall time (minutes)")
+    loss_axis.set_ylabel("training loss (epoch mean)")
+    auc_axis = loss_axis.twinx()
+    for key, label, colour in (("auc_adds", "AUC ADD-S", "tab:blue"), ("auc_add_s", "AUC ADD(-S)", "tab:orange")):
+        rows = [r for r in evals if r.get(key) is not None]
+        auc_axis.plot(_minutes(rows, start), [r[key] for r in rows], "o-", color=colour, label=f"held-out {label}")
+    auc_axis.set_ylabel("held-out AUC (class mean)")
+    auc_axis.set_ylim(0, 100)
+    handles = loss_axis.get_legend_handles_labels()[0] + auc_axis.get_legend_handles_labels()[0]
+    loss_axis.legend(handles=handles, loc="center right", fontsize=8)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=110)
+    plt.close(figure)
+    write_bytes_atomic(out_png, buffer.getvalue())
+    return Path(out_png)
+
+
+def _minutes(records: list[dict], start: float) -> list[float]:
+    return [(r["time"] - start) / 60.0 for r in records]
