@@ -8,10 +8,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
+from datagen.format.shards import DatasetReader
 from tests.test_train import SMALL, TINY, make_dataset
+from yolopose.checkpoint import load_trained_model
 from yolopose.cli import main
 from yolopose.config import load_train_config
+from yolopose.evaluate.evaluator import evaluation_loader
+from yolopose.predict import predict_image, shard_inputs
 from yolopose.train.trainer import LAST, train
 
 
@@ -107,3 +112,16 @@ def test_usage_errors_are_one_line_exit_2(capsys):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--out" in err
+
+
+def test_predict_feeds_the_model_what_the_evaluation_loader_serves(trained):
+    checkpoint, data = trained
+    model, config, _ = load_trained_model(checkpoint)
+    seen = []
+    forward = model.forward
+    model.forward = lambda images, K: seen.append((images, K)) or forward(images, K)
+    item = next(shard_inputs(DatasetReader(data), max_frames=None))
+    predict_image(model, item, tuple(config.data.input_size), torch.device("cpu"), 0.5)
+    images, K, targets = next(iter(evaluation_loader(config, data, batch_size=1, workers=0)))
+    assert (int(targets[0]["scene_id"]), int(targets[0]["im_id"])) == (item.scene_id, item.im_id)
+    assert torch.equal(seen[0][0], images) and torch.equal(seen[0][1], K)

@@ -4,11 +4,13 @@ Runs go through the real CLI in real subprocesses; the model is the small config
 d = 32, 1 + 1 layers) so a step takes well under a second on a CPU.
 """
 
+import math
 import os
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -16,9 +18,13 @@ import torch
 
 from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
 from datagen.scene import CameraConfig
-from yolopose.config import builtin_config, load_train_config
+from yolopose.config import OptimConfig, ScheduleConfig, builtin_config, load_train_config
+from yolopose.data.dataset import build_loader
+from yolopose.model.detector import build_model
+from yolopose.model.losses import build_criterion
+from yolopose.train.engine import StepRecord, train_one_epoch
 from yolopose.train.logger import read_metrics
-from yolopose.train.trainer import LAST, train
+from yolopose.train.trainer import LAST, build_scheduler, train
 
 SMALL = builtin_config("small")
 TINY = [
@@ -146,3 +152,64 @@ def test_resume_with_an_extended_schedule_applies_its_new_drop(dataset, tmp_path
     train(load_train_config(SMALL, [*base, "schedule.epochs=2", "schedule.lr_drop_epochs=[1]"]))  # resumes last.pt
     lr = {r["step"]: r["lr_main"] for r in read_metrics(tmp_path / "run" / "metrics.jsonl", "train")}
     assert lr[4] == pytest.approx(1e-4) and lr[5] == pytest.approx(1e-5) and sorted(lr) == list(range(1, 9))
+
+
+def test_a_resumed_schedule_continues_the_uninterrupted_rates_and_follows_its_config():
+    optim = OptimConfig(lr=1e-3, backbone_lr=1e-4)
+    schedule = ScheduleConfig(epochs=6, lr_drop_epochs=[2, 4], lr_drop_factor=0.5)
+
+    def optimizer() -> torch.optim.Optimizer:
+        main, backbone = torch.nn.Parameter(torch.zeros(2)), torch.nn.Parameter(torch.zeros(2))
+        return torch.optim.AdamW([{"params": [main], "name": "main"}, {"params": [backbone], "name": "backbone"}])
+
+    uninterrupted = optimizer()
+    scheduler = build_scheduler(uninterrupted, optim, schedule)
+    rates, saved = [], None
+    for epoch in range(schedule.epochs):
+        rates.append([g["lr"] for g in uninterrupted.param_groups])
+        uninterrupted.step()
+        scheduler.step()
+        if epoch == 2:
+            saved = uninterrupted.state_dict()  # the optimizer state of a checkpoint at the start of epoch 3
+    assert rates[0] == [1e-3, 1e-4] and rates[2] == [5e-4, 5e-5] and rates[5] == [2.5e-4, 2.5e-5]
+
+    resumed = optimizer()
+    resumed.load_state_dict(saved)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # replaying the done epochs warns about nothing
+        scheduler = build_scheduler(resumed, optim, schedule, epoch=3)
+    for epoch in range(3, schedule.epochs):
+        assert [g["lr"] for g in resumed.param_groups] == rates[epoch], epoch  # exactly: the same multiplications
+        resumed.step()
+        scheduler.step()
+
+    reshaped = optimizer()
+    reshaped.load_state_dict(saved)
+    build_scheduler(reshaped, OptimConfig(lr=2e-3, backbone_lr=0), ScheduleConfig(lr_drop_epochs=[3]), epoch=3)
+    assert [g["lr"] for g in reshaped.param_groups] == [2e-4, 0.0]
+
+
+def test_train_one_epoch_runs_every_batch_or_stops_when_the_hook_says(dataset):
+    config = load_train_config(SMALL, [*TINY, f"data.sources.0.path={dataset}"])
+    loader = build_loader(config.data, batch_size=2, seed=0, train=True)
+    meta = loader.dataset.objects
+    torch.manual_seed(0)
+    model = build_model(config.model, meta)
+    criterion = build_criterion(config.loss, meta, config.model.keypoints)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    scaler = torch.amp.GradScaler("cuda", enabled=False)
+    device = torch.device("cpu")
+    before = [p.detach().clone() for p in model.parameters()]
+    stats = train_one_epoch(model, criterion, loader, optimizer, scaler, device, grad_clip=0.1)
+    assert (stats.steps, stats.images, stats.stopped) == (len(loader), 2 * len(loader), False)
+    means = stats.means()
+    assert {"loss", "loss_ce", "loss_rot"} <= set(means) and all(math.isfinite(v) for v in means.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters(), strict=True))
+    seen = []
+
+    def stop_after_two(record: StepRecord) -> bool:
+        seen.append(record.images)
+        return len(seen) == 2
+
+    stats = train_one_epoch(model, criterion, loader, optimizer, scaler, device, after_step=stop_after_two)
+    assert (stats.steps, stats.stopped, seen) == (2, True, [2, 2])

@@ -19,6 +19,7 @@ import torch
 from datagen.format.atomic import open_atomic
 from datagen.format.objects import ObjectSetMeta
 from yolopose.config import TrainConfig, config_from_json
+from yolopose.data.dataset import DataError
 from yolopose.model.detector import YOLOPose, build_model
 
 CHECKPOINT_FORMAT = "yolopose-checkpoint"
@@ -152,3 +153,12 @@ def load_trained_model(
             f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
         )
     return model.to(device).eval(), config, meta
+
+
+def check_object_set(data_objects: ObjectSetMeta, model_objects: ObjectSetMeta, where: str) -> None:
+    """The model's class index is a position in its object set: data with other ids would be scored wrongly."""
+    if not np.array_equal(data_objects.obj_ids, model_objects.obj_ids):
+        raise DataError(
+            f"{where} has objects {data_objects.obj_ids.tolist()} but the model was trained on "
+            f"{model_objects.obj_ids.tolist()}"
+        )

@@ -23,10 +23,10 @@ from datagen.format.atomic import write_bytes_atomic
 from datagen.format.codecs import decode_image
 from datagen.format.objects import BOX_EDGES, IBB_EDGE_POINTS, ObjectSetMeta
 from datagen.format.shards import MANIFEST_NAME, DatasetReader, FrameLabels
-from yolopose.checkpoint import load_trained_model
-from yolopose.data.augment import resize_affine, warp_image
+from yolopose.checkpoint import check_object_set, load_trained_model
+from yolopose.data.augment import to_model_input
+from yolopose.data.dataset import image_tensor
 from yolopose.detections import ImageDetections
-from yolopose.evaluate.evaluator import check_object_set
 from yolopose.model.detector import YOLOPose, postprocess
 from yolopose.runtime import select_device
 
@@ -128,11 +128,10 @@ def detections_json(det: ImageDetections, meta: ObjectSetMeta, name: str, K: np.
 def predict_image(
     model: YOLOPose, item: InputImage, input_hw: tuple[int, int], device: torch.device, score_threshold: float
 ) -> ImageDetections:
-    """Resize as the loader does (K follows), run the model, and express the detections in the original image."""
-    affine = resize_affine(item.image.shape[:2], input_hw)
-    resized = warp_image(item.image, affine, input_hw)
-    images = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1).float().div(255.0)[None].to(device)
-    K_input = torch.as_tensor(affine.camera(np.asarray(item.K, np.float64)), dtype=torch.float32)[None].to(device)
+    """Preprocess as the loader does (K follows), run the model, and express the detections in the original image."""
+    resized, K_resized, _ = to_model_input(item.image, item.K, input_hw)
+    images = image_tensor(resized)[None].to(device)
+    K_input = torch.as_tensor(K_resized, dtype=torch.float32)[None].to(device)
     start = time.perf_counter()
     outputs = model(images, K_input)
     elapsed = time.perf_counter() - start

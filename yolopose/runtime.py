@@ -1,4 +1,4 @@
-"""Process-group setup from torchrun's environment, and the few collective helpers the training loop needs.
+"""Where a process runs: its device, mixed precision on it, its place in the torchrun job and the few collectives.
 
 torchrun (single node, multi-node, elastic) exports RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR and MASTER_PORT; a plain
 `python -m yolopose.cli train ...` has none of them and runs as a world of one without a process group.
@@ -6,12 +6,15 @@ torchrun (single node, multi-node, elastic) exports RANK, WORLD_SIZE, LOCAL_RANK
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from datetime import timedelta
 
 import torch
 import torch.distributed as dist
+
+AMP_DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16}
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,20 @@ def select_device(preference: str, local_rank: int) -> torch.device:
     if not torch.cuda.is_available():
         raise ValueError(f"run.device is {preference!r} but CUDA is not available on this machine")
     return torch.device("cuda", local_rank % torch.cuda.device_count())
+
+
+def amp_dtype(device: torch.device, enabled: bool, dtype_name: str) -> torch.dtype | None:
+    """The autocast dtype of a run (RunConfig.amp, .amp_dtype) on `device`; None (full precision) if off or not CUDA."""
+    if not enabled or device.type != "cuda":
+        return None
+    return AMP_DTYPES[dtype_name]
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
+    """Mixed precision on CUDA when a dtype is given; a no-op elsewhere."""
+    if dtype is None or device.type != "cuda":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type="cuda", dtype=dtype)
 
 
 def init_distributed(device_preference: str = "auto", timeout_minutes: float = 30.0) -> DistEnv:

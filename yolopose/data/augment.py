@@ -126,6 +126,21 @@ def resize_affine(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> ImageAffi
     return ImageAffine(dst_hw[1] / src_hw[1], dst_hw[0] / src_hw[0])
 
 
+def to_model_input(
+    image: np.ndarray, K: np.ndarray, input_hw: tuple[int, int], augment: ImageAffine | None = None
+) -> tuple[np.ndarray, np.ndarray, ImageAffine]:
+    """An RGB image (H, W, 3) and its intrinsics K at the model input size: the one preprocessing of training,
+    evaluation and prediction.
+
+    The resize, followed by `augment` (an affine of the input-size image, e.g. from sample_geometric) when given, is
+    one affine and one resampling. Returns the image (input_hw, 3), its K (float64) and the affine (for the labels).
+    """
+    affine = resize_affine(image.shape[:2], input_hw)
+    if augment is not None:
+        affine = affine.then(augment)
+    return warp_image(image, affine, input_hw), affine.camera(np.asarray(K, np.float64)), affine
+
+
 def sample_geometric(rng: np.random.Generator, config: GeometricConfig, out_hw: tuple[int, int]) -> ImageAffine:
     """A random zoom about the centre of an out_hw image plus a shift, or the identity with probability 1 - p."""
     if rng.random() >= config.p:

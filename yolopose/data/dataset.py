@@ -26,9 +26,8 @@ from yolopose.data.augment import (
     ImageAffine,
     clip_boxes,
     photometric,
-    resize_affine,
     sample_geometric,
-    warp_image,
+    to_model_input,
 )
 
 # Sources whose 3D keypoints differ by more than this (metres) describe different objects under the same ids.
@@ -136,18 +135,14 @@ class PoseDataset(Dataset):
         scene_id, im_id, K, labels, image = self.read(int(self.frames[index]))
         out_hw = self.config.input_size
         augment = self.config.augment if rng is not None and self.config.augment.enabled else None
-        affine = resize_affine(image.shape[:2], out_hw)
-        if augment is not None:
-            affine = affine.then(sample_geometric(rng, augment.geometric, out_hw))
-        image = warp_image(image, affine, out_hw)
+        geometric = sample_geometric(rng, augment.geometric, out_hw) if augment is not None else None
+        image, K, affine = to_model_input(image, K, out_hw, geometric)
         if augment is not None:
             image = photometric(image, rng, augment.photometric)
-        K = affine.camera(np.asarray(K, np.float64))
         target = self._target(labels, affine, K)
         target["scene_id"] = torch.tensor(scene_id, dtype=torch.int64)
         target["im_id"] = torch.tensor(im_id, dtype=torch.int64)
-        # uint8, not float: a quarter of the bytes from worker processes and to the GPU; the model converts.
-        return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))), target
+        return image_tensor(image), target
 
     def read(self, frame: int) -> tuple[int, int, np.ndarray, FrameLabels, np.ndarray]:
         """scene_id, im_id, K, labels and the decoded RGB image of frame `frame` of the reader."""
@@ -190,6 +185,12 @@ class PoseDataset(Dataset):
             "K": _f32(K),
             "image_size": torch.tensor([h, w], dtype=torch.int64),
         }
+
+
+def image_tensor(image: np.ndarray) -> torch.Tensor:
+    """An RGB image (H, W, 3) uint8 as the model takes it: (3, H, W) uint8."""
+    # uint8, not float: a quarter of the bytes from worker processes and to the GPU; the model converts.
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
 
 
 def _f32(array: np.ndarray) -> torch.Tensor:

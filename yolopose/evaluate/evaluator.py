@@ -1,13 +1,14 @@
 """Run a trained model over shards: AUC ADD-S / ADD(-S) tables, cardinality error, ms/frame and a BOP19 results CSV.
 
-`collect_predictions` is shared with the training loop's periodic evaluation; `evaluate_checkpoint` is the
-`yolopose evaluate CKPT DATA_DIR --out DIR` command. Outputs (docs/training.md): table.md, table.csv, metrics.json,
-accuracy_curve.png (yolopose.evaluate.pose_eval) and results_bop19.csv (yolopose.evaluate.bop_results).
+`evaluate_model` scores a model on an evaluation loader (every process its share under torch.distributed): the
+training loop's periodic validation calls it; `evaluate_checkpoint` is the `yolopose evaluate CKPT DATA_DIR --out DIR`
+command. Evaluation is the lower layer: it never imports yolopose.train. Outputs (docs/training.md): table.md,
+table.csv, metrics.json, accuracy_curve.png (yolopose.evaluate.pose_eval) and results_bop19.csv
+(yolopose.evaluate.bop_results).
 """
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -15,17 +16,18 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from datagen.format.objects import ObjectSetMeta
-from yolopose.checkpoint import load_trained_model
+from yolopose.checkpoint import check_object_set, load_trained_model
 from yolopose.config import TrainConfig
-from yolopose.data.dataset import DataConfig, DataError, SourceConfig, build_loader
+from yolopose.data.dataset import DataConfig, SourceConfig, build_loader
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.bop_results import write_bop_results_csv
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
 from yolopose.model.detector import YOLOPose, postprocess
-from yolopose.runtime import select_device
+from yolopose.runtime import amp_dtype, autocast, select_device
 
 BOP_RESULTS_NAME = "results_bop19.csv"
 # The first batches pay for lazy initialisation (cuDNN autotuning, allocator growth): not part of ms/frame.
@@ -39,13 +41,6 @@ class GroundTruth:
     obj_id: np.ndarray
     R: np.ndarray
     t: np.ndarray
-
-
-def autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
-    """Mixed precision on CUDA when a dtype is given; a no-op elsewhere."""
-    if dtype is None or device.type != "cuda":
-        return contextlib.nullcontext()
-    return torch.autocast(device_type="cuda", dtype=dtype)
 
 
 def _synchronize(device: torch.device) -> None:
@@ -91,6 +86,39 @@ def collect_predictions(
     return ground_truth, detections
 
 
+@dataclass(frozen=True)
+class Evaluation:
+    """The scores of an evaluation and the detections they were computed from (all thresholds kept)."""
+
+    result: PoseEvalResult
+    detections: list[ImageDetections]
+
+
+def evaluate_model(
+    model: YOLOPose,
+    loader: Iterable,
+    meta: ObjectSetMeta,
+    device: torch.device,
+    *,
+    score_threshold: float,
+    amp_dtype: torch.dtype | None = None,
+) -> Evaluation | None:
+    """Score `model` on an evaluation loader: every process predicts its share, rank 0 scores all of it.
+
+    Returns the evaluation on rank 0 (or without torch.distributed) and None on the other ranks.
+    """
+    part = collect_predictions(model, loader, device, amp_dtype=amp_dtype)
+    parts = [part]
+    if dist.is_initialized() and dist.get_world_size() > 1:
+        parts = [None] * dist.get_world_size()
+        dist.all_gather_object(parts, part)
+        if dist.get_rank() != 0:
+            return None
+    ground_truth = [gt for gts, _ in parts for gt in gts]
+    detections = [det for _, dets in parts for det in dets]
+    return Evaluation(evaluate_poses(ground_truth, detections, meta, score_threshold), detections)
+
+
 def _with_time(det: ImageDetections, time_s: float) -> ImageDetections:
     return ImageDetections(
         det.scene_id, det.im_id, det.obj_id, det.score, det.bbox, det.R, det.t, det.keypoints_2d, time_s
@@ -105,15 +133,6 @@ def evaluation_data_config(train_data: DataConfig, data_dir: str | Path, max_fra
         keypoints=train_data.keypoints,
         augment={"enabled": False},
     )
-
-
-def check_object_set(data_objects: ObjectSetMeta, model_objects: ObjectSetMeta, where: str) -> None:
-    """The model's class index is a position in its object set: data with other ids would be scored wrongly."""
-    if not np.array_equal(data_objects.obj_ids, model_objects.obj_ids):
-        raise DataError(
-            f"{where} has objects {data_objects.obj_ids.tolist()} but the model was trained on "
-            f"{model_objects.obj_ids.tolist()}"
-        )
 
 
 def evaluate_checkpoint(
@@ -135,13 +154,13 @@ def evaluate_checkpoint(
     model, config, meta = load_trained_model(checkpoint, torch_device)
     loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames)
     check_object_set(loader.dataset.objects, meta, str(data_dir))
-    amp_dtype = amp_dtype_of(config) if torch_device.type == "cuda" else None
-    ground_truth, detections = collect_predictions(model, loader, torch_device, amp_dtype=amp_dtype)
-    result = evaluate_poses(ground_truth, detections, meta, score_threshold)
+    dtype = amp_dtype(torch_device, config.run.amp, config.run.amp_dtype)
+    evaluation = evaluate_model(model, loader, meta, torch_device, score_threshold=score_threshold, amp_dtype=dtype)
+    assert evaluation is not None  # one process: rank 0
     out_dir = Path(out_dir)
-    result.write(out_dir)
-    write_bop_results_csv(out_dir / BOP_RESULTS_NAME, [d.above(score_threshold) for d in detections])
-    return result
+    evaluation.result.write(out_dir)
+    write_bop_results_csv(out_dir / BOP_RESULTS_NAME, [d.above(score_threshold) for d in evaluation.detections])
+    return evaluation.result
 
 
 def evaluation_loader(
@@ -149,13 +168,6 @@ def evaluation_loader(
 ) -> DataLoader:
     data = evaluation_data_config(config.data, data_dir, max_frames)
     return build_loader(data, batch_size=batch_size, workers=workers, train=False)
-
-
-def amp_dtype_of(config: TrainConfig) -> torch.dtype | None:
-    """The autocast dtype a run trained with (None: full precision)."""
-    if not config.run.amp:
-        return None
-    return torch.bfloat16 if config.run.amp_dtype == "bfloat16" else torch.float16
 
 
 def summary_line(result: PoseEvalResult) -> str:

@@ -8,6 +8,7 @@ get the same terms (suffix `_i` for layer i). See docs/model.md for the choices 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYM
 from yolopose.model.geometry import squared_cross_ratio, transform_points
 from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
-# Squared cross ratios above this multiple of the ideal (16/9) get no gradient (see _keypoint_losses).
+# Squared cross ratios above this multiple of the ideal (16/9) get no gradient (see PoseCriterion.loss_cr).
 CROSS_RATIO_CLAMP = 4.0
 
 
@@ -71,12 +72,42 @@ def rotation_loss(pred_R: Tensor, gt_R: Tensor, points: Tensor, symmetric: Tenso
     return loss
 
 
+@dataclass(frozen=True)
+class Matches:
+    """The Hungarian matching of one decoder layer: matched (image, query) pairs and their targets' values."""
+
+    image: Tensor  # (M,) batch index of each matched prediction
+    query: Tensor  # (M,) its query index
+    targets: list[dict]
+    indices: list[tuple[Tensor, Tensor]]  # per image: (query indices, target indices), the matcher's output
+
+    def target(self, key: str) -> Tensor:
+        """The targets' `key` of every matched pair (M, ...), on the predictions' device."""
+        values = [t[key][j.to(t[key].device)] for t, (_, j) in zip(self.targets, self.indices, strict=True)]
+        return torch.cat(values).to(self.query.device)
+
+
+# One loss term of one layer: (outputs, matches, num_boxes) -> unweighted scalar.
+LossFn = Callable[[dict, Matches, float], Tensor]
+
+
+@dataclass(frozen=True)
+class LossTerm:
+    """A row of PoseCriterion's table: how to compute the term, its weight in the total, and the output it reads
+    (a term whose output the model does not have, e.g. the pose terms of a plain DETR, is left out)."""
+
+    compute: LossFn
+    weight: float
+    output: str
+
+
 class PoseCriterion(nn.Module):
     """Matches predictions to targets (HungarianMatcher) and computes the named loss terms and their weighted total.
 
-    Returns unweighted terms `loss_ce`, `loss_bbox`, `loss_giou` and, for models with pose heads, `loss_kp`,
-    `loss_cr` (IBB-32 only), `loss_rot`, `loss_trans`; the same with suffix `_i` for aux layer i; and `loss`, the
-    total with the weights in `self.weights` (kp: lambda_kp * gamma / delta; rot, trans: lambda_pose).
+    Every term is one method `(outputs, matches, num_boxes) -> Tensor` and one row of `self.terms` (DETR's
+    `get_loss` table). Returns unweighted terms `loss_ce`, `loss_bbox`, `loss_giou` and, for models with pose heads,
+    `loss_kp`, `loss_cr` (IBB-32 only), `loss_rot`, `loss_trans`; the same with suffix `_i` for aux layer i; and
+    `loss`, the total with the weights in `self.weights` (kp: lambda_kp * gamma / delta; rot, trans: lambda_pose).
     """
 
     def __init__(self, config: LossConfig, meta: ObjectSetMeta, keypoints: str = "ibb32") -> None:
@@ -84,7 +115,6 @@ class PoseCriterion(nn.Module):
         self.config = config
         self.num_classes = meta.num_objects
         self.matcher = HungarianMatcher(config.matcher)
-        self.use_cross_ratio = keypoints == "ibb32" and config.cross_ratio_weight > 0
         class_weights = torch.ones(self.num_classes + 1)
         class_weights[-1] = config.no_object_weight
         self.register_buffer("class_weights", class_weights, persistent=False)
@@ -93,91 +123,102 @@ class PoseCriterion(nn.Module):
         self.register_buffer("symmetric", torch.as_tensor(symmetric), persistent=False)
         self.register_buffer("edge_points", torch.as_tensor(IBB_EDGE_POINTS, dtype=torch.int64), persistent=False)
         kp, pose = config.keypoint_weight, config.pose_weight
-        self.weights = {
-            "loss_ce": config.class_weight,
-            "loss_bbox": config.l1_weight,
-            "loss_giou": config.giou_weight,
-            "loss_kp": kp * config.keypoint_l1_weight,
-            "loss_cr": kp * config.cross_ratio_weight,
-            "loss_rot": pose,
-            "loss_trans": pose,
+        self.terms: dict[str, LossTerm] = {
+            "loss_ce": LossTerm(self.loss_ce, config.class_weight, "pred_logits"),
+            "loss_bbox": LossTerm(self.loss_bbox, config.l1_weight, "pred_boxes"),
+            "loss_giou": LossTerm(self.loss_giou, config.giou_weight, "pred_boxes"),
+            "loss_kp": LossTerm(self.loss_kp, kp * config.keypoint_l1_weight, "pred_keypoints"),
+            "loss_cr": LossTerm(self.loss_cr, kp * config.cross_ratio_weight, "pred_keypoints"),
+            "loss_rot": LossTerm(self.loss_rot, pose, "pred_R"),
+            "loss_trans": LossTerm(self.loss_trans, pose, "pred_t"),
         }
+        if keypoints != "ibb32" or config.cross_ratio_weight == 0:  # only IBB-32 has collinear quadruples
+            del self.terms["loss_cr"]
+
+    @property
+    def weights(self) -> dict[str, float]:
+        return {name: term.weight for name, term in self.terms.items()}
 
     def forward(self, outputs: dict, targets: list[dict]) -> dict[str, Tensor]:
         num_boxes = self._num_boxes(targets, outputs["pred_logits"].device)
         losses = self._layer_losses(outputs, targets, num_boxes)
-        total = sum(self.weights[name] * value for name, value in losses.items())
+        total = self._weighted_sum(losses)
         if self.config.aux_loss:
             for i, aux in enumerate(outputs.get("aux_outputs", [])):
                 layer = self._layer_losses(aux, targets, num_boxes)
-                total = total + sum(self.weights[name] * value for name, value in layer.items())
+                total = total + self._weighted_sum(layer)
                 losses.update({f"{name}_{i}": value for name, value in layer.items()})
         losses["loss"] = total
         return losses
+
+    def get_loss(self, name: str, outputs: dict, matches: Matches, num_boxes: float) -> Tensor:
+        """The unweighted term `name` of one layer's outputs."""
+        return self.terms[name].compute(outputs, matches, num_boxes)
 
     def _layer_losses(self, out: dict, targets: list[dict], num_boxes: float) -> dict[str, Tensor]:
         indices = self.matcher(out, targets)
         query = torch.cat([src for src, _ in indices]).to(out["pred_logits"].device)
         image = torch.cat([torch.full_like(src, b) for b, (src, _) in enumerate(indices)]).to(query.device)
+        matches = Matches(image, query, targets, indices)
+        names = [name for name, term in self.terms.items() if term.output in out]
+        return {name: self.get_loss(name, out, matches, num_boxes) for name in names}
 
-        def matched(key: str) -> Tensor:
-            return torch.cat([t[key][j.to(t[key].device)] for t, (_, j) in zip(targets, indices, strict=True)])
+    def _weighted_sum(self, losses: dict[str, Tensor]) -> Tensor:
+        return sum(self.terms[name].weight * value for name, value in losses.items())
 
-        labels = matched("labels").to(query.device)
-        losses = {"loss_ce": self._class_loss(out["pred_logits"], image, query, labels)}
-        boxes, tgt_boxes = out["pred_boxes"][image, query].float(), matched("boxes").to(query.device).float()
-        losses["loss_bbox"] = F.l1_loss(boxes, tgt_boxes, reduction="sum") / num_boxes
-        losses["loss_giou"] = (
-            generalized_box_iou_loss(_xyxy(boxes), _xyxy(tgt_boxes), reduction="sum") / num_boxes
-            if len(boxes)
-            else boxes.sum()  # torchvision's GIoU loss of an empty batch is NaN
-        )
-        if "pred_R" in out:
-            losses.update(self._pose_losses(out, image, query, labels, matched, num_boxes))
-        return losses
+    # --- the terms: one method each, (outputs, matches, num_boxes) -> Tensor --------------------------------------
 
-    def _class_loss(self, logits: Tensor, image: Tensor, query: Tensor, labels: Tensor) -> Tensor:
+    def loss_ce(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
         """Weighted NLL over all queries (unmatched ones target no-object); DETR's weighted mean, not / num_boxes."""
+        logits = out["pred_logits"]
         target = torch.full(logits.shape[:2], self.num_classes, dtype=torch.int64, device=logits.device)
-        target[image, query] = labels
+        target[matches.image, matches.query] = matches.target("labels")
         return F.cross_entropy(logits.float().transpose(1, 2), target, self.class_weights)
 
-    def _pose_losses(
-        self,
-        out: dict,
-        image: Tensor,
-        query: Tensor,
-        labels: Tensor,
-        matched: Callable[[str], Tensor],
-        num_boxes: float,
-    ) -> dict[str, Tensor]:
-        device = query.device
-        keypoints = out["pred_keypoints"][image, query].float()
-        tgt_keypoints = matched("keypoints").to(device).float()
+    def loss_bbox(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        boxes = out["pred_boxes"][matches.image, matches.query].float()
+        return F.l1_loss(boxes, matches.target("boxes").float(), reduction="sum") / num_boxes
+
+    def loss_giou(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        boxes = out["pred_boxes"][matches.image, matches.query].float()
+        if not len(boxes):
+            return boxes.sum()  # torchvision's GIoU loss of an empty batch is NaN
+        tgt_boxes = matches.target("boxes").float()
+        return generalized_box_iou_loss(_xyxy(boxes), _xyxy(tgt_boxes), reduction="sum") / num_boxes
+
+    def loss_kp(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        keypoints = out["pred_keypoints"][matches.image, matches.query].float()
+        tgt_keypoints = matches.target("keypoints").float()
         if tgt_keypoints.shape[1:] != keypoints.shape[1:] and len(tgt_keypoints):
             raise ValueError(
                 f"target keypoints have shape {tuple(tgt_keypoints.shape[1:])} per object but the model predicts "
                 f"{tuple(keypoints.shape[1:])}: the data loader and ModelConfig.keypoints must use one representation"
             )
-        losses = {"loss_kp": F.l1_loss(keypoints, tgt_keypoints.view_as(keypoints), reduction="sum") / num_boxes}
-        if self.use_cross_ratio:
-            edges = keypoints[:, self.edge_points]  # (M, 12, 4, 2): A, B, C, D of every box edge
-            ratio = squared_cross_ratio(edges[..., 0, :], edges[..., 1, :], edges[..., 2, :], edges[..., 3, :])
-            # Near-coincident predicted points make the ratio and its gradient explode (seen as divergence in the
-            # overfit benchmark); past the clamp the term only says "degenerate" and leaves the fix to the L1 term.
-            ratio = ratio.clamp(max=CROSS_RATIO_CLAMP * IBB_CROSS_RATIO**2)
-            per_object = F.smooth_l1_loss(ratio, torch.full_like(ratio, IBB_CROSS_RATIO**2), reduction="none")
-            losses["loss_cr"] = per_object.mean(-1).sum() / num_boxes
+        return F.l1_loss(keypoints, tgt_keypoints.view_as(keypoints), reduction="sum") / num_boxes
+
+    def loss_cr(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        keypoints = out["pred_keypoints"][matches.image, matches.query].float()
+        edges = keypoints[:, self.edge_points]  # (M, 12, 4, 2): A, B, C, D of every box edge
+        ratio = squared_cross_ratio(edges[..., 0, :], edges[..., 1, :], edges[..., 2, :], edges[..., 3, :])
+        # Near-coincident predicted points make the ratio and its gradient explode (seen as divergence in the
+        # overfit benchmark); past the clamp the term only says "degenerate" and leaves the fix to the L1 term.
+        ratio = ratio.clamp(max=CROSS_RATIO_CLAMP * IBB_CROSS_RATIO**2)
+        per_object = F.smooth_l1_loss(ratio, torch.full_like(ratio, IBB_CROSS_RATIO**2), reduction="none")
+        return per_object.mean(-1).sum() / num_boxes
+
+    def loss_rot(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        labels = matches.target("labels")
         rot = rotation_loss(
-            out["pred_R"][image, query].float(),
-            matched("R").to(device).float(),
+            out["pred_R"][matches.image, matches.query].float(),
+            matches.target("R").float(),
             self.model_points[labels],
             self.symmetric[labels],
         )
-        losses["loss_rot"] = rot.sum() / num_boxes
-        t = out["pred_t"][image, query].float()
-        losses["loss_trans"] = F.l1_loss(t, matched("t").to(device).float(), reduction="sum") / num_boxes
-        return losses
+        return rot.sum() / num_boxes
+
+    def loss_trans(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        t = out["pred_t"][matches.image, matches.query].float()
+        return F.l1_loss(t, matches.target("t").float(), reduction="sum") / num_boxes
 
     @staticmethod
     def _num_boxes(targets: list[dict], device: torch.device) -> float:

@@ -1,8 +1,10 @@
 """The training loop: AdamW with a separate backbone learning rate, step schedule, clipping, AMP, DDP, checkpoints.
 
 One `Trainer` per process. Launch with `yolopose train CONFIG` (one process) or under torchrun (one process per GPU;
-docs/training.md). Resume is exact: a checkpoint holds model, optimizer, scheduler, scaler, the position inside the
-epoch and every rank's RNG states, and the data order and augmentation are pure functions of (seed, epoch, draw), so
+docs/training.md). The steps themselves are yolopose.train.engine's; the Trainer builds the run and owns resume,
+schedule, checkpoints, logs and validation (yolopose.evaluate.evaluator.evaluate_model). Resume is exact: a checkpoint
+holds model, optimizer, scaler, the position inside the epoch and every rank's RNG states, the schedule is rebuilt
+from the config at that epoch, and the data order and augmentation are pure functions of (seed, epoch, draw), so
 a run that was killed and resumed logs the same per-step losses as one that never stopped (bit-identical on CPU; on
 GPU with run.deterministic). SIGTERM / SIGUSR1 (cluster preemption) finish the current step, save last.pt and
 return normally (exit status 0); rerunning the same command resumes from last.pt.
@@ -13,14 +15,13 @@ from __future__ import annotations
 import math
 import os
 import random
+import re
 import signal
 import sys
 import threading
-import time
-from bisect import bisect_right
-from collections import Counter
+import warnings
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,18 +38,19 @@ from yolopose.checkpoint import (
     atomic_save,
     build_checkpoint,
     capture_rng_state,
+    check_object_set,
     load_checkpoint,
     restore_rng_state,
     unwrap_model,
 )
-from yolopose.config import TrainConfig
+from yolopose.config import OptimConfig, ScheduleConfig, TrainConfig
 from yolopose.data.dataset import build_loader
-from yolopose.evaluate.evaluator import amp_dtype_of, autocast, check_object_set, collect_predictions, summary_line
-from yolopose.evaluate.pose_eval import evaluate_poses
+from yolopose.evaluate.evaluator import evaluate_model, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
 from yolopose.model.pretrained import load_pretrained
-from yolopose.runtime import DistEnv, all_reduce_sum, cleanup_distributed, init_distributed
+from yolopose.runtime import DistEnv, all_reduce_sum, amp_dtype, cleanup_distributed, init_distributed
+from yolopose.train.engine import StepRecord, StepTotals, train_one_epoch
 from yolopose.train.logger import RunLogger
 
 LAST = "last.pt"
@@ -81,23 +83,6 @@ class TrainResult:
     progress: Progress
     preempted: bool
     last_eval: dict[str, float] | None
-
-
-@dataclass
-class _Window:
-    """Loss-term sums, images and seconds since the last train log record."""
-
-    sums: dict[str, torch.Tensor] = field(default_factory=dict)
-    steps: int = 0
-    images: int = 0
-    seconds: float = 0.0
-
-    def add(self, terms: dict[str, torch.Tensor], images: int, seconds: float) -> None:
-        for name, value in terms.items():
-            self.sums[name] = self.sums[name] + value.float() if name in self.sums else value.float()
-        self.steps += 1
-        self.images += images
-        self.seconds += seconds
 
 
 class SkipSampler(Sampler):
@@ -156,6 +141,27 @@ def param_groups(model: nn.Module, lr: float, backbone_lr: float) -> list[dict]:
     return groups
 
 
+def build_scheduler(
+    optimizer: torch.optim.Optimizer, optim: OptimConfig, schedule: ScheduleConfig, epoch: int = 0
+) -> torch.optim.lr_scheduler.MultiStepLR:
+    """The configured step schedule as it stands at the start of `epoch`, built at epoch 0 and stepped once per epoch
+    done: a resumed run follows the schedule of the config it resumes with (extended or reshaped: more epochs, other
+    drops, another base lr), and with the checkpoint's own config its rates equal those of an uninterrupted run."""
+    base = {"main": optim.lr, "backbone": optim.backbone_lr}
+    for group in optimizer.param_groups:  # a loaded optimizer state holds the checkpoint's rates
+        group["lr"] = base[group["name"]]
+        group.pop("initial_lr", None)  # the scheduler records the base rates afresh
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(
+        optimizer, milestones=schedule.lr_drop_epochs, gamma=schedule.lr_drop_factor
+    )
+    with warnings.catch_warnings():
+        # Replaying epochs whose optimizer steps happened before the checkpoint: no rate of the schedule is skipped.
+        warnings.filterwarnings("ignore", message=re.escape("Detected call of `lr_scheduler.step()` before"))
+        for _ in range(epoch):
+            scheduler.step()
+    return scheduler
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -192,11 +198,7 @@ class Trainer:
             betas=optim.betas,
             weight_decay=optim.weight_decay,
         )
-        schedule = config.schedule
-        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
-            self.optimizer, milestones=schedule.lr_drop_epochs, gamma=schedule.lr_drop_factor
-        )
-        self.amp_dtype = amp_dtype_of(config) if self.device.type == "cuda" else None
+        self.amp_dtype = amp_dtype(self.device, config.run.amp, config.run.amp_dtype)
         # bfloat16 has float32's range: only float16 needs loss scaling.
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
         self.progress = Progress()
@@ -207,9 +209,11 @@ class Trainer:
             self._load_training_state(load_checkpoint(checkpoint), checkpoint)
         else:
             self._init_fresh()
+        self.scheduler = build_scheduler(self.optimizer, optim, config.schedule, self.progress.epoch)
         self.logger = RunLogger(self.run_dir, env.is_main, resume_step=self.progress.step if checkpoint else None)
-        self._window = _Window()
+        self._window = StepTotals()  # the steps since the last train log record
         self._stop = threading.Event()  # set by the preemption signal handler
+        self._stopping = False  # every rank agreed to stop (preemption seen by any rank)
         self.last_eval: dict[str, float] | None = None
 
     # --- construction -------------------------------------------------------------------------------------------
@@ -281,10 +285,8 @@ class Trainer:
         except RuntimeError:
             raise ValueError(f"{path} does not fit the model of this config (was model.* changed?)") from None
         saved = state["training"]
-        self.optimizer.load_state_dict(saved["optimizer"])
-        self.scheduler.load_state_dict(saved["scheduler"])
+        self.optimizer.load_state_dict(saved["optimizer"])  # its learning rates are reset by build_scheduler
         self.progress = Progress(**saved["progress"])
-        self._apply_configured_schedule()
         self.scaler.load_state_dict(saved["scaler"])
         rng = saved["rng"]
         # Restored once the resumed epoch's loader iterator exists, so that building it cannot shift the streams.
@@ -292,19 +294,6 @@ class Trainer:
             self._resume_rng = rng[self.env.rank]
         else:  # another world size: the streams cannot continue, start fresh ones that differ from the old
             torch.manual_seed(self.config.run.seed + self.env.rank + 1_000_003 * self.progress.step)
-
-    def _apply_configured_schedule(self) -> None:
-        """Learning rates from this run's config at the resumed epoch: a resumed run may extend or reshape the
-        schedule (more epochs, other drops, another base lr); with the checkpoint's own config nothing changes."""
-        optim, schedule = self.config.optim, self.config.schedule
-        base = {"main": optim.lr, "backbone": optim.backbone_lr}
-        factor = schedule.lr_drop_factor ** bisect_right(schedule.lr_drop_epochs, self.progress.epoch)
-        for group in self.optimizer.param_groups:
-            group["initial_lr"] = base[group["name"]]
-            group["lr"] = base[group["name"]] * factor
-        self.scheduler.base_lrs = [group["initial_lr"] for group in self.optimizer.param_groups]
-        self.scheduler.milestones = Counter(schedule.lr_drop_epochs)
-        self.scheduler.gamma = schedule.lr_drop_factor
 
     # --- the loop -----------------------------------------------------------------------------------------------
 
@@ -337,7 +326,6 @@ class Trainer:
 
     def _train_epoch(self) -> bool:
         """Run the rest of the current epoch; False if it stopped early (preemption, max_steps)."""
-        self.model.train()
         self.loader.sampler.set_epoch(self.progress.epoch)
         loader = loader_skipping(self.loader, self.progress.batch) if self.progress.batch else self.loader
         batches = iter(loader)
@@ -348,45 +336,36 @@ class Trainer:
         with tqdm(
             total=len(self.loader), initial=self.progress.batch, desc=f"epoch {self.progress.epoch}", disable=not show
         ) as bar:
-            tick = time.perf_counter()
-            for images, K, targets in batches:
-                terms = self._step(images, K, targets)
-                self.progress.batch += 1
-                self.progress.step += 1
-                # Wall time per step including data loading: the throughput a run really gets.
-                now = time.perf_counter()
-                self._window.add(terms, len(images) * self.env.world_size, now - tick)
-                tick = now
-                stop = self._sync_flags(terms["loss"])
-                if self.progress.step % self.config.run.log_every == 0:
-                    means = self._flush_window()
-                    bar.set_postfix(loss=f"{means['loss']:.4f}", img_s=f"{means['images_per_s']:.1f}")
-                bar.update(1)
-                if stop or self._reached_max_steps():
-                    self._flush_window()
-                    return self.progress.batch >= len(self.loader) and not stop
-                if self._checkpoint_due():
-                    self._flush_window()
-                    self._save(LAST)
+            train_one_epoch(
+                self.model,
+                self.criterion,
+                batches,
+                self.optimizer,
+                self.scaler,
+                self.device,
+                amp_dtype=self.amp_dtype,
+                grad_clip=self.config.optim.grad_clip,
+                after_step=lambda record: self._after_step(record, bar),
+            )
         self._flush_window()
-        return True
+        return not self._stopping and self.progress.batch >= len(self.loader)
 
-    def _step(self, images: torch.Tensor, K: torch.Tensor, targets: list[dict]) -> dict[str, torch.Tensor]:
-        images = images.to(self.device, non_blocking=True)
-        K = K.to(self.device, non_blocking=True)
-        targets = [{k: v.to(self.device, non_blocking=True) for k, v in t.items()} for t in targets]
-        with autocast(self.device, self.amp_dtype):
-            outputs = self.model(images, K)
-        # Outside autocast: the criterion casts to float32 itself, so matching and SLoss never run in half precision.
-        losses = self.criterion(outputs, targets)
-        self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(losses["loss"]).backward()
-        if self.config.optim.grad_clip > 0:
-            self.scaler.unscale_(self.optimizer)
-            nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip)
-        self.scaler.step(self.optimizer)
-        self.scaler.update()
-        return {name: value.detach() for name, value in losses.items()}
+    def _after_step(self, record: StepRecord, bar: tqdm) -> bool:
+        """Count, log and checkpoint the step; True ends the epoch (preemption on any rank, max_steps)."""
+        self.progress.batch += 1
+        self.progress.step += 1
+        self._window.add(StepRecord(record.terms, record.images * self.env.world_size, record.seconds))
+        self._stopping = self._sync_flags(record.terms["loss"])
+        if self.progress.step % self.config.run.log_every == 0:
+            means = self._flush_window()
+            bar.set_postfix(loss=f"{means['loss']:.4f}", img_s=f"{means['images_per_s']:.1f}")
+        bar.update(1)
+        if self._stopping or self._reached_max_steps():
+            return True
+        if self._checkpoint_due():
+            self._flush_window()
+            self._save(LAST)
+        return False
 
     def _sync_flags(self, loss: torch.Tensor) -> bool:
         """One small all-reduce per step, so every rank stops together (preemption) or fails together (NaN)."""
@@ -407,7 +386,7 @@ class Trainer:
 
     def _flush_window(self) -> dict[str, float]:
         """Log the window's loss terms (mean over its steps and all ranks), learning rates and global images/s."""
-        window, self._window = self._window, _Window()
+        window, self._window = self._window, StepTotals()
         if not window.steps:
             return {}
         names = sorted(window.sums)
@@ -445,20 +424,17 @@ class Trainer:
 
     def evaluate(self, epoch: int) -> dict[str, float]:
         """Every rank predicts its share of val; rank 0 scores all of it; the class-mean metrics reach every rank."""
-        model = unwrap_model(self.model)
-        part = collect_predictions(model, self.val_loader, self.device, amp_dtype=self.amp_dtype)
-        parts = [part]
-        if self.env.is_distributed:
-            parts = [None] * self.env.world_size
-            dist.all_gather_object(parts, part)
+        evaluation = evaluate_model(
+            unwrap_model(self.model),
+            self.val_loader,
+            self.meta,
+            self.device,
+            score_threshold=self.config.val.score_threshold,
+            amp_dtype=self.amp_dtype,
+        )
         shared: list[dict[str, float] | None] = [None]
-        if self.env.is_main:
-            result = evaluate_poses(
-                [gt for gts, _ in parts for gt in gts],
-                [det for _, dets in parts for det in dets],
-                self.meta,
-                self.config.val.score_threshold,
-            )
+        if evaluation is not None:  # rank 0
+            result = evaluation.result
             shared[0] = {**result.class_mean, "cardinality_error": result.cardinality_error}
             self.logger.log("eval", self.progress.step, epoch, shared[0])
             if self.config.run.progress:
@@ -479,7 +455,6 @@ class Trainer:
         progress = self.progress
         training = {
             "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
             "progress": {k: getattr(progress, k) for k in Progress.__dataclass_fields__},
             "rng": rng,
