@@ -125,3 +125,12 @@ def test_predict_feeds_the_model_what_the_evaluation_loader_serves(trained):
     images, K, targets = next(iter(evaluation_loader(config, data, batch_size=1, workers=0)))
     assert (int(targets[0]["scene_id"]), int(targets[0]["im_id"])) == (item.scene_id, item.im_id)
     assert torch.equal(seen[0][0], images) and torch.equal(seen[0][1], K)
+
+
+def test_evaluation_and_prediction_never_import_training():
+    code = (
+        "import sys, yolopose.evaluate.evaluator, yolopose.predict, yolopose.checkpoint, yolopose.runtime; "
+        "print(sorted(m for m in sys.modules if m.startswith('yolopose.train')))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"

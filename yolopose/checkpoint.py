@@ -125,7 +125,7 @@ def build_checkpoint(
     meta: ObjectSetMeta,
     training: dict | None = None,
 ) -> dict:
-    """A checkpoint dict; `training` holds optimizer / scheduler / scaler / counters / RNG states for resume."""
+    """A checkpoint dict; `training` holds optimizer / scaler / counters / RNG states for resume."""
     state = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,

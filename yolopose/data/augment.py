@@ -1,4 +1,5 @@
-"""Training augmentation: photometric changes (labels untouched) and image-space affines (labels and K follow).
+"""Training augmentation: photometric changes (labels untouched) and image-space affines (labels and K follow), and
+the resize to the model input that training, evaluation and prediction share (`to_model_input`).
 
 Geometric augmentation is limited to per-axis scale plus translation. Such an affine on the image is exactly a new
 camera matrix (fx*s, cx*s + shift), so R and t stay valid and every label can be transformed in closed form. There is
