@@ -354,7 +354,7 @@ class Trainer:
         """Count, log and checkpoint the step; True ends the epoch (preemption on any rank, max_steps)."""
         self.progress.batch += 1
         self.progress.step += 1
-        self._window.add(StepRecord(record.terms, record.images * self.env.world_size, record.seconds))
+        self._window.add(record)
         self._stopping = self._sync_flags(record.terms["loss"])
         if self.progress.step % self.config.run.log_every == 0:
             means = self._flush_window()
@@ -394,7 +394,8 @@ class Trainer:
         means = dict(zip(names, values.tolist(), strict=True))
         self.progress.epoch_loss_sum += means["loss"] * window.steps
         self.progress.epoch_loss_steps += window.steps
-        means["images_per_s"] = window.images / max(window.seconds, 1e-9)
+        # Global: every rank ran as many images in the same wall time.
+        means["images_per_s"] = window.images * self.env.world_size / max(window.seconds, 1e-9)
         for group in self.optimizer.param_groups:
             means[f"lr_{group['name']}"] = group["lr"]
         if self.scaler.is_enabled():
