@@ -20,10 +20,11 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
 from yolopose.data.augment import AugmentConfig
-from yolopose.data.dataset import DataConfig, MixedDataset, PoseDataset, SourceConfig, build_loader, project
+from yolopose.data.dataset import DataConfig, MixedDataset, PoseDataset, SourceConfig, build_loader
 
 HW = (480, 640)
 K = np.array([[1066.8, 0.0, 312.99], [0.0, 1067.5, 241.31], [0.0, 0.0, 1.0]])  # YCB-V's camera
@@ -66,7 +67,7 @@ def make_labels(rng: np.random.Generator, objects: ObjectSetMeta) -> FrameLabels
     centre = rng.uniform([60, 60], [HW[1] - 60, HW[0] - 60], size=(n, 2))
     t = (np.linalg.inv(K) @ np.c_[centre, np.ones(n)].T).T * rng.uniform(0.6, 1.2, size=(n, 1))
     R = Rotation.random(n, random_state=rng).as_matrix().reshape(n, 3, 3)
-    keypoints = project(objects.keypoints_ibb[classes].astype(np.float64), R, t, K)
+    keypoints = project_points(objects.keypoints_ibb[classes].astype(np.float64), R, t, K)
     low = np.clip(keypoints.min(axis=1) + 0.5, 0, [HW[1], HW[0]])
     box = np.c_[low, np.clip(keypoints.max(axis=1) + 0.5, 0, [HW[1], HW[0]]) - low]
     return FrameLabels(
@@ -173,7 +174,7 @@ class FolderDataset(PoseDataset):
             px_count_all=np.array([i["px_count_all"] for i in info]),
             px_count_visib=np.array([i["px_count_visib"] for i in info]),
             visib_fract=np.array([i["visib_fract"] for i in info]),
-            keypoints_2d=project(self._ibb[classes], R, t, K_frame).reshape(-1, 32, 2),
+            keypoints_2d=project_points(self._ibb[classes], R, t, K_frame).reshape(-1, 32, 2),
         )
         return raw["scene_id"], raw["im_id"], K_frame, labels, image
 

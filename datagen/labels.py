@@ -16,20 +16,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from datagen.format.geometry import all_in_front, project_points
 from datagen.format.shards import FrameLabels
 from datagen.objects import ObjectSet
 from datagen.render import RenderOutput
 from datagen.scene import Scene
 
 NO_BOX = np.array([-1.0, -1.0, -1.0, -1.0], np.float32)
-MIN_DEPTH = 1e-6  # metres; points closer to (or behind) the camera plane cannot be projected
-
-
-def project_points(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
-    """Pinhole projection (N, 2) of object-frame points (N, 3) with x_cam = R @ x + t (OpenCV convention)."""
-    cam = np.asarray(points, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
-    pixels = cam @ np.asarray(K, np.float64).T
-    return pixels[:, :2] / pixels[:, 2:3]
 
 
 def pose_in_camera(world_from_obj: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +65,7 @@ def compute_labels(
     for k, placed in enumerate(scene.objects):
         obj = objects.by_id(placed.obj_id)
         R, t = pose_in_camera(placed.world_from_obj, world_from_cam)  # noqa: N806
-        if px_count_all[k] == 0 or not _in_front(obj.mesh.convex_hull.vertices, R, t):
+        if px_count_all[k] == 0 or not all_in_front(obj.mesh.convex_hull.vertices, R, t):
             continue
         visib_fract = px_count_visib[k] / px_count_all[k]
         if visib_fract < min_visib_fract:
@@ -95,7 +88,3 @@ def compute_labels(
     if not rows:
         return FrameLabels.empty(), mask_visib
     return FrameLabels(**{name: np.stack([row[name] for row in rows]) for name in rows[0]}), mask_visib
-
-
-def _in_front(vertices: np.ndarray, R: np.ndarray, t: np.ndarray) -> bool:  # noqa: N803
-    return bool(((vertices @ R.T)[:, 2] + t[2]).min() > MIN_DEPTH)

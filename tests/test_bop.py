@@ -10,9 +10,9 @@ import pytest
 
 from datagen.bop import BopFormatError, export_bop, import_bop, load_scene_gt, read_keyframes
 from datagen.cli import main as datagen_main
+from datagen.format.geometry import project_points
 from datagen.format.shards import DatasetError, DatasetReader, completed_shards
 from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
-from datagen.labels import project_points
 from datagen.objects import load_bop_models
 
 FRAME_OBJ_IDS = [1, 6, 14, 19, 20]  # the objects in YCB-V test frame 48/1

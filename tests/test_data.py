@@ -8,6 +8,7 @@ import torch
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
+from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
 from yolopose.data.augment import AugmentConfig, GeometricConfig, PhotometricConfig
@@ -22,7 +23,6 @@ from yolopose.data.dataset import (
     SourceConfig,
     build_loader,
     collate,
-    project,
 )
 
 SRC_HW = (250, 400)  # resized to the default 480 x 640: x scales by 1.6, y by 1.92
@@ -62,7 +62,7 @@ def make_labels(rng: np.random.Generator, objects: ObjectSetMeta, n: int) -> Fra
     t = (np.linalg.inv(K_SRC) @ np.c_[centre, np.ones(n)].T).T * depth[:, None]
     R = Rotation.random(n, random_state=rng).as_matrix().reshape(n, 3, 3)
     R, t = R.astype(np.float32).astype(np.float64), t.astype(np.float32).astype(np.float64)
-    keypoints = project(objects.keypoints_ibb[classes].astype(np.float64), R, t, K_SRC)
+    keypoints = project_points(objects.keypoints_ibb[classes].astype(np.float64), R, t, K_SRC)
     # The visible box: the keypoints' extent in edge coordinates (point + 0.5), clipped to the image.
     low = np.clip(keypoints.min(axis=1) + 0.5, 0, [w, h])
     high = np.clip(keypoints.max(axis=1) + 0.5, 0, [w, h])
@@ -152,8 +152,8 @@ def _check_projection(target, objects, representation="ibb32", atol_px=1e-3):
     R, t = target["R"].double().numpy(), target["t"].double().numpy()
     points = objects.keypoints(representation)[target["labels"].numpy()].astype(np.float64)
     keypoints = target["keypoints"].double().numpy() * [w, h]
-    np.testing.assert_allclose(project(points, R, t, K), keypoints, atol=atol_px)
-    centroid = project(np.zeros((len(t), 1, 3)), R, t, K)[:, 0]
+    np.testing.assert_allclose(project_points(points, R, t, K), keypoints, atol=atol_px)
+    centroid = project_points(np.zeros((len(t), 1, 3)), R, t, K)[:, 0]
     np.testing.assert_allclose(target["centroid"].double().numpy() * [w, h], centroid, atol=atol_px)
 
 
@@ -217,7 +217,8 @@ def test_augmented_image_follows_the_labels(tmp_path):
     objects = make_objects()
     rng = np.random.default_rng(0)
     labels = make_labels(rng, objects, n=1)
-    centre = project(np.zeros((1, 1, 3)), labels.R.astype(np.float64), labels.t.astype(np.float64), K_SRC)[0, 0]
+    centre = project_points(np.zeros((1, 1, 3)), labels.R.astype(np.float64), labels.t.astype(np.float64), K_SRC)
+    centre = centre[0, 0]
     centre = np.clip(centre, 60, np.array(SRC_HW[::-1]) - 60)
     labels.t[:] = (np.linalg.inv(K_SRC) @ [*centre, 1.0]) * labels.t[0, 2]
     v, u = np.mgrid[0 : SRC_HW[0], 0 : SRC_HW[1]]

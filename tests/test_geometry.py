@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from datagen.format import geometry as np_geometry
 from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, ibb_keypoints
 from yolopose.model.geometry import (
     centroid_from_translation,
@@ -55,7 +56,7 @@ def test_centroid_depth_translation_round_trip(seed):
     centroid, depth = centroid_from_translation(t, K, size)
     torch.testing.assert_close(translation_from_centroid(centroid, depth, K, size), t)
     # the centroid is the projected origin, normalised by width / height
-    torch.testing.assert_close(centroid * size.flip(-1), project_points(t[:, None], K)[:, 0])
+    torch.testing.assert_close(centroid * size.flip(-1), project_points(t[:, None], None, None, K)[:, 0])
 
 
 @settings(max_examples=50, deadline=None)
@@ -66,7 +67,7 @@ def test_projected_ibb_edges_keep_cross_ratio(seed):
     points = torch.as_tensor(ibb_keypoints(-size / 2, size))
     R = random_rotation(rng)[0]
     t = torch.as_tensor(np.r_[rng.uniform(-0.3, 0.3, 2), rng.uniform(0.5, 2.0)])
-    uv = project_points(transform_points(points, R, t), random_camera(rng))
+    uv = project_points(points, R, t, random_camera(rng))
     uv = uv / torch.tensor([640.0, 480.0], dtype=uv.dtype)  # normalising by the image sides is affine: no change
     a, b, c, d = (uv[IBB_EDGE_POINTS[:, i]] for i in range(4))
     expected = torch.full((12,), IBB_CROSS_RATIO**2, dtype=uv.dtype)
@@ -114,3 +115,34 @@ def test_point_matching_loss_is_the_l1_norm_per_point():
     quarter = torch.tensor([[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])  # 90 degrees about z
     # each point moves by (-1, 1, 0) or (-1, -1, 0): l1 norm 2
     torch.testing.assert_close(point_matching_loss(quarter, torch.eye(3)[None], points), torch.tensor([2.0]))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seeds)
+def test_numpy_and_torch_twins_agree(seed):
+    """datagen.format.geometry and yolopose.model.geometry: same names, same argument order, same values."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.2, 0.2, (4, 7, 3))  # 4 poses of 7 points each
+    R = Rotation.random(4, random_state=rng.integers(2**31)).as_matrix()
+    t = np.c_[rng.uniform(-0.3, 0.3, (4, 2)), rng.uniform(0.5, 2.0, 4)]
+    K = random_camera(rng).numpy()
+    for args in ((points, R, t), (points, R), (points, None, t)):
+        expected = np_geometry.transform_points(*args)
+        got = transform_points(*(None if a is None else torch.as_tensor(a) for a in args))
+        np.testing.assert_allclose(got.numpy(), expected, rtol=1e-12, atol=1e-12)
+    for args in ((points, R, t, K), (points[0], R[0], t[0], K), (points + [0, 0, 1], None, None, K)):
+        expected = np_geometry.project_points(*args)
+        got = project_points(*(None if a is None else torch.as_tensor(a) for a in args))
+        np.testing.assert_allclose(got.numpy(), expected, rtol=1e-9, atol=1e-9)
+    # The numpy projection is the pinhole formula, point by point (what the former four projections computed).
+    cam = np.einsum("nij,nkj->nki", R, points) + t[:, None, :]
+    by_hand = np.stack(
+        [K[0, 0] * cam[..., 0] / cam[..., 2] + K[0, 2], K[1, 1] * cam[..., 1] / cam[..., 2] + K[1, 2]], -1
+    )
+    np.testing.assert_allclose(np_geometry.project_points(points, R, t, K), by_hand, rtol=1e-9, atol=1e-9)
+
+
+def test_points_behind_the_camera_are_not_in_front():
+    R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
+    assert np_geometry.all_in_front(np.array([[0.0, 0.0, 0.1], [0.1, 0.0, -0.4]]), R, t)
+    assert not np_geometry.all_in_front(np.array([[0.0, 0.0, 0.1], [0.0, 0.0, -0.5]]), R, t)

@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.labels import bbox_from_mask, bbox_from_points, pose_in_camera, project_points
+from datagen.format.geometry import project_points
+from datagen.labels import bbox_from_mask, bbox_from_points, pose_in_camera
 from datagen.objects import load_bop_models
 from datagen.render import Renderer
 from datagen.scene import CameraConfig, SceneConfig

@@ -7,12 +7,7 @@ from conftest import box_object_meta
 from pydantic import ValidationError
 
 from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS
-from yolopose.model.geometry import (
-    centroid_from_translation,
-    project_points,
-    rot6d_to_matrix,
-    transform_points,
-)
+from yolopose.model.geometry import centroid_from_translation, project_points, rot6d_to_matrix
 from yolopose.model.losses import CROSS_RATIO_CLAMP, LossConfig, PoseCriterion
 
 NUM_QUERIES = 6
@@ -33,7 +28,7 @@ def make_targets(meta, sizes, seed=0):
         R = rot6d_to_matrix(torch.randn(n, 6, generator=gen))
         t = torch.cat([torch.rand(n, 2, generator=gen) * 0.2 - 0.1, torch.rand(n, 1, generator=gen) + 0.6], 1)
         points = torch.as_tensor(meta.keypoints_ibb)[labels]
-        keypoints = project_points(transform_points(points, R, t), K) / SIZE.flip(0)
+        keypoints = project_points(points, R, t, K) / SIZE.flip(0)
         centroid, _ = centroid_from_translation(t, K, SIZE)
         boxes = torch.cat([centroid, torch.rand(n, 2, generator=gen) * 0.2 + 0.1], 1)
         targets.append(dict(labels=labels, boxes=boxes, keypoints=keypoints, R=R, t=t, centroid=centroid, K=K))

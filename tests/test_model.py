@@ -104,7 +104,7 @@ def test_translation_is_recovered_with_the_camera(meta):
     K_small[:, :2] *= 0.25
     with torch.no_grad():
         out = model(torch.rand(2, 3, 120, 160), K_small)
-    uv = project_points(out["pred_t"][:, :, None], K_small[:, None])[:, :, 0]
+    uv = project_points(out["pred_t"][:, :, None], None, None, K_small[:, None])[:, :, 0]
     torch.testing.assert_close(uv / torch.tensor([160.0, 120.0]), out["pred_centroid"], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out["pred_t"][..., 2:], out["pred_depth"])
     R = out["pred_R"]

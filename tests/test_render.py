@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
+from datagen.format.geometry import project_points
 from datagen.format.objects import box_corners
-from datagen.labels import compute_labels, project_points
+from datagen.labels import compute_labels
 from datagen.objects import load_bop_models
 from datagen.render import RenderBackendError, Renderer
 from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene

@@ -21,6 +21,7 @@ import torch
 
 from datagen.format.atomic import write_bytes_atomic
 from datagen.format.codecs import decode_image
+from datagen.format.geometry import all_in_front, project_points
 from datagen.format.objects import BOX_EDGES, IBB_EDGE_POINTS, ObjectSetMeta
 from datagen.format.shards import MANIFEST_NAME, DatasetReader, FrameLabels
 from yolopose.checkpoint import load_trained_model
@@ -49,13 +50,9 @@ class InputImage:
     labels: FrameLabels | None
 
 
-def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+def project_drawable(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray | None:
     """Object points (P, 3) in pixels (P, 2), or None when any lies behind the camera (no meaningful drawing)."""
-    cam = points @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
-    if np.any(cam[:, 2] <= 1e-6):
-        return None
-    uvw = cam @ np.asarray(K, np.float64).T
-    return uvw[:, :2] / uvw[:, 2:3]
+    return project_points(points, R, t, K) if all_in_front(points, R, t) else None
 
 
 def _polyline(canvas: np.ndarray, points: np.ndarray, scale: float, colour: tuple, closed: bool, width: int) -> None:
@@ -86,12 +83,12 @@ def draw_overlay(
     canvas = np.ascontiguousarray(canvas)
     if labels is not None:
         for c, R, t in zip(meta.class_index(labels.obj_id), labels.R, labels.t, strict=True):
-            corners = project(meta.keypoints_bb[c], R, t, K)
+            corners = project_drawable(meta.keypoints_bb[c], R, t, K)
             if corners is not None:
-                draw_object(canvas, scale, project(meta.model_points[c], R, t, K), corners, GT_COLOUR)
+                draw_object(canvas, scale, project_drawable(meta.model_points[c], R, t, K), corners, GT_COLOUR)
     classes = meta.class_index(detections.obj_id)
     for k, c in enumerate(classes):
-        contour = project(meta.model_points[c], detections.R[k], detections.t[k], K)
+        contour = project_drawable(meta.model_points[c], detections.R[k], detections.t[k], K)
         draw_object(canvas, scale, contour, detections.keypoints_2d[k], PRED_COLOUR)
         x, y = (np.asarray(detections.bbox[k][:2]) * scale).astype(int)
         label = f"{meta.names[c]} {detections.score[k]:.2f}"

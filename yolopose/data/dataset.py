@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from datagen.format.codecs import decode_image
+from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import DatasetReader, FrameLabels
 from yolopose.data.augment import (
@@ -87,13 +88,6 @@ class SampleKey(NamedTuple):
 def sample_rng(seed: int, key: SampleKey) -> np.random.Generator:
     """The augmentation RNG of one draw: a pure function of (seed, epoch, draw, source, frame)."""
     return np.random.default_rng(np.random.SeedSequence([seed, key.epoch, key.draw, key.source, key.frame]))
-
-
-def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Project object-frame points (n, k, 3) with poses (n, 3, 3), (n, 3) and intrinsics K into pixels (n, k, 2)."""
-    cam = np.einsum("nij,nkj->nki", R, points) + t[:, None, :]
-    uvw = cam @ K.T
-    return uvw[..., :2] / uvw[..., 2:3]
 
 
 def select_frames(scene_ids: np.ndarray, source: SourceConfig) -> np.ndarray:
@@ -174,8 +168,8 @@ class PoseDataset(Dataset):
         if self.config.keypoints == "ibb32":
             keypoints = affine.points(np.asarray(labels.keypoints_2d, np.float64)[keep])
         else:
-            keypoints = project(self._keypoints_3d[classes], R, t, K)
-        centroid = project(np.zeros((len(t), 1, 3)), R, t, K)[:, 0]
+            keypoints = project_points(self._keypoints_3d[classes], R, t, K)
+        centroid = project_points(np.zeros((len(t), 1, 3)), R, t, K)[:, 0]
         scale = np.array([w, h], np.float64)
         boxes = boxes[keep]
         cxcywh = np.concatenate([boxes[:, :2] + boxes[:, 2:] / 2.0, boxes[:, 2:]], axis=1) / np.tile(scale, 2)

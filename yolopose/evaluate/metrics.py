@@ -9,15 +9,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from datagen.format.geometry import transform_points
+
 # The PoseCNN threshold range of the AUC: 0 .. 10 cm.
 AUC_MAX_THRESHOLD = 0.1
-
-
-def transform_points(R: np.ndarray, t: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Points (P, 3) in the object frame mapped to the camera frame by one pose, or (n, P, 3) for n poses."""
-    R = np.asarray(R, np.float64)
-    t = np.asarray(t, np.float64)
-    return np.einsum("...ij,pj->...pi", R, np.asarray(points, np.float64)) + t[..., None, :]
 
 
 def add_errors(
@@ -27,7 +22,7 @@ def add_errors(
 
     R_* (n, 3, 3), t_* (n, 3), points (P, 3).
     """
-    diff = transform_points(R_gt, t_gt, points) - transform_points(R_pred, t_pred, points)
+    diff = transform_points(points, R_gt, t_gt) - transform_points(points, R_pred, t_pred)
     return np.linalg.norm(diff, axis=-1).mean(axis=-1)
 
 
@@ -39,8 +34,8 @@ def adds_errors(
     As bop_toolkit's `adi`: the k-d tree holds the points in the predicted pose and is queried with the points in
     the ground-truth pose (the tree is rebuilt per pose, so a not exactly orthonormal R_pred is measured as it is).
     """
-    pts_gt = transform_points(R_gt, t_gt, points)
-    pts_pred = transform_points(R_pred, t_pred, points)
+    pts_gt = transform_points(points, R_gt, t_gt)
+    pts_pred = transform_points(points, R_pred, t_pred)
     errors = np.empty(len(pts_gt))
     for k, (gt, pred) in enumerate(zip(pts_gt, pts_pred, strict=True)):
         dist, _ = cKDTree(pred).query(gt, k=1)

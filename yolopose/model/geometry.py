@@ -1,7 +1,9 @@
 """Differentiable pose geometry in torch: 6D rotations, projection, translation from centroid + depth, cross-ratio.
 
 Conventions follow docs/architecture.md: OpenCV camera frame, metres, `x_cam = R @ x_obj + t`, 2D points normalised
-by image width / height where a function says "normalised". Box conversions and GIoU are torchvision.ops'.
+by image width / height where a function says "normalised". `transform_points` and `project_points` are the torch
+twins of `datagen.format.geometry` (same names, same `(points, R, t[, K])` order, same broadcasting). Box conversions
+and GIoU are torchvision.ops'.
 """
 
 from __future__ import annotations
@@ -29,15 +31,15 @@ def matrix_to_rot6d(rotation: Tensor) -> Tensor:
     return torch.cat([rotation[..., :, 0], rotation[..., :, 1]], dim=-1)
 
 
-def transform_points(points: Tensor, rotation: Tensor, translation: Tensor | None = None) -> Tensor:
-    """`R @ x + t` for points (..., P, 3), rotations (..., 3, 3), translations (..., 3)."""
-    out = points @ rotation.transpose(-1, -2)
-    return out if translation is None else out + translation.unsqueeze(-2)
+def transform_points(points: Tensor, R: Tensor | None, t: Tensor | None = None) -> Tensor:
+    """`R @ x + t` for points (..., P, 3), R (..., 3, 3), t (..., 3); R None is the identity, t None is zero."""
+    out = points if R is None else points @ R.transpose(-1, -2)
+    return out if t is None else out + t.unsqueeze(-2)
 
 
-def project_points(points_cam: Tensor, camera: Tensor) -> Tensor:
-    """Pixel coordinates (..., P, 2) of camera-frame points (..., P, 3) under intrinsics (..., 3, 3)."""
-    uvw = points_cam @ camera.transpose(-1, -2)
+def project_points(points: Tensor, R: Tensor | None, t: Tensor | None, K: Tensor) -> Tensor:
+    """Pixel coordinates (..., P, 2) of object-frame points (..., P, 3) posed by R, t (None: camera-frame points)."""
+    uvw = transform_points(points, R, t) @ K.transpose(-1, -2)
     return uvw[..., :2] / uvw[..., 2:3]
 
 
@@ -58,7 +60,7 @@ def translation_from_centroid(centroid: Tensor, depth: Tensor, camera: Tensor, i
 
 def centroid_from_translation(translation: Tensor, camera: Tensor, image_size: Tensor) -> tuple[Tensor, Tensor]:
     """The inverse of translation_from_centroid: (normalised centroid (..., 2), depth (..., 1))."""
-    uv = project_points(translation.unsqueeze(-2), camera).squeeze(-2)
+    uv = project_points(translation.unsqueeze(-2), None, None, camera).squeeze(-2)
     return uv / image_size.flip(-1).to(uv.dtype), translation[..., 2:3]
 
 
