@@ -16,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.format.camera import Camera
 from datagen.format.shards import ShardWriter, init_dataset
 from datagen.objects import load_bop_models
 from datagen.render import Renderer
-from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
+from datagen.scene import SceneConfig, camera_trajectory, sample_scene
 from datagen.sequence import render_sequence, sequence_rng
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "ycbv" / "models_bop_textured"
@@ -87,7 +88,7 @@ def main() -> None:
 
     objects = load_bop_models(args.models_dir, OBJ_IDS)
     config = SceneConfig(objects_per_scene=(len(OBJ_IDS), len(OBJ_IDS)))
-    camera = CameraConfig()
+    camera = Camera()
     with Renderer(camera.width, camera.height, backend=args.backend) as renderer, tempfile.TemporaryDirectory() as tmp:
         result = run(objects, config, camera, renderer, args.frames, args.sequence_length, Path(tmp))
     bare_ms, labeled_ms = float(np.median(result["bare"][3:])), float(np.median(result["labeled"][3:]))

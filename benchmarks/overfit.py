@@ -13,8 +13,9 @@ import json
 import time
 from pathlib import Path
 
-from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
-from datagen.scene import CameraConfig, SceneConfig
+from datagen.format.camera import Camera
+from datagen.generate import GeneratorConfig, generate_dataset
+from datagen.scene import SceneConfig
 from yolopose.config import builtin_config, load_train_config
 from yolopose.train.logger import read_metrics
 from yolopose.train.trainer import train
@@ -33,7 +34,7 @@ def make_data(out: Path, models: Path, obj_ids: list[int], sequences: int, frame
             num_sequences=sequences,
             frames_per_sequence=frames,
             sequences_per_shard=sequences,
-            camera=scale_camera(CameraConfig(), 160, 120),
+            camera=Camera().scaled(160, 120),
             scene=SceneConfig(objects_per_scene=(len(obj_ids), len(obj_ids)), distractors_per_scene=(0, 1)),
         )
         generate_dataset(config, data, progress=False)

@@ -19,14 +19,14 @@ from pydantic import ValidationError
 
 from datagen import cli_bop
 from datagen.bop import BopFormatError
+from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetError
 from datagen.format.shards import DatasetError, completed_shards
 from datagen.format.summary import dataset_summary, format_summary
 from datagen.format.verify import verify_dataset
-from datagen.generate import GenerationError, GeneratorConfig, generate_dataset, scale_camera
+from datagen.generate import GenerationError, GeneratorConfig, generate_dataset
 from datagen.preview import write_contact_sheet
 from datagen.render import RenderBackendError
-from datagen.scene import CameraConfig
 
 EXIT_USAGE = 2
 # The errors that bad input raises; anything else is a bug and keeps its traceback.
@@ -151,8 +151,8 @@ def generator_config(args: argparse.Namespace) -> GeneratorConfig:
              "min_visib_fract", "image_encoding", "jpeg_quality", "with_depth", "with_masks", "backend")  # fmt: skip
     values.update({name: getattr(args, name) for name in flags if getattr(args, name) is not None})
     if args.width is not None or args.height is not None:
-        camera = CameraConfig.model_validate(values.get("camera", {}))
-        camera = scale_camera(camera, args.width or camera.width, args.height or camera.height)
+        camera = Camera.model_validate(values.get("camera", {}))
+        camera = camera.scaled(args.width or camera.width, args.height or camera.height)
         values["camera"] = camera.model_dump()
     return GeneratorConfig.model_validate(values)
 

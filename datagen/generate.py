@@ -22,11 +22,12 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from tqdm import tqdm
 
+from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetError
 from datagen.format.shards import Frame, ShardRecord, ShardWriter, completed_shards, init_dataset
 from datagen.objects import ObjectSet, load_object_set
 from datagen.render import Renderer
-from datagen.scene import CameraConfig, SceneConfig
+from datagen.scene import SceneConfig
 from datagen.sequence import render_sequence
 
 # A shard is the unit of loss on a kill and of work per job; beyond this it is too coarse to resume cheaply.
@@ -53,7 +54,7 @@ class GeneratorConfig(BaseModel):
     sequences_per_shard: int = Field(10, gt=0, description="default: 500 frames per shard")
     seed: int = Field(0, ge=0)
     scene: SceneConfig = Field(default_factory=SceneConfig)
-    camera: CameraConfig = Field(default_factory=CameraConfig)
+    camera: Camera = Field(default_factory=Camera)
     min_visib_fract: float = Field(0.1, ge=0.0, le=1.0)
     image_encoding: Literal["jpeg", "png"] = "jpeg"
     jpeg_quality: int = Field(90, ge=1, le=100)
@@ -101,16 +102,6 @@ class GeneratorConfig(BaseModel):
 
     def shard_frames(self, shard_index: int) -> int:
         return len(self.shard_scene_ids(shard_index)) * self.frames_per_sequence
-
-
-def scale_camera(camera: CameraConfig, width: int, height: int) -> CameraConfig:
-    """The same camera at another resolution: intrinsics scaled with the image, so the field of view is kept."""
-    sx, sy = width / camera.width, height / camera.height
-    values = camera.model_dump()
-    values.update(
-        width=width, height=height, fx=camera.fx * sx, fy=camera.fy * sy, cx=camera.cx * sx, cy=camera.cy * sy
-    )
-    return CameraConfig.model_validate(values)
 
 
 def check_shard_range(config: GeneratorConfig, shard_range: range | None) -> range:

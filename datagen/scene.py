@@ -108,23 +108,6 @@ class SceneConfig(BaseModel):
         return self
 
 
-class CameraConfig(BaseModel):
-    """Pinhole intrinsics and image size; the defaults are YCB-V's UW camera."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    width: int = Field(640, gt=0, le=8192)
-    height: int = Field(480, gt=0, le=8192)
-    fx: float = Field(1066.778, gt=0)
-    fy: float = Field(1067.487, gt=0)
-    cx: float = 312.9869
-    cy: float = 241.3109
-
-    @property
-    def K(self) -> np.ndarray:  # noqa: N802 (the standard name)
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64)
-
-
 @dataclass(frozen=True)
 class PlacedObject:
     """A labeled object instance: its obj_id and 4x4 world-from-object pose."""

@@ -11,11 +11,12 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from datagen.format.camera import Camera
 from datagen.format.shards import Frame
 from datagen.labels import compute_labels
 from datagen.objects import ObjectSet
 from datagen.render import Renderer
-from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
+from datagen.scene import SceneConfig, camera_trajectory, sample_scene
 
 
 def sequence_rng(seed: int, scene_id: int) -> np.random.Generator:
@@ -26,7 +27,7 @@ def sequence_rng(seed: int, scene_id: int) -> np.random.Generator:
 def render_sequence(
     objects: ObjectSet,
     scene_config: SceneConfig,
-    camera: CameraConfig,
+    camera: Camera,
     renderer: Renderer,
     seed: int,
     scene_id: int,

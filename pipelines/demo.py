@@ -13,8 +13,8 @@ import argparse
 import time
 from pathlib import Path
 
-from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
-from datagen.scene import CameraConfig
+from datagen.format.camera import Camera
+from datagen.generate import GeneratorConfig, generate_dataset
 from yolopose.config import builtin_config, load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
 from yolopose.predict import predict_path
@@ -30,7 +30,7 @@ def generate(out: Path, seed: int, sequences: int, frames: int, obj_ids: list[in
         frames_per_sequence=frames,
         sequences_per_shard=sequences,
         seed=seed,
-        camera=scale_camera(CameraConfig(), 160, 120),
+        camera=Camera().scaled(160, 120),
     )
     generate_dataset(config, out, progress=False)  # resumes: a rerun skips finished shards
     return out

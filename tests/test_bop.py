@@ -12,7 +12,7 @@ from datagen.bop import BopFormatError, export_bop, import_bop, load_scene_gt, r
 from datagen.cli import main as datagen_main
 from datagen.format.geometry import project_points
 from datagen.format.shards import DatasetError, DatasetReader, completed_shards
-from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
+from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.objects import load_bop_models
 
 FRAME_OBJ_IDS = [1, 6, 14, 19, 20]  # the objects in YCB-V test frame 48/1
@@ -121,7 +121,7 @@ def generated(ycbv_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -
         with_depth=True,
         with_masks=True,
     )
-    config = config.model_copy(update={"camera": scale_camera(config.camera, 160, 120)})
+    config = config.model_copy(update={"camera": config.camera.scaled(160, 120)})
     out = tmp_path_factory.mktemp("generated") / "ds"
     generate_dataset(config, out, progress=False)
     return out

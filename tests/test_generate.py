@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetError
 from datagen.format.shards import INSTANCE_FIELDS, DatasetError, DatasetReader, completed_shards
-from datagen.generate import GeneratorConfig, check_shard_range, generate_dataset, scale_camera
-from datagen.scene import CameraConfig
+from datagen.generate import GeneratorConfig, check_shard_range, generate_dataset
 
-SMALL_CAMERA = scale_camera(CameraConfig(), 160, 120)
+SMALL_CAMERA = Camera().scaled(160, 120)
 
 
 def tiny_config(**overrides) -> GeneratorConfig:
@@ -94,13 +94,6 @@ def test_objects_source_is_stored_in_a_resumable_form(tmp_path: Path, monkeypatc
     assert tiny_config(objects=None).objects == "builtin"
     monkeypatch.chdir(tmp_path)
     assert tiny_config(objects="models").objects == str(tmp_path / "models")
-
-
-def test_scale_camera_keeps_the_field_of_view():
-    camera = CameraConfig()
-    small = scale_camera(camera, camera.width // 4, camera.height // 4)
-    assert small.fx / small.width == pytest.approx(camera.fx / camera.width)
-    assert small.cy / small.height == pytest.approx(camera.cy / camera.height)
 
 
 def test_shard_range_must_lie_inside_the_plan():

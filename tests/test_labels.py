@@ -9,11 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
+from datagen.format.camera import Camera
 from datagen.format.geometry import project_points
 from datagen.labels import bbox_from_mask, bbox_from_points, pose_in_camera
 from datagen.objects import load_bop_models
 from datagen.render import Renderer
-from datagen.scene import CameraConfig, SceneConfig
+from datagen.scene import SceneConfig
 from datagen.sequence import render_sequence
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
@@ -32,7 +33,7 @@ def renderer():
 
 
 def sequence(objects, renderer, seed, scene_id=0, n_frames=2, **kwargs):
-    return list(render_sequence(objects, CONFIG, CameraConfig(), renderer, seed, scene_id, n_frames, **kwargs))
+    return list(render_sequence(objects, CONFIG, Camera(), renderer, seed, scene_id, n_frames, **kwargs))
 
 
 def test_project_points_matches_opencv():
@@ -40,7 +41,7 @@ def test_project_points_matches_opencv():
     points = rng.uniform(-0.1, 0.1, (20, 3))
     rvec, t = np.array([0.3, -0.2, 0.1]), np.array([0.05, -0.02, 0.9])
     R = cv2.Rodrigues(rvec)[0]
-    K = CameraConfig().K
+    K = Camera().K
     expected = cv2.projectPoints(points, rvec, t, K, None)[0][:, 0]
     np.testing.assert_allclose(project_points(points, R, t, K), expected, atol=1e-9)
 
@@ -111,7 +112,7 @@ def test_same_seed_same_sequence_other_seed_differs(objects, renderer):
 
 def test_renderer_size_must_match_camera(objects):
     with Renderer(320, 240) as small, pytest.raises(ValueError, match="renderer is 320x240 but the camera is 640x480"):
-        next(render_sequence(objects, CONFIG, CameraConfig(), small, 0, 0, 1))
+        next(render_sequence(objects, CONFIG, Camera(), small, 0, 0, 1))
 
 
 def frame_digest(frame):
@@ -125,12 +126,13 @@ def test_sequence_is_identical_in_another_process(objects, renderer, ycbv_models
         import hashlib, numpy as np
         from datagen.objects import load_bop_models
         from datagen.render import Renderer
-        from datagen.scene import CameraConfig, SceneConfig
+        from datagen.format.camera import Camera
+        from datagen.scene import SceneConfig
         from datagen.sequence import render_sequence
         objects = load_bop_models({str(ycbv_models_dir)!r}, {OBJ_IDS})
         with Renderer(640, 480) as renderer:
             config = SceneConfig(objects_per_scene=(4, 6))
-            frame = next(render_sequence(objects, config, CameraConfig(), renderer, 3, 4, 2))
+            frame = next(render_sequence(objects, config, Camera(), renderer, 3, 4, 2))
         parts = [frame.image.tobytes()] + [np.ascontiguousarray(getattr(frame.labels, n)).tobytes() for n in ("R", "t")]
         print(hashlib.sha256(b"".join(parts)).hexdigest())
         """

@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
+from datagen.format.camera import Camera
 from datagen.format.geometry import project_points
 from datagen.format.objects import box_corners
 from datagen.labels import compute_labels
 from datagen.objects import load_bop_models
 from datagen.render import RenderBackendError, Renderer
-from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
+from datagen.scene import SceneConfig, camera_trajectory, sample_scene
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
 
@@ -33,7 +34,7 @@ def renderer():
 @pytest.fixture(scope="module")
 def rendered(objects, renderer):
     """Three frames of two scenes: (scene, world_from_cam, K, RenderOutput, labels)."""
-    config, camera = SceneConfig(objects_per_scene=(5, 6), distractors_per_scene=(2, 3)), CameraConfig()
+    config, camera = SceneConfig(objects_per_scene=(5, 6), distractors_per_scene=(2, 3)), Camera()
     frames = []
     for seed in (0, 1):
         rng = np.random.default_rng(seed)
@@ -144,7 +145,7 @@ def test_second_backend_in_one_process_is_a_clear_error(renderer):
 
 def test_render_before_set_scene_is_an_error():
     with Renderer(64, 48) as fresh, pytest.raises(RuntimeError, match="set_scene"):
-        fresh.render(np.eye(4), CameraConfig().K)
+        fresh.render(np.eye(4), Camera().K)
 
 
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="libosmesa6 is not installed")
@@ -155,9 +156,10 @@ def test_osmesa_backend_renders(ycbv_models_dir):
         import numpy as np
         from datagen.objects import load_bop_models
         from datagen.render import Renderer, OSMESA_RECREATE_EVERY
-        from datagen.scene import CameraConfig, SceneConfig, camera_trajectory, sample_scene
+        from datagen.format.camera import Camera
+        from datagen.scene import SceneConfig, camera_trajectory, sample_scene
         objects = load_bop_models({str(ycbv_models_dir)!r}, [2, 5])
-        camera, config = CameraConfig(width=160, height=120, fx=266.7, fy=266.9, cx=78.2, cy=60.3), SceneConfig()
+        camera, config = Camera(width=160, height=120, fx=266.7, fy=266.9, cx=78.2, cy=60.3), SceneConfig()
         rng = np.random.default_rng(0)
         scene = sample_scene(objects, config, rng)
         with Renderer(160, 120, backend="osmesa") as renderer:

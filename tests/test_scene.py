@@ -8,7 +8,6 @@ from pydantic import ValidationError
 
 from datagen.objects import load_bop_models
 from datagen.scene import (
-    CameraConfig,
     SceneConfig,
     SceneConfigError,
     camera_trajectory,
@@ -133,15 +132,6 @@ def test_camera_trajectory_respects_the_config(scenes):
 def test_scene_config_validation(kwargs, message):
     with pytest.raises(ValidationError, match=message):
         SceneConfig(**kwargs)
-
-
-def test_camera_config_defaults_and_validation():
-    K = CameraConfig().K
-    np.testing.assert_allclose(K, [[1066.778, 0, 312.9869], [0, 1067.487, 241.3109], [0, 0, 1]])
-    with pytest.raises(ValidationError, match="greater than 0"):
-        CameraConfig(width=0)
-    with pytest.raises(ValidationError, match="greater than 0"):
-        CameraConfig(fx=-1.0)
 
 
 def test_polygon_separation():

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
-from datagen.scene import CameraConfig
+from datagen.format.camera import Camera
+from datagen.generate import GeneratorConfig, generate_dataset
 from yolopose.config import builtin_config, load_train_config
 from yolopose.train.logger import read_metrics
 from yolopose.train.trainer import LAST, train
@@ -47,7 +47,7 @@ def make_dataset(out_dir: Path, sequences: int = 2, frames: int = 4) -> Path:
         frames_per_sequence=frames,
         sequences_per_shard=1,
         obj_ids=[1, 2, 3],
-        camera=scale_camera(CameraConfig(), 128, 96),
+        camera=Camera().scaled(128, 96),
     )
     generate_dataset(config, out_dir, progress=False)
     return out_dir
