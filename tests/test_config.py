@@ -47,6 +47,12 @@ def test_overrides_parse_yaml_values_and_reach_nested_fields():
     assert config.run.amp is False and str(config.val.data.sources[0].path) == "/val"
 
 
+def test_model_keypoints_is_the_only_keypoint_setting():
+    config = load_train_config(SMALL, ["model.keypoints=bb8", "val.data.sources=[{path: /val}]"])
+    assert config.model.keypoints == "bb8" and config.model.num_keypoints == 8
+    assert "keypoints" not in config.data.model_dump() and "keypoints" not in config.val.data.model_dump()
+
+
 def test_config_round_trips_through_json():
     config = load_train_config(SMALL, ["optim.lr=3e-4"])
     assert TrainConfig.model_validate_json(config.model_dump_json()) == config
@@ -59,7 +65,13 @@ def test_config_round_trips_through_json():
         (["optim.learning_rate=1"], "optim.learning_rate: Extra inputs are not permitted"),
         (["model.backbone=vgg"], "model.backbone: Input should be 'resnet18'"),
         (["schedule.lr_drop_epochs=[5, 3]"], "schedule.lr_drop_epochs: lr_drop_epochs must be positive, ascending"),
-        (["model.keypoints=bb8"], "model.keypoints='bb8' differs from data.keypoints='ibb32'"),
+        (["model.keypoints=bb32"], "model.keypoints: Input should be 'ibb32', 'bb8' or 'fps8'"),
+        (["data.keypoints=bb8"], "data: keypoints is no longer a data setting: set model.keypoints"),
+        (["val.data.keypoints=ibb32"], "val.data: keypoints is no longer a data setting: set model.keypoints"),
+        (
+            ["loss.symmetric_obj_ids=[13]"],
+            "loss: symmetric_obj_ids is no longer a loss setting: the object set decides",
+        ),
         (["loader.batch_size=many"], "loader.batch_size: Input should be a valid integer"),
         (["optim.lr"], "override 'optim.lr' is not of the form dotted.key=value"),
         (["optim.lr.x=1"], "optim.lr is a value, not a section"),

@@ -176,8 +176,8 @@ def test_resize_updates_K_consistently(datasets):
 
 @pytest.mark.parametrize("representation", ["bb8", "fps8"])
 def test_other_keypoint_representations_are_projected(datasets, representation):
-    config = config_for(datasets["a"], keypoints=representation, augment=GEOMETRIC_ONLY)
-    dataset = PoseDataset(config.sources[0], config)
+    config = config_for(datasets["a"], augment=GEOMETRIC_ONLY)
+    dataset = PoseDataset(config.sources[0], config, representation)
     for _, target in all_instances(dataset, rng_seed=3):
         assert target["keypoints"].shape[1] == 8
         _check_projection(target, dataset.objects, representation)
@@ -373,16 +373,18 @@ def test_config_validation():
         DataConfig(sources=[SourceConfig(path="x", weight=0.0)])
     with pytest.raises(ValidationError):
         DataConfig(sources=[SourceConfig(path="x")], keypoints="bb32")
+    with pytest.raises(ValidationError, match="set model.keypoints"):
+        DataConfig(sources=[SourceConfig(path="x")], keypoints="ibb32")
     with pytest.raises(ValidationError):
         DataConfig(sources=[SourceConfig(path="x")], input_size=(0, 640))
 
 
 def test_generated_shards_project_consistently(tmp_path):
     # The generator's stored keypoints, R, t and K agree with each other through resize and augmentation.
-    from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
-    from datagen.scene import CameraConfig
+    from datagen.format.camera import Camera
+    from datagen.generate import GeneratorConfig, generate_dataset
 
-    camera = scale_camera(CameraConfig(), 160, 120)
+    camera = Camera().scaled(160, 120)
     generator = GeneratorConfig(obj_ids=[1, 2, 5], num_sequences=1, frames_per_sequence=2, seed=3, camera=camera)
     generate_dataset(generator, tmp_path / "gen", progress=False)
     config = config_for(tmp_path / "gen", input_size=(240, 320), augment=GEOMETRIC_ONLY)

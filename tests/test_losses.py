@@ -1,5 +1,8 @@
 """PoseCriterion: paper defaults, zero at perfect predictions, empty images, normalisation, symmetric objects."""
 
+import dataclasses
+
+import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
@@ -65,7 +68,10 @@ def test_defaults_are_the_papers():
     config = LossConfig()
     assert (config.no_object_weight, config.giou_weight, config.l1_weight) == (0.1, 2.0, 10.0)
     assert (config.keypoint_l1_weight, config.cross_ratio_weight, config.pose_weight) == (1.0, 10.0, 0.05)
-    assert config.symmetric_obj_ids == (13, 16, 19, 20, 21)
+    # Symmetry is the object set's (PoseCNN's 13, 16, 19, 20, 21 by default), not a loss setting.
+    assert PoseCriterion(config, box_object_meta((1, 13, 16, 19, 20, 21))).symmetric.tolist() == [False] + [True] * 5
+    with pytest.raises(ValidationError, match="the object set decides symmetry"):
+        LossConfig(symmetric_obj_ids=(13, 16, 19, 20, 21))
     with pytest.raises(ValidationError, match="pose_weight"):
         LossConfig(pose_weight=-0.1)
     with pytest.raises(ValidationError, match="Extra inputs"):
@@ -132,7 +138,8 @@ def test_symmetric_objects_use_sloss(meta):
     turn = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # a box turned 180 degrees about its z axis looks the same
     outputs["pred_R"][0, 0] = targets[0]["R"][0] @ turn
     with_sloss = PoseCriterion(LossConfig(), meta)(outputs, targets)["loss_rot"]
-    with_ploss = PoseCriterion(LossConfig(symmetric_obj_ids=()), meta)(outputs, targets)["loss_rot"]
+    no_symmetry = dataclasses.replace(meta, symmetric=np.zeros(meta.num_objects, bool))
+    with_ploss = PoseCriterion(LossConfig(), no_symmetry)(outputs, targets)["loss_rot"]
     assert with_sloss.item() < 0.1 * with_ploss.item()
 
 

@@ -1,6 +1,8 @@
 """Object sets: keypoint order and geometry, BOP models loading, built-in stand-ins, clear errors."""
 
+import dataclasses
 import json
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -11,11 +13,16 @@ from datagen.format.objects import (
     BOX_EDGES,
     IBB_CROSS_RATIO,
     IBB_EDGE_POINTS,
+    KEYPOINT_LAYOUTS,
     N_MODEL_POINTS,
+    OBJECT_ARRAYS,
+    KeypointRepresentation,
     ObjectSetError,
+    ObjectSetMeta,
     box_corners,
     farthest_point_sampling,
     ibb_keypoints,
+    keypoint_layout,
 )
 from datagen.objects import load_bop_models, load_object_set
 from datagen.standins import STANDINS_JSON
@@ -142,3 +149,40 @@ def test_unknown_object_ids_are_named(ycbv_models_dir):
         load_bop_models(ycbv_models_dir, [1, 22, 40])
     with pytest.raises(ObjectSetError, match=r"\[30\]"):
         load_object_set("builtin", [30])
+
+
+def test_one_table_of_keypoint_representations(ycbv_models_dir):
+    assert set(KEYPOINT_LAYOUTS) == set(get_args(KeypointRepresentation))
+    meta = load_bop_models(ycbv_models_dir, [3, 5]).meta()
+    for name, layout in KEYPOINT_LAYOUTS.items():
+        assert meta.keypoints(name).shape == (2, layout.count, 3)
+        assert layout.edge_lines.size == 0 or layout.edge_lines.max() < layout.count
+    assert [n for n, layout in KEYPOINT_LAYOUTS.items() if layout.has_ibb_edges] == ["ibb32"]
+    np.testing.assert_array_equal(KEYPOINT_LAYOUTS["ibb32"].edge_lines, IBB_EDGE_POINTS)
+    np.testing.assert_array_equal(KEYPOINT_LAYOUTS["bb8"].edge_lines, BOX_EDGES)
+    with pytest.raises(ObjectSetError, match=r"unknown keypoint representation 'bb32'; choose one of \['bb8'"):
+        keypoint_layout("bb32")
+
+
+def test_object_meta_array_form_round_trips_and_checks_shapes(ycbv_models_dir):
+    meta = load_bop_models(ycbv_models_dir, [3, 5]).meta()
+    arrays = meta.to_arrays()
+    assert list(arrays) == list(OBJECT_ARRAYS)
+    assert {f.name for f in dataclasses.fields(ObjectSetMeta)} == {*OBJECT_ARRAYS, "names", "models_info"}
+    for name, (dtype, per_object) in OBJECT_ARRAYS.items():
+        assert arrays[name].dtype == dtype and arrays[name].shape == (2, *per_object)
+    back = ObjectSetMeta.from_arrays(arrays, list(meta.names), meta.models_info)
+    assert back.names == meta.names and back.models_info == meta.models_info and back.shape_problems() == []
+    for name in OBJECT_ARRAYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(meta, name), err_msg=name)
+    broken = dataclasses.replace(meta, keypoints_fps=meta.keypoints_fps[:, :5], names=meta.names[:1])
+    assert broken.shape_problems() == [
+        "keypoints_fps must have shape (2, 8, 3), got (2, 5, 3)",
+        "names has 1 entries for 2 objects",
+    ]
+    with pytest.raises(ObjectSetError, match="keypoints_fps must have shape"):
+        broken.to_arrays()
+    unsorted = dataclasses.replace(meta, obj_ids=meta.obj_ids[::-1].copy())
+    assert unsorted.shape_problems() == ["obj_ids [5, 3] must be a non-empty ascending list"]
+    with pytest.raises(ObjectSetError, match=r"lacks the arrays \['model_points'\]"):
+        ObjectSetMeta.from_arrays({k: v for k, v in arrays.items() if k != "model_points"}, meta.names, {})

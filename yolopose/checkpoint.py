@@ -7,7 +7,6 @@ does not break when a class is renamed.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import random
 from pathlib import Path
@@ -17,14 +16,12 @@ import numpy as np
 import torch
 
 from datagen.format.atomic import open_atomic
-from datagen.format.objects import ObjectSetMeta
+from datagen.format.objects import OBJECT_ARRAYS, ObjectSetMeta
 from yolopose.config import TrainConfig, config_from_json
 from yolopose.model.detector import YOLOPose, build_model
 
 CHECKPOINT_FORMAT = "yolopose-checkpoint"
 CHECKPOINT_VERSION = 1
-# The array fields of ObjectSetMeta (names and models_info are stored as a list and a JSON string).
-_META_ARRAYS = tuple(f.name for f in dataclasses.fields(ObjectSetMeta) if f.name not in ("names", "models_info"))
 
 
 class CheckpointError(ValueError):
@@ -56,16 +53,19 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 def meta_to_state(meta: ObjectSetMeta) -> dict:
-    """The object set as tensors and strings, so evaluate / predict / export need no shards to rebuild the model."""
-    state: dict[str, Any] = {name: torch.from_numpy(np.ascontiguousarray(getattr(meta, name))) for name in _META_ARRAYS}
+    """The object set as tensors and strings, so evaluate / predict / export need no shards to rebuild the model.
+
+    The arrays are ObjectSetMeta.to_arrays() (OBJECT_ARRAYS); names a list, models_info a JSON string.
+    """
+    state: dict[str, Any] = {name: torch.from_numpy(array) for name, array in meta.to_arrays().items()}
     state["names"] = list(meta.names)
     state["models_info"] = json.dumps(meta.models_info)
     return state
 
 
 def meta_from_state(state: dict) -> ObjectSetMeta:
-    arrays = {name: state[name].numpy() for name in _META_ARRAYS}
-    return ObjectSetMeta(names=tuple(state["names"]), models_info=json.loads(state["models_info"]), **arrays)
+    arrays = {name: state[name].numpy() for name in OBJECT_ARRAYS if name in state}
+    return ObjectSetMeta.from_arrays(arrays, state["names"], json.loads(state["models_info"]), "checkpoint meta")
 
 
 def capture_rng_state() -> dict:

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from yolopose.data.dataset import DataConfig
 from yolopose.model.detector import ModelConfig
@@ -83,7 +83,7 @@ class RunConfig(_Strict):
 
 
 class TrainConfig(_Strict):
-    """The whole run; `model.keypoints` must equal `data.keypoints` (one representation end to end)."""
+    """The whole run; `model.keypoints` is the one keypoint representation (model, loaders, loss, predict)."""
 
     model: ModelConfig = Field(default_factory=ModelConfig)
     pretrained: str | None = Field(None, description="DETR COCO or torchvision ResNet checkpoint for a fresh run")
@@ -94,16 +94,6 @@ class TrainConfig(_Strict):
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     run: RunConfig = Field(default_factory=RunConfig)
-
-    @model_validator(mode="after")
-    def _one_keypoint_representation(self) -> TrainConfig:
-        if self.model.keypoints != self.data.keypoints:
-            raise ValueError(
-                f"model.keypoints={self.model.keypoints!r} differs from data.keypoints={self.data.keypoints!r}"
-            )
-        if self.val is not None and self.val.data.keypoints != self.data.keypoints:
-            raise ValueError(f"val.data.keypoints={self.val.data.keypoints!r} differs from data.keypoints")
-        return self
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -2,8 +2,9 @@
 
 Overlays follow the paper's figures: ground truth (shards only) in green, predictions in blue. Each object is drawn
 as the contour (convex hull) of its model points projected with the pose, plus its 3D box: for a prediction the box
-edges run through the predicted 2D keypoints (IBB-32: the 4 collinear points of every edge; BB-8: the corners), for
-the ground truth through the projected corners. The model sees the image resized to its input size; detections and
+edges run through the predicted 2D keypoints (IBB-32: the 4 collinear points of every edge; BB-8: the corners; FPS-8:
+points only, they lie on no edge), for the ground truth through the projected corners. The representation is the
+checkpoint's `model.keypoints`. The model sees the image resized to its input size; detections and
 drawings are in the pixels of the original image.
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,9 +21,10 @@ import numpy as np
 import torch
 
 from datagen.format.atomic import write_bytes_atomic
+from datagen.format.camera import Camera
 from datagen.format.codecs import decode_image
 from datagen.format.geometry import all_in_front, project_points
-from datagen.format.objects import BOX_EDGES, IBB_EDGE_POINTS, ObjectSetMeta
+from datagen.format.objects import KEYPOINT_LAYOUTS, KeypointRepresentation, ObjectSetMeta
 from datagen.format.shards import MANIFEST_NAME, DatasetReader, FrameLabels
 from yolopose.checkpoint import load_trained_model
 from yolopose.data.augment import resize_affine, warp_image
@@ -61,23 +63,33 @@ def _polyline(canvas: np.ndarray, points: np.ndarray, scale: float, colour: tupl
 
 
 def draw_object(
-    canvas: np.ndarray, scale: float, contour_px: np.ndarray | None, box_px: np.ndarray, colour: tuple
+    canvas: np.ndarray,
+    scale: float,
+    contour_px: np.ndarray | None,
+    box_px: np.ndarray,
+    keypoints: KeypointRepresentation,
+    colour: tuple,
 ) -> None:
-    """Contour of the projected model points and the 3D box through 2D keypoints (32: IBB edges, 8: corners)."""
+    """Contour of the projected model points and the 3D box through the 2D keypoints of representation `keypoints`."""
     if contour_px is not None:
         hull = cv2.convexHull(contour_px.astype(np.float32)).reshape(-1, 2)
         _polyline(canvas, hull, scale, colour, closed=True, width=2)
-    edges = IBB_EDGE_POINTS if len(box_px) == 32 else BOX_EDGES if len(box_px) == 8 else ()
-    for edge in edges:
+    for edge in KEYPOINT_LAYOUTS[keypoints].edge_lines:
         _polyline(canvas, box_px[edge], scale, colour, closed=False, width=1)
     for point in np.round((box_px + 0.5) * scale - 0.5).astype(int):
         cv2.circle(canvas, (int(point[0]), int(point[1])), 2, colour, -1, cv2.LINE_AA)
 
 
 def draw_overlay(
-    image: np.ndarray, K: np.ndarray, meta: ObjectSetMeta, detections: ImageDetections, labels: FrameLabels | None
+    image: np.ndarray,
+    K: np.ndarray,
+    meta: ObjectSetMeta,
+    detections: ImageDetections,
+    labels: FrameLabels | None,
+    keypoints: KeypointRepresentation,
 ) -> np.ndarray:
-    """The image (RGB) with ground truth in green and detections in blue, upscaled if small."""
+    """The image (RGB) with ground truth in green and detections (`keypoints` representation) in blue, upscaled if
+    small."""
     scale = max(1, int(np.ceil(MIN_OVERLAY_HEIGHT / image.shape[0])))
     canvas = cv2.resize(image, (image.shape[1] * scale, image.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
     canvas = np.ascontiguousarray(canvas)
@@ -85,11 +97,12 @@ def draw_overlay(
         for c, R, t in zip(meta.class_index(labels.obj_id), labels.R, labels.t, strict=True):
             corners = project_drawable(meta.keypoints_bb[c], R, t, K)
             if corners is not None:
-                draw_object(canvas, scale, project_drawable(meta.model_points[c], R, t, K), corners, GT_COLOUR)
+                contour = project_drawable(meta.model_points[c], R, t, K)
+                draw_object(canvas, scale, contour, corners, "bb8", GT_COLOUR)
     classes = meta.class_index(detections.obj_id)
     for k, c in enumerate(classes):
         contour = project_drawable(meta.model_points[c], detections.R[k], detections.t[k], K)
-        draw_object(canvas, scale, contour, detections.keypoints_2d[k], PRED_COLOUR)
+        draw_object(canvas, scale, contour, detections.keypoints_2d[k], keypoints, PRED_COLOUR)
         x, y = (np.asarray(detections.bbox[k][:2]) * scale).astype(int)
         label = f"{meta.names[c]} {detections.score[k]:.2f}"
         cv2.putText(canvas, label, (int(x), max(int(y) - 4, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, PRED_COLOUR, 1,
@@ -149,12 +162,16 @@ def shard_inputs(reader: DatasetReader, max_frames: int | None) -> Iterator[Inpu
         yield InputImage(f"{scene_id:06d}_{im_id:06d}", image, K, scene_id, im_id, labels)
 
 
-def file_inputs(paths: list[Path], K: np.ndarray) -> Iterator[InputImage]:
+def file_inputs(paths: list[Path], intrinsics: Sequence[float]) -> Iterator[InputImage]:
+    """The image files with the camera of `--camera FX FY CX CY` at each image's own size."""
+    fx, fy, cx, cy = check_intrinsics(intrinsics)
     for im_id, path in enumerate(paths):
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             raise ValueError(f"{path} cannot be read as an image")
-        yield InputImage(path.stem, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), K, 0, im_id, None)
+        height, width = image.shape[:2]
+        camera = Camera.validated(dict(fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height), f"{path} --camera")
+        yield InputImage(path.stem, cv2.cvtColor(image, cv2.COLOR_BGR2RGB), camera.K, 0, im_id, None)
 
 
 def image_files(path: Path) -> list[Path]:
@@ -168,11 +185,12 @@ def image_files(path: Path) -> list[Path]:
     return files
 
 
-def camera_matrix(camera: list[float] | tuple[float, ...]) -> np.ndarray:
-    fx, fy, cx, cy = (float(v) for v in camera)
+def check_intrinsics(intrinsics: Sequence[float]) -> tuple[float, float, float, float]:
+    """`--camera FX FY CX CY` as floats, checked before anything is written (the size comes from each image)."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
     if fx <= 0 or fy <= 0:
         raise ValueError(f"--camera focal lengths must be positive, got fx={fx}, fy={fy}")
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return fx, fy, cx, cy
 
 
 def predict_path(
@@ -202,7 +220,8 @@ def predict_path(
         files = image_files(input_path)
         if camera is None:
             raise ValueError("image files carry no intrinsics: pass --camera FX FY CX CY")
-        inputs = file_inputs(files, camera_matrix(camera))
+        check_intrinsics(camera)
+        inputs = file_inputs(files, camera)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     count = 0
@@ -210,7 +229,7 @@ def predict_path(
         det = predict_image(model, item, tuple(config.data.input_size), torch_device, score_threshold)
         record = detections_json(det, meta, item.name, item.K)
         write_bytes_atomic(out_dir / f"{item.name}.json", (json.dumps(record, indent=1) + "\n").encode())
-        overlay = draw_overlay(item.image, item.K, meta, det, item.labels)
+        overlay = draw_overlay(item.image, item.K, meta, det, item.labels, config.model.keypoints)
         ok, png = cv2.imencode(".png", cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR))
         if not ok:
             raise RuntimeError(f"PNG encoding of the overlay of {item.name} failed")

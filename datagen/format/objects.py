@@ -7,9 +7,10 @@ table are defined here exactly once. Meshes and their loading live in `datagen.o
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -49,6 +50,40 @@ BOX_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a
 # Per edge, the indices into IBB-32 of its four collinear points A, B, C, D = corner, 1/3, 2/3, corner.
 IBB_EDGE_POINTS = np.array([(a, 8 + 2 * e, 9 + 2 * e, b) for e, (a, b) in enumerate(BOX_EDGES)], dtype=np.int32)
 IBB_CROSS_RATIO = 4.0 / 3.0
+N_IBB_KEYPOINTS = 8 + 2 * len(BOX_EDGES)  # 32
+
+# The 2D keypoint representations a model can predict; model.keypoints of the training config picks one for the
+# model, the loader, the loss and predict alike (it is stored with the checkpoint).
+KeypointRepresentation = Literal["ibb32", "bb8", "fps8"]
+DEFAULT_KEYPOINTS: KeypointRepresentation = "ibb32"  # the paper's
+SHARD_KEYPOINTS: KeypointRepresentation = "ibb32"  # what FrameLabels.keypoints_2d holds
+
+
+@dataclass(frozen=True)
+class KeypointLayout:
+    """What a keypoint representation is: its point count and which of its points lie on one box edge."""
+
+    count: int
+    # Polylines (rows of keypoint indices) along the 3D box edges, for drawing; none for FPS points.
+    edge_lines: np.ndarray
+    # IBB-32: every box edge holds 4 collinear points A, B, C, D (IBB_EDGE_POINTS), so the cross-ratio loss applies.
+    has_ibb_edges: bool
+
+
+KEYPOINT_LAYOUTS: dict[str, KeypointLayout] = {
+    "ibb32": KeypointLayout(N_IBB_KEYPOINTS, IBB_EDGE_POINTS, has_ibb_edges=True),
+    "bb8": KeypointLayout(8, BOX_EDGES, has_ibb_edges=False),
+    "fps8": KeypointLayout(N_FPS_KEYPOINTS, np.zeros((0, 2), np.int32), has_ibb_edges=False),
+}
+
+
+def keypoint_layout(representation: str) -> KeypointLayout:
+    """The layout of 'ibb32', 'bb8' or 'fps8'; raises ObjectSetError naming the choices for anything else."""
+    if representation not in KEYPOINT_LAYOUTS:
+        raise ObjectSetError(
+            f"unknown keypoint representation {representation!r}; choose one of {sorted(KEYPOINT_LAYOUTS)}"
+        )
+    return KEYPOINT_LAYOUTS[representation]
 
 
 class ObjectSetError(ValueError):
@@ -83,6 +118,21 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: np.ndarray | None
     return points[chosen]
 
 
+# The array fields of ObjectSetMeta, each (dtype, shape per object) (the leading axis is the object), in their stored
+# order; `names` (one string per object) and `models_info` (a JSON dict) are its other fields. Shards (schema.py),
+# verify and checkpoints store and check exactly these, through to_arrays / from_arrays / shape_problems.
+OBJECT_ARRAYS: dict[str, tuple[type, tuple[int, ...]]] = {
+    "obj_ids": (np.int32, ()),
+    "diameters": (np.float32, ()),  # metres
+    "symmetric": (np.bool_, ()),  # ADD-S and SLoss; decided when the set is loaded (symmetric_ids)
+    "bbox_min": (np.float32, (3,)),
+    "bbox_size": (np.float32, (3,)),
+    "keypoints_ibb": (np.float32, (N_IBB_KEYPOINTS, 3)),
+    "keypoints_fps": (np.float32, (N_FPS_KEYPOINTS, 3)),
+    "model_points": (np.float32, (N_MODEL_POINTS, 3)),
+}
+
+
 @dataclass(frozen=True)
 class ObjectSetMeta:
     """The array form of an object set: what shards store and what the model, losses and metrics read.
@@ -105,6 +155,39 @@ class ObjectSetMeta:
     def num_objects(self) -> int:
         return len(self.obj_ids)
 
+    def shape_problems(self) -> list[str]:
+        """Why this set cannot be stored (empty or unsorted ids, array shapes off OBJECT_ARRAYS, a name count)."""
+        ids = np.asarray(self.obj_ids)
+        problems = []
+        if ids.ndim != 1 or len(ids) == 0 or np.any(np.diff(ids) <= 0):
+            problems.append(f"obj_ids {ids.tolist()} must be a non-empty ascending list")
+        count = ids.size
+        for name, (_, per_object) in OBJECT_ARRAYS.items():
+            shape, expected = np.shape(getattr(self, name)), (count, *per_object)
+            if shape != expected:
+                problems.append(f"{name} must have shape {expected}, got {shape}")
+        if len(self.names) != count:
+            problems.append(f"names has {len(self.names)} entries for {count} objects")
+        return problems
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The array fields in their stored dtypes (OBJECT_ARRAYS); raises ObjectSetError if shape_problems."""
+        problems = self.shape_problems()
+        if problems:
+            raise ObjectSetError(f"ObjectSetMeta: {'; '.join(problems)}")
+        return {name: np.ascontiguousarray(getattr(self, name), dtype) for name, (dtype, _) in OBJECT_ARRAYS.items()}
+
+    @classmethod
+    def from_arrays(
+        cls, arrays: Mapping[str, np.ndarray], names: Sequence[str], models_info: dict, where: str = "object set"
+    ) -> ObjectSetMeta:
+        """The inverse of to_arrays (arrays cast to the OBJECT_ARRAYS dtypes); shapes are checked by the caller."""
+        missing = [name for name in OBJECT_ARRAYS if name not in arrays]
+        if missing:
+            raise ObjectSetError(f"{where} lacks the arrays {missing}")
+        values = {name: np.asarray(arrays[name]).astype(dtype) for name, (dtype, _) in OBJECT_ARRAYS.items()}
+        return cls(names=tuple(str(n) for n in names), models_info=dict(models_info), **values)
+
     @property
     def keypoints_bb(self) -> np.ndarray:
         return self.keypoints_ibb[:, :8]
@@ -121,10 +204,9 @@ class ObjectSetMeta:
         return index
 
     def keypoints(self, representation: str) -> np.ndarray:
-        """3D keypoints (O, K, 3) of a representation: 'ibb32', 'bb8' or 'fps8'."""
+        """3D keypoints (O, K, 3) of a representation: 'ibb32', 'bb8' or 'fps8' (KEYPOINT_LAYOUTS)."""
+        keypoint_layout(representation)
         table = {"ibb32": self.keypoints_ibb, "bb8": self.keypoints_bb, "fps8": self.keypoints_fps}
-        if representation not in table:
-            raise ObjectSetError(f"unknown keypoint representation {representation!r}; choose one of {sorted(table)}")
         return table[representation]
 
 

@@ -14,7 +14,6 @@ import numpy as np
 from tqdm import tqdm
 
 from datagen.format.codecs import IMAGE_ENCODINGS, CodecError, decode_image, decode_png16
-from datagen.format.objects import N_FPS_KEYPOINTS, N_MODEL_POINTS
 from datagen.format.shards import (
     INSTANCE_FIELDS,
     DatasetError,
@@ -104,22 +103,9 @@ def _object_ids(shard: h5py.File, problems: list[str]) -> list[int] | None:
     except DatasetError as err:
         problems.append(str(err))
         return None
-    count = meta.num_objects
-    expected = {
-        "names": (len(meta.names),),
-        "diameters": (count,),
-        "symmetric": (count,),
-        "bbox_min": (count, 3),
-        "bbox_size": (count, 3),
-        "keypoints_ibb": (count, 32, 3),
-        "keypoints_fps": (count, N_FPS_KEYPOINTS, 3),
-        "model_points": (count, N_MODEL_POINTS, 3),
-    }
-    bad = [f"{n} {np.shape(getattr(meta, n))}" for n, shape in expected.items() if np.shape(getattr(meta, n)) != shape]
-    if meta.obj_ids.ndim != 1 or count == 0 or np.any(np.diff(meta.obj_ids) <= 0) or len(meta.names) != count:
-        bad.insert(0, f"obj_ids {meta.obj_ids.tolist()} (must be non-empty, ascending, one name each)")
+    bad = meta.shape_problems()
     if bad:
-        problems.append(f"object set of {count} objects has wrong shapes: {', '.join(bad)}")
+        problems.append(f"object set of {meta.num_objects} objects has wrong shapes: {'; '.join(bad)}")
         return None
     return meta.obj_ids.tolist()
 

@@ -12,7 +12,7 @@ model:
   dim_feedforward: 2048
   dropout: 0.1
   num_queries: 20
-  keypoints: ibb32
+  keypoints: ibb32         # ibb32 | bb8 | fps8: the one keypoint setting (data, loss, predict follow it)
   variant: base
 pretrained: null
 loss:
@@ -26,7 +26,6 @@ data:
     - path: data/synthetic    # ... mixed with synthetic frames
       weight: 1.0
   input_size: [480, 640]
-  keypoints: ibb32
   min_visib_fract: 0.1
 val:
   data:
@@ -34,7 +33,6 @@ val:
       - path: data/ycbv_test
         max_frames: 2000
     input_size: [480, 640]
-    keypoints: ibb32
   score_threshold: 0.5
 loader:
   batch_size: 32   # global: 4 per GPU on 8 GPUs

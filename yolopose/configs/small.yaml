@@ -13,7 +13,7 @@ model:
   dropout: 0.0
   num_queries: 20
   head_layers: 3
-  keypoints: ibb32
+  keypoints: ibb32         # ibb32 | bb8 | fps8: the one keypoint setting (data, loss, predict follow it)
   variant: base
   rotest_hidden_dim: 128
   rotest_layers: 3
@@ -22,7 +22,6 @@ data:
   sources:
     - path: data/small
   input_size: [96, 128]
-  keypoints: ibb32
   augment:
     enabled: false
 loader:

@@ -11,16 +11,16 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from datagen.format.codecs import decode_image
 from datagen.format.geometry import project_points
-from datagen.format.objects import ObjectSetMeta
+from datagen.format.objects import DEFAULT_KEYPOINTS, SHARD_KEYPOINTS, KeypointRepresentation, ObjectSetMeta
 from datagen.format.shards import DatasetReader, FrameLabels
 from yolopose.data.augment import (
     AugmentConfig,
@@ -52,17 +52,24 @@ class SourceConfig(BaseModel):
 
 
 class DataConfig(BaseModel):
-    """Everything that determines what the loader serves, except execution (batch size, workers, rank, seed)."""
+    """What the loader serves, except execution (batch size, workers, rank, seed) and the keypoint representation,
+    which is the model's (`model.keypoints` of the TrainConfig, passed to build_loader)."""
 
     model_config = ConfigDict(extra="forbid")
 
     sources: list[SourceConfig] = Field(min_length=1)
     input_size: tuple[int, int] = (480, 640)  # model input (H, W)
-    keypoints: Literal["ibb32", "bb8", "fps8"] = "ibb32"
     min_visib_fract: float = Field(0.0, ge=0.0, le=1.0)
     min_box_size: float = Field(0.0, ge=0.0, description="minimum visible box width and height, model input px")
     epoch_length: int | None = Field(None, ge=1, description="draws per training epoch; None: all selected frames")
     augment: AugmentConfig = AugmentConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _keypoints_are_the_models(cls, values: object) -> object:
+        if isinstance(values, dict) and "keypoints" in values:
+            raise ValueError("keypoints is no longer a data setting: set model.keypoints (the loader uses the model's)")
+        return values
 
     @field_validator("input_size")
     @classmethod
@@ -111,13 +118,16 @@ class PoseDataset(Dataset):
     `dataset[i]` serves frame i without augmentation; `load(i, rng)` augments with `rng` when augmentation is on.
     """
 
-    def __init__(self, source: SourceConfig, config: DataConfig) -> None:
+    def __init__(
+        self, source: SourceConfig, config: DataConfig, keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS
+    ) -> None:
         self.source = source
         self.config = config
+        self.keypoints = keypoints
         self.reader = DatasetReader(source.path)
         self.objects: ObjectSetMeta = self.reader.objects
         self.frames = select_frames(np.asarray(self.reader.scene_ids), source)
-        self._keypoints_3d = self.objects.keypoints(config.keypoints).astype(np.float64)
+        self._keypoints_3d = self.objects.keypoints(keypoints).astype(np.float64)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -165,7 +175,7 @@ class PoseDataset(Dataset):
         R = np.asarray(labels.R, np.float64)[keep]
         t = np.asarray(labels.t, np.float64)[keep]
         classes = self.objects.class_index(obj_id)
-        if self.config.keypoints == "ibb32":
+        if self.keypoints == SHARD_KEYPOINTS:  # stored projected: only the affine to apply
             keypoints = affine.points(np.asarray(labels.keypoints_2d, np.float64)[keep])
         else:
             keypoints = project_points(self._keypoints_3d[classes], R, t, K)
@@ -327,15 +337,22 @@ def collate(
     return default_collate([image for image, _ in batch]), default_collate([t["K"] for t in targets]), targets
 
 
-def build_dataset(config: DataConfig, *, seed: int = 0, train: bool = True) -> MixedDataset:
-    """All sources of `config` as one MixedDataset (augmenting only for training)."""
-    return MixedDataset([PoseDataset(s, config) for s in config.sources], seed=seed, augment=train)
+def build_dataset(
+    config: DataConfig,
+    *,
+    keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
+    seed: int = 0,
+    train: bool = True,
+) -> MixedDataset:
+    """All sources of `config` as one MixedDataset with `keypoints` targets (augmenting only for training)."""
+    return MixedDataset([PoseDataset(s, config, keypoints) for s in config.sources], seed=seed, augment=train)
 
 
 def build_loader(
     config: DataConfig,
     *,
     batch_size: int,
+    keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
     workers: int = 0,
     seed: int = 0,
     rank: int = 0,
@@ -347,9 +364,10 @@ def build_loader(
 
     Training: weighted mixing with augmentation, `config.epoch_length` draws per epoch over all ranks, last partial
     batch dropped. Evaluation (`train=False`): every selected frame once, in order, unaugmented.
-    `dataset` replaces `build_dataset(config, seed=seed, train=train)` (e.g. sources read by another reader).
+    `keypoints` is the model's representation (TrainConfig.model.keypoints). `dataset` replaces
+    `build_dataset(config, keypoints=keypoints, seed=seed, train=train)` (e.g. sources read by another reader).
     """
-    dataset = build_dataset(config, seed=seed, train=train) if dataset is None else dataset
+    dataset = build_dataset(config, keypoints=keypoints, seed=seed, train=train) if dataset is None else dataset
     if train:
         length = config.epoch_length or len(dataset)
         weights = [s.weight for s in config.sources]

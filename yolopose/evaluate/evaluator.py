@@ -98,11 +98,10 @@ def _with_time(det: ImageDetections, time_s: float) -> ImageDetections:
 
 
 def evaluation_data_config(train_data: DataConfig, data_dir: str | Path, max_frames: int | None = None) -> DataConfig:
-    """One dataset directory at the training input size and keypoints, every instance kept, no augmentation."""
+    """One dataset directory at the training input size, every instance kept, no augmentation."""
     return DataConfig(
         sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames)],
         input_size=train_data.input_size,
-        keypoints=train_data.keypoints,
         augment={"enabled": False},
     )
 
@@ -148,7 +147,7 @@ def evaluation_loader(
     config: TrainConfig, data_dir: str | Path, batch_size: int, workers: int, max_frames: int | None = None
 ) -> DataLoader:
     data = evaluation_data_config(config.data, data_dir, max_frames)
-    return build_loader(data, batch_size=batch_size, workers=workers, train=False)
+    return build_loader(data, keypoints=config.model.keypoints, batch_size=batch_size, workers=workers, train=False)
 
 
 def amp_dtype_of(config: TrainConfig) -> torch.dtype | None:

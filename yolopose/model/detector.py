@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
 from torchvision.ops import box_convert
 
-from datagen.format.objects import ObjectSetMeta
+from datagen.format.objects import DEFAULT_KEYPOINTS, KeypointRepresentation, ObjectSetMeta, keypoint_layout
 from yolopose.detections import ImageDetections
 from yolopose.model.backbone import build_backbone
 from yolopose.model.geometry import translation_from_centroid
@@ -29,7 +29,6 @@ from yolopose.model.transformer import Transformer
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-NUM_KEYPOINTS: dict[str, int] = {"ibb32": 32, "bb8": 8, "fps8": 8}
 
 
 class ModelConfig(BaseModel):
@@ -50,7 +49,8 @@ class ModelConfig(BaseModel):
     num_queries: int = Field(20, ge=1)
     head_layers: int = Field(3, ge=1)
     with_pose_heads: bool = True  # False: plain DETR (class + box), for comparisons
-    keypoints: Literal["ibb32", "bb8", "fps8"] = "ibb32"
+    # The one keypoint setting of a run: the loader, the loss and predict take it from here.
+    keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS
     variant: Literal["base", "A", "B", "C"] = "base"
     rotest_hidden_dim: int = Field(1024, gt=0)
     rotest_layers: int = Field(6, ge=1)
@@ -68,7 +68,7 @@ class ModelConfig(BaseModel):
 
     @property
     def num_keypoints(self) -> int:
-        return NUM_KEYPOINTS[self.keypoints]
+        return keypoint_layout(self.keypoints).count
 
 
 class YOLOPose(nn.Module):

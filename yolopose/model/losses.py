@@ -9,15 +9,21 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
 from torchvision.ops import box_convert, generalized_box_iou_loss
 
-from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS, POSECNN_SYMMETRIC_IDS, ObjectSetMeta
+from datagen.format.objects import (
+    DEFAULT_KEYPOINTS,
+    IBB_CROSS_RATIO,
+    IBB_EDGE_POINTS,
+    KeypointRepresentation,
+    ObjectSetMeta,
+    keypoint_layout,
+)
 from yolopose.model.geometry import squared_cross_ratio, transform_points
 from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
@@ -38,9 +44,18 @@ class LossConfig(BaseModel):
     keypoint_l1_weight: float = Field(1.0, ge=0.0)  # gamma
     cross_ratio_weight: float = Field(10.0, ge=0.0)  # delta; applies to IBB-32 keypoints only
     pose_weight: float = Field(0.05, ge=0.0)  # lambda_pose, on rotation + translation
-    symmetric_obj_ids: tuple[int, ...] = POSECNN_SYMMETRIC_IDS  # SLoss for these, PLoss for the others
     aux_loss: bool = True
     matcher: MatcherConfig = MatcherConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _symmetry_is_the_object_sets(cls, values: object) -> object:
+        if isinstance(values, dict) and "symmetric_obj_ids" in values:
+            raise ValueError(
+                "symmetric_obj_ids is no longer a loss setting: the object set decides symmetry when the shards are "
+                "generated / imported (symmetric_ids, default PoseCNN's 13, 16, 19, 20, 21; ObjectSetMeta.symmetric)"
+            )
+        return values
 
 
 def point_matching_loss(pred_R: Tensor, gt_R: Tensor, points: Tensor) -> Tensor:
@@ -79,18 +94,20 @@ class PoseCriterion(nn.Module):
     total with the weights in `self.weights` (kp: lambda_kp * gamma / delta; rot, trans: lambda_pose).
     """
 
-    def __init__(self, config: LossConfig, meta: ObjectSetMeta, keypoints: str = "ibb32") -> None:
+    def __init__(
+        self, config: LossConfig, meta: ObjectSetMeta, keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS
+    ) -> None:
         super().__init__()
         self.config = config
         self.num_classes = meta.num_objects
         self.matcher = HungarianMatcher(config.matcher)
-        self.use_cross_ratio = keypoints == "ibb32" and config.cross_ratio_weight > 0
+        self.use_cross_ratio = keypoint_layout(keypoints).has_ibb_edges and config.cross_ratio_weight > 0
         class_weights = torch.ones(self.num_classes + 1)
         class_weights[-1] = config.no_object_weight
         self.register_buffer("class_weights", class_weights, persistent=False)
         self.register_buffer("model_points", torch.as_tensor(meta.model_points, dtype=torch.float32), persistent=False)
-        symmetric = np.isin(meta.obj_ids, np.asarray(config.symmetric_obj_ids, dtype=np.int64))
-        self.register_buffer("symmetric", torch.as_tensor(symmetric), persistent=False)
+        # SLoss for the objects the object set marks symmetric (the same set ADD(-S) uses), PLoss for the others.
+        self.register_buffer("symmetric", torch.as_tensor(meta.symmetric, dtype=torch.bool), persistent=False)
         self.register_buffer("edge_points", torch.as_tensor(IBB_EDGE_POINTS, dtype=torch.int64), persistent=False)
         kp, pose = config.keypoint_weight, config.pose_weight
         self.weights = {
@@ -189,7 +206,9 @@ class PoseCriterion(nn.Module):
         return max(count.item(), 1.0)
 
 
-def build_criterion(config: LossConfig, meta: ObjectSetMeta, keypoints: str = "ibb32") -> PoseCriterion:
+def build_criterion(
+    config: LossConfig, meta: ObjectSetMeta, keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS
+) -> PoseCriterion:
     return PoseCriterion(config, meta, keypoints)
 
 

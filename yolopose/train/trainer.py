@@ -218,6 +218,7 @@ class Trainer:
         config = self.config
         loader = build_loader(
             config.data,
+            keypoints=config.model.keypoints,
             batch_size=config.loader.batch_size // self.env.world_size,
             workers=config.loader.workers,
             seed=config.run.seed,
@@ -238,6 +239,7 @@ class Trainer:
             return None
         loader = build_loader(
             self.config.val.data,
+            keypoints=self.config.model.keypoints,
             batch_size=self.config.loader.batch_size // self.env.world_size,
             workers=self.config.loader.workers,
             rank=self.env.rank,

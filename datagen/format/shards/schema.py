@@ -12,7 +12,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from datagen.format.objects import IBB_EDGE_POINTS, N_FPS_KEYPOINTS, N_MODEL_POINTS, ObjectSetMeta
+from datagen.format.objects import IBB_EDGE_POINTS, OBJECT_ARRAYS, ObjectSetMeta
 
 SHARD_FORMAT = "yolopose-shard"
 SHARD_FORMAT_VERSION = 1
@@ -59,18 +59,8 @@ SHARD_ATTRS: tuple[str, ...] = (
     "image_encoding",
     "created_with",
 )
-OBJECT_FIELDS: tuple[str, ...] = (
-    "obj_ids",
-    "names",
-    "diameters",
-    "symmetric",
-    "bbox_min",
-    "bbox_size",
-    "keypoints_ibb",
-    "keypoints_fps",
-    "model_points",
-    "ibb_edge_points",
-)
+# The datasets of a shard's objects/ group: ObjectSetMeta's arrays, its names, and the IBB-32 edge table.
+OBJECT_FIELDS: tuple[str, ...] = (*OBJECT_ARRAYS, "names", "ibb_edge_points")
 
 
 class DatasetError(ValueError):
@@ -190,27 +180,11 @@ def create_bytes_dataset(group: h5py.Group, name: str) -> h5py.Dataset:
 
 def write_object_meta(h5_group: h5py.Group, meta: ObjectSetMeta) -> None:
     """Write an ObjectSetMeta into `h5_group` (a shard's `objects/` group); datasets as in docs/shard-format.md."""
-    ids = np.asarray(meta.obj_ids)
-    if ids.ndim != 1 or len(ids) == 0 or np.any(np.diff(ids) <= 0):
-        raise DatasetError(f"object ids must be a non-empty ascending list, got {ids.tolist()}")
-    count = len(ids)
-    arrays = {
-        "obj_ids": (meta.obj_ids, np.int32, (count,)),
-        "diameters": (meta.diameters, np.float32, (count,)),
-        "symmetric": (meta.symmetric, bool, (count,)),
-        "bbox_min": (meta.bbox_min, np.float32, (count, 3)),
-        "bbox_size": (meta.bbox_size, np.float32, (count, 3)),
-        "keypoints_ibb": (meta.keypoints_ibb, np.float32, (count, 32, 3)),
-        "keypoints_fps": (meta.keypoints_fps, np.float32, (count, N_FPS_KEYPOINTS, 3)),
-        "model_points": (meta.model_points, np.float32, (count, N_MODEL_POINTS, 3)),
-    }
-    for name, (values, dtype, expected) in arrays.items():
-        array = np.asarray(values, dtype)
-        if array.shape != expected:
-            raise DatasetError(f"ObjectSetMeta.{name} must have shape {expected}, got {array.shape}")
+    problems = meta.shape_problems()
+    if problems:
+        raise DatasetError(f"ObjectSetMeta: {'; '.join(problems)}")
+    for name, array in meta.to_arrays().items():
         create_dataset(h5_group, name, array)
-    if len(meta.names) != count:
-        raise DatasetError(f"ObjectSetMeta.names has {len(meta.names)} entries for {count} objects")
     create_dataset(h5_group, "names", np.array(meta.names, dtype=h5py.string_dtype("utf-8")))
     create_dataset(h5_group, "ibb_edge_points", IBB_EDGE_POINTS.astype(np.int32))
     models_info = json_normalised(meta.models_info, "ObjectSetMeta.models_info")
@@ -230,15 +204,5 @@ def read_object_meta(h5_group: h5py.Group) -> ObjectSetMeta:
         models_info = json.loads(group.attrs["models_info"])
     except json.JSONDecodeError as err:
         raise DatasetError(f"{where} attribute models_info is not JSON: {err}") from None
-    return ObjectSetMeta(
-        obj_ids=group["obj_ids"][()].astype(np.int32),
-        names=tuple(group["names"].asstr()[()].tolist()),
-        diameters=group["diameters"][()].astype(np.float32),
-        symmetric=group["symmetric"][()].astype(bool),
-        bbox_min=group["bbox_min"][()].astype(np.float32),
-        bbox_size=group["bbox_size"][()].astype(np.float32),
-        keypoints_ibb=group["keypoints_ibb"][()].astype(np.float32),
-        keypoints_fps=group["keypoints_fps"][()].astype(np.float32),
-        model_points=group["model_points"][()].astype(np.float32),
-        models_info=models_info,
-    )
+    arrays = {name: group[name][()] for name in OBJECT_ARRAYS}
+    return ObjectSetMeta.from_arrays(arrays, group["names"].asstr()[()].tolist(), models_info, where)
