@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from datagen.format.camera import Camera
 from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
@@ -27,7 +28,7 @@ from yolopose.data.augment import AugmentConfig
 from yolopose.data.dataset import DataConfig, MixedDataset, PoseDataset, SourceConfig, build_loader
 
 HW = (480, 640)
-K = np.array([[1066.8, 0.0, 312.99], [0.0, 1067.5, 241.31], [0.0, 0.0, 1.0]])  # YCB-V's camera
+K = Camera().K  # YCB-V's camera
 
 
 def make_objects(count: int = 5) -> ObjectSetMeta:

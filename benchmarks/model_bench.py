@@ -21,6 +21,7 @@ import torch
 import trimesh
 from torch.utils.flop_counter import FlopCounterMode
 
+from datagen.format.camera import Camera
 from datagen.format.objects import POSECNN_SYMMETRIC_IDS, ObjectSetMeta
 from datagen.objects import ObjectSet, make_object_model
 from yolopose.model.detector import ModelConfig, YOLOPose, build_model
@@ -49,7 +50,7 @@ def timed(fn: Callable[[], object], device: torch.device) -> tuple[object, float
 
 
 def camera(batch: int, device: torch.device) -> torch.Tensor:
-    K = torch.tensor([[1066.8, 0.0, 313.0], [0.0, 1067.5, 241.3], [0.0, 0.0, 1.0]], device=device)  # YCB-V's
+    K = torch.as_tensor(Camera().K, dtype=torch.float32, device=device)  # YCB-V's
     return K.expand(batch, 3, 3)
 
 

@@ -1,11 +1,12 @@
 """TrainConfig: the shipped YAML files, dotted overrides, and one-line errors that name the field."""
 
+import json
 import subprocess
 import sys
 
 import pytest
 
-from yolopose.config import ConfigError, TrainConfig, builtin_config, load_train_config
+from yolopose.config import ConfigError, TrainConfig, builtin_config, config_from_json, load_train_config
 
 PAPER = builtin_config("paper")
 SMALL = builtin_config("small")
@@ -119,3 +120,14 @@ def test_cli_bad_config_is_one_line_exit_2_and_writes_nothing(tmp_path):
     assert result.stderr.startswith("yolopose: error: ") and "optim.lr" in result.stderr
     assert "Traceback" not in result.stderr
     assert not run_dir.exists()
+
+
+def test_checkpoint_configs_of_the_former_layout_still_load():
+    config = load_train_config(SMALL, ["val.data.sources=[{path: /val}]"])
+    old = json.loads(config.model_dump_json())
+    old["data"]["keypoints"] = old["val"]["data"]["keypoints"] = "ibb32"
+    old["loss"]["symmetric_obj_ids"] = [13, 16, 19, 20, 21]
+    assert config_from_json(json.dumps(old)) == config
+    old["loss"]["symmetric_obj_ids"] = [13]
+    with pytest.raises(ConfigError, match="checkpoint config: loss: symmetric_obj_ids is no longer a loss setting"):
+        config_from_json(json.dumps(old))

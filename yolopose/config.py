@@ -7,12 +7,15 @@ error is a single line that names the file and the field.
 
 from __future__ import annotations
 
+import copy
+import json
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from datagen.format.objects import POSECNN_SYMMETRIC_IDS
 from yolopose.data.dataset import DataConfig
 from yolopose.model.detector import ModelConfig
 from yolopose.model.losses import LossConfig
@@ -200,11 +203,32 @@ def validate_train_config(tree: dict, source: str = "config") -> TrainConfig:
 
 
 def config_from_json(text: str) -> TrainConfig:
-    """The config stored in a checkpoint (a JSON string)."""
+    """The config stored in a checkpoint (a JSON string); checkpoints of earlier versions are upgraded."""
     try:
-        return TrainConfig.model_validate_json(text)
+        tree = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"checkpoint config: not JSON ({_first_line(err)})") from None
+    try:
+        return TrainConfig.model_validate(upgrade_stored_config(tree) if isinstance(tree, dict) else tree)
     except ValidationError as err:
         raise ConfigError(format_validation_error(err, "checkpoint config")) from None
+
+
+def upgrade_stored_config(tree: dict) -> dict:
+    """A checkpoint's config without the settings that moved, where dropping them changes nothing.
+
+    `data.keypoints` / `val.data.keypoints` always equalled `model.keypoints` (a validator kept them equal), and a
+    `loss.symmetric_obj_ids` of PoseCNN's set is what object sets decide by default. Another symmetric set stays, so
+    the one-line error says where symmetry is decided now.
+    """
+    tree = copy.deepcopy(tree)
+    for section in (tree.get("data"), (tree.get("val") or {}).get("data")):
+        if isinstance(section, dict):
+            section.pop("keypoints", None)
+    loss = tree.get("loss")
+    if isinstance(loss, dict) and tuple(loss.get("symmetric_obj_ids", ())) == POSECNN_SYMMETRIC_IDS:
+        del loss["symmetric_obj_ids"]
+    return tree
 
 
 def _short(value: Any, limit: int = 60) -> str:

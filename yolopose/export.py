@@ -17,6 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from datagen.format.atomic import open_atomic
+from datagen.format.camera import Camera
 from yolopose.checkpoint import load_trained_model
 
 OUTPUT_NAMES = ("logits", "boxes", "keypoints", "R", "t", "centroid", "depth")
@@ -60,12 +61,12 @@ def export_onnx(model: nn.Module, path: str | Path, input_hw: tuple[int, int], o
 
 
 def example_inputs(input_hw: tuple[int, int], batch: int = 1, seed: int = 0) -> tuple[Tensor, Tensor]:
-    """Random images and a plausible camera (YCB-V's focal length scaled to the input) for tracing and checks."""
+    """Random images and a plausible camera (YCB-V's, scaled to the input size) for tracing and checks."""
     generator = torch.Generator().manual_seed(seed)
     h, w = input_hw
     images = torch.rand(batch, 3, h, w, generator=generator)
-    f = 1066.8 * w / 640.0
-    K = torch.tensor([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]]).expand(batch, 3, 3).contiguous()
+    camera = torch.as_tensor(Camera().scaled(w, h).K, dtype=torch.float32)
+    K = camera.expand(batch, 3, 3).contiguous()
     return images, K
 
 

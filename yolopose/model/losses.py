@@ -53,7 +53,8 @@ class LossConfig(BaseModel):
         if isinstance(values, dict) and "symmetric_obj_ids" in values:
             raise ValueError(
                 "symmetric_obj_ids is no longer a loss setting: the object set decides symmetry when the shards are "
-                "generated / imported (symmetric_ids, default PoseCNN's 13, 16, 19, 20, 21; ObjectSetMeta.symmetric)"
+                "generated / imported (datagen.objects.load_object_set symmetric_ids, default PoseCNN's 13, 16, 19, "
+                "20, 21) and stores it as ObjectSetMeta.symmetric, which the loss and ADD(-S) both read"
             )
         return values
 
