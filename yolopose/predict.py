@@ -88,8 +88,7 @@ def draw_overlay(
     labels: FrameLabels | None,
     keypoints: KeypointRepresentation,
 ) -> np.ndarray:
-    """The image (RGB) with ground truth in green and detections (`keypoints` representation) in blue, upscaled if
-    small."""
+    """The image (RGB), upscaled if small, with ground truth in green and detections (`keypoints`) in blue."""
     scale = max(1, int(np.ceil(MIN_OVERLAY_HEIGHT / image.shape[0])))
     canvas = cv2.resize(image, (image.shape[1] * scale, image.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
     canvas = np.ascontiguousarray(canvas)

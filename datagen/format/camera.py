@@ -62,10 +62,12 @@ class Camera(BaseModel):
             raise CameraError(f"{where}: {field}: {first['msg']} (got {first.get('input')!r})") from None
 
     def scaled(self, width: int, height: int) -> Camera:
-        """The same camera at another resolution: fx, cx scaled by width ratio, fy, cy by height ratio (same field
-        of view). This scales the principal point about the image corner, as the generator always has; it is not the
-        pixel-centre resize of an existing image (yolopose.data.augment.ImageAffine.camera), which differs by
-        0.5 * (scale - 1) px."""
+        """The same camera at another resolution, so the field of view is kept (`datagen generate --width --height`).
+
+        fx, cx are scaled by the width ratio, fy, cy by the height ratio: the principal point scales about the image
+        corner, as the generator always has. Resizing an existing image (yolopose.data.augment.ImageAffine.camera)
+        keeps pixel centres instead and differs from this by 0.5 * (scale - 1) px.
+        """
         sx, sy = width / self.width, height / self.height
         values = dict(width=width, height=height, fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy)
         return self.validated(values, f"camera scaled to {width}x{height}")
