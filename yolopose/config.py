@@ -7,12 +7,15 @@ error is a single line that names the file and the field.
 
 from __future__ import annotations
 
+import copy
+import json
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from datagen.format.objects import POSECNN_SYMMETRIC_IDS
 from yolopose.data.dataset import DataConfig
 from yolopose.model.detector import ModelConfig
 from yolopose.model.losses import LossConfig
@@ -83,7 +86,7 @@ class RunConfig(_Strict):
 
 
 class TrainConfig(_Strict):
-    """The whole run; `model.keypoints` must equal `data.keypoints` (one representation end to end)."""
+    """The whole run; `model.keypoints` is the one keypoint representation (model, loaders, loss, predict)."""
 
     model: ModelConfig = Field(default_factory=ModelConfig)
     pretrained: str | None = Field(None, description="DETR COCO or torchvision ResNet checkpoint for a fresh run")
@@ -94,16 +97,6 @@ class TrainConfig(_Strict):
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     run: RunConfig = Field(default_factory=RunConfig)
-
-    @model_validator(mode="after")
-    def _one_keypoint_representation(self) -> TrainConfig:
-        if self.model.keypoints != self.data.keypoints:
-            raise ValueError(
-                f"model.keypoints={self.model.keypoints!r} differs from data.keypoints={self.data.keypoints!r}"
-            )
-        if self.val is not None and self.val.data.keypoints != self.data.keypoints:
-            raise ValueError(f"val.data.keypoints={self.val.data.keypoints!r} differs from data.keypoints")
-        return self
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -210,11 +203,32 @@ def validate_train_config(tree: dict, source: str = "config") -> TrainConfig:
 
 
 def config_from_json(text: str) -> TrainConfig:
-    """The config stored in a checkpoint (a JSON string)."""
+    """The config stored in a checkpoint (a JSON string); checkpoints of earlier versions are upgraded."""
     try:
-        return TrainConfig.model_validate_json(text)
+        tree = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"checkpoint config: not JSON ({_first_line(err)})") from None
+    try:
+        return TrainConfig.model_validate(upgrade_stored_config(tree) if isinstance(tree, dict) else tree)
     except ValidationError as err:
         raise ConfigError(format_validation_error(err, "checkpoint config")) from None
+
+
+def upgrade_stored_config(tree: dict) -> dict:
+    """A checkpoint's config without the settings that moved, where dropping them changes nothing.
+
+    `data.keypoints` / `val.data.keypoints` always equalled `model.keypoints` (a validator kept them equal), and a
+    `loss.symmetric_obj_ids` of PoseCNN's set is what object sets decide by default. Another symmetric set stays, so
+    the one-line error says where symmetry is decided now.
+    """
+    tree = copy.deepcopy(tree)
+    for section in (tree.get("data"), (tree.get("val") or {}).get("data")):
+        if isinstance(section, dict):
+            section.pop("keypoints", None)
+    loss = tree.get("loss")
+    if isinstance(loss, dict) and tuple(loss.get("symmetric_obj_ids", ())) == POSECNN_SYMMETRIC_IDS:
+        del loss["symmetric_obj_ids"]
+    return tree
 
 
 def _short(value: Any, limit: int = 60) -> str:
