@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.format.atomic import write_bytes_atomic
+from datagen.format.codecs import write_image
 from datagen.format.objects import IBB_EDGE_POINTS, ObjectSetMeta
 from datagen.format.shards import DatasetReader, Frame
 
@@ -80,12 +80,9 @@ def write_contact_sheet(
     if bad:
         raise ValueError(f"frame indices {bad} are outside the dataset's {len(reader)} frames")
     sheet = tile([draw_labels(reader[i], reader.objects) for i in indices], columns)
-    ok, encoded = cv2.imencode(".png", sheet)
-    if not ok:
-        raise ValueError(f"could not encode a {sheet.shape} contact sheet as PNG")
     out_png = Path(out_png)
     try:
-        write_bytes_atomic(out_png, encoded.tobytes())
+        write_image(out_png, cv2.cvtColor(sheet, cv2.COLOR_BGR2RGB))
     except OSError as err:
         raise OSError(f"cannot write contact sheet {out_png}: {err.strerror}") from None
     return out_png

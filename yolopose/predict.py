@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from datagen.format.atomic import write_bytes_atomic
-from datagen.format.codecs import decode_image
+from datagen.format.codecs import decode_image, write_image
 from datagen.format.objects import BOX_EDGES, IBB_EDGE_POINTS, ObjectSetMeta
 from datagen.format.shards import MANIFEST_NAME, DatasetReader, FrameLabels
 from yolopose.checkpoint import load_trained_model
@@ -214,9 +214,6 @@ def predict_path(
         record = detections_json(det, meta, item.name, item.K)
         write_bytes_atomic(out_dir / f"{item.name}.json", (json.dumps(record, indent=1) + "\n").encode())
         overlay = draw_overlay(item.image, item.K, meta, det, item.labels)
-        ok, png = cv2.imencode(".png", cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise RuntimeError(f"PNG encoding of the overlay of {item.name} failed")
-        write_bytes_atomic(out_dir / f"{item.name}.png", png.tobytes())
+        write_image(out_dir / f"{item.name}.png", overlay)
         count += 1
     return count

@@ -2,14 +2,21 @@
 deterministic: the same array always gives the same bytes).
 
 OpenCV works in BGR; every function here takes and returns RGB so that the swap happens in exactly one place.
+`write_image` is the one way the project writes an image file (overlays, contact sheets, BOP masks).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 
+from datagen.format.atomic import write_bytes_atomic
+
 IMAGE_ENCODINGS: tuple[str, ...] = ("jpeg", "png")
+# An image file's suffix decides its encoding.
+IMAGE_SUFFIXES = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}
 # BOP ycbv depth_scale: one stored unit is 0.1 mm, so uint16 covers depths up to 6.5535 m.
 DEPTH_UNITS_PER_METRE = 10_000.0
 MAX_DEPTH_M = np.iinfo(np.uint16).max / DEPTH_UNITS_PER_METRE
@@ -75,6 +82,26 @@ def encode_depth(depth_m: np.ndarray) -> bytes:
 def decode_depth(data: bytes | np.ndarray) -> np.ndarray:
     """Decode a 16-bit depth PNG (0.1 mm units) into an (H, W) float32 depth map in metres."""
     return (decode_png16(data).astype(np.float64) / DEPTH_UNITS_PER_METRE).astype(np.float32)
+
+
+def write_image(path: str | Path, image: np.ndarray, *, quality: int = 90) -> Path:
+    """Write an (H, W, 3) uint8 RGB image, or an (H, W) uint8 single-channel PNG, atomically (temp file + rename).
+
+    The suffix decides the encoding: .png (lossless) or .jpg / .jpeg (RGB only, at `quality`). Returns the path.
+    """
+    path = Path(path)
+    encoding = IMAGE_SUFFIXES.get(path.suffix.lower())
+    if encoding is None:
+        raise CodecError(f"{path}: an image file name must end in one of {list(IMAGE_SUFFIXES)}")
+    image = np.asarray(image)
+    if image.ndim != 2:
+        data = encode_image(image, encoding, quality)
+    elif image.dtype == np.uint8 and encoding == "png":
+        data = _imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    else:
+        raise CodecError(f"{path}: a single-channel image must be uint8 and .png, got {image.dtype}")
+    write_bytes_atomic(path, data)
+    return path
 
 
 def _imencode(extension: str, array: np.ndarray, params: list[int]) -> bytes:
