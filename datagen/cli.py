@@ -12,13 +12,20 @@ import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
-import yaml
 from pydantic import ValidationError
 
 from datagen import cli_bop
 from datagen.bop import BopFormatError
+from datagen.format.cli import (
+    EXIT_BAD_INPUT,
+    OneLineParser,
+    format_validation_error,
+    int_list,
+    load_yaml_mapping,
+    one_line,
+)
 from datagen.format.objects import ObjectSetError
 from datagen.format.shards import DatasetError, completed_shards
 from datagen.format.summary import dataset_summary, format_summary
@@ -28,7 +35,6 @@ from datagen.preview import write_contact_sheet
 from datagen.render import RenderBackendError
 from datagen.scene import CameraConfig
 
-EXIT_USAGE = 2
 # The errors that bad input raises; anything else is a bug and keeps its traceback.
 INPUT_ERRORS = (
     ObjectSetError,
@@ -39,19 +45,6 @@ INPUT_ERRORS = (
     ValueError,
     OSError,
 )
-
-
-class CliError(Exception):
-    """Bad command-line input found by the CLI itself (e.g. an unreadable --config file)."""
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse, but a usage error is the same single `datagen: error: ...` line as every other error."""
-
-    def error(self, message: str) -> NoReturn:
-        command = self.prog.removeprefix("datagen").strip()
-        sys.stderr.write(f"datagen: error: {command + ': ' if command else ''}{message}\n")
-        sys.exit(EXIT_USAGE)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,7 +63,7 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("out", type=Path, metavar="OUT", help="dataset directory (created, or resumed)")
     p.add_argument("--config", type=Path, help="YAML file of GeneratorConfig fields; the flags below override it")
     p.add_argument("--objects", help="'builtin' (stand-ins) or a BOP models directory (models_info.json + plys)")
-    p.add_argument("--obj-ids", type=_int_list, help="comma-separated BOP object ids, e.g. 1,2,5 (default: all)")
+    p.add_argument("--obj-ids", type=int_list, help="comma-separated BOP object ids, e.g. 1,2,5 (default: all)")
     p.add_argument("--sequences", type=int, dest="num_sequences", help="number of sequences (scenes)")
     p.add_argument("--frames-per-sequence", type=int, help="frames rendered along each camera trajectory")
     p.add_argument("--sequences-per-shard", type=int, help="whole sequences per shard file")
@@ -109,15 +102,8 @@ def _add_preview(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="output PNG")
     p.add_argument("--frames", type=int, default=12, help="number of frames, evenly spread (default 12)")
     p.add_argument("--columns", type=int, default=4, help="grid columns (default 4)")
-    p.add_argument("--indices", type=_int_list, help="comma-separated frame indices instead of --frames")
+    p.add_argument("--indices", type=int_list, help="comma-separated frame indices instead of --frames")
     p.set_defaults(func=run_preview)
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def _shard_range(text: str) -> range:
@@ -130,23 +116,9 @@ def _shard_range(text: str) -> range:
         raise argparse.ArgumentTypeError(f"expected START:STOP (e.g. 0:4), got {text!r}") from None
 
 
-def load_yaml_config(path: Path) -> dict[str, Any]:
-    try:
-        values = yaml.safe_load(path.read_text())
-    except OSError as err:
-        raise CliError(f"cannot read config {path}: {err.strerror}") from None
-    except yaml.YAMLError as err:
-        raise CliError(f"config {path} is not valid YAML: {' '.join(str(err).split())}") from None
-    if values is None:
-        return {}
-    if not isinstance(values, dict):
-        raise CliError(f"config {path} must be a mapping of GeneratorConfig fields, got {type(values).__name__}")
-    return values
-
-
 def generator_config(args: argparse.Namespace) -> GeneratorConfig:
     """YAML config (if any), then every flag that was given, validated as one GeneratorConfig."""
-    values = load_yaml_config(args.config) if args.config else {}
+    values = load_yaml_mapping(args.config, "GeneratorConfig fields") if args.config else {}
     flags = ("objects", "obj_ids", "num_sequences", "frames_per_sequence", "sequences_per_shard", "seed",
              "min_visib_fract", "image_encoding", "jpeg_quality", "with_depth", "with_masks", "backend")  # fmt: skip
     values.update({name: getattr(args, name) for name in flags if getattr(args, name) is not None})
@@ -206,29 +178,14 @@ def run_preview(args: argparse.Namespace) -> int:
     return 0
 
 
-def format_validation_error(err: ValidationError) -> str:
-    """A pydantic error as one line: `field.path: message (got value)` for each problem, joined by '; '."""
-    parts = []
-    for problem in err.errors():
-        field = ".".join(str(v) for v in problem["loc"])
-        where = f"{field}: " if field else ""  # model-level checks have no field
-        message = problem["msg"].removeprefix("Value error, ")
-        value = problem.get("input")
-        got = f" (got {value!r})" if isinstance(value, int | float | str) and problem["type"] != "missing" else ""
-        parts.append(f"{where}{message}{got}")
-    return "invalid config: " + "; ".join(parts)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except ValidationError as err:
-        message = format_validation_error(err)
-    except CliError as err:
-        message = str(err)
+        message = format_validation_error(err, "invalid config")
     except INPUT_ERRORS as err:
-        message = " ".join(str(err).split()) or type(err).__name__
+        message = one_line(err)
     except KeyboardInterrupt:
         sys.stderr.write("datagen: interrupted; run the same command again to resume\n")
         return 128 + signal.SIGINT
@@ -236,7 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write("datagen: terminated; run the same command again to resume\n")
         return 128 + signal.SIGTERM
     sys.stderr.write(f"datagen: error: {message}\n")
-    return EXIT_USAGE
+    return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

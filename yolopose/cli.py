@@ -11,8 +11,8 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
 
+from datagen.format.cli import EXIT_BAD_INPUT, OneLineParser, one_line
 from datagen.format.objects import ObjectSetError
 from datagen.format.shards import DatasetError
 from yolopose.checkpoint import CheckpointError
@@ -23,22 +23,13 @@ from yolopose.export import export_checkpoint
 from yolopose.predict import predict_path
 from yolopose.train.trainer import TrainingError, train
 
-EXIT_BAD_INPUT = 2
 EXIT_TRAINING_FAILED = 1
 # What bad input raises in this package and in datagen; anything else is a bug and keeps its traceback.
 INPUT_ERRORS = (ConfigError, CheckpointError, DataError, DatasetError, ObjectSetError, FileNotFoundError, ValueError)
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    """Usage errors as one line like every other bad input (argparse would print the usage block first)."""
-
-    def error(self, message: str) -> NoReturn:
-        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
-        sys.exit(EXIT_BAD_INPUT)
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(prog="yolopose", description="YOLOPose V2: train, evaluate, predict, export.")
+    parser = OneLineParser(prog="yolopose", description="YOLOPose V2: train, evaluate, predict, export.")
     commands = parser.add_subparsers(dest="command", required=True)
 
     train = commands.add_parser("train", help="train (or resume) a run from a YAML config")
@@ -145,16 +136,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except TrainingError as err:
-        print(f"yolopose: error: {_one_line(err)}", file=sys.stderr)
+        print(f"yolopose: error: {one_line(err)}", file=sys.stderr)
         return EXIT_TRAINING_FAILED
     except INPUT_ERRORS as err:
-        print(f"yolopose: error: {_one_line(err)}", file=sys.stderr)
+        print(f"yolopose: error: {one_line(err)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-
-
-def _one_line(err: Exception) -> str:
-    text = str(err).strip()
-    return text.splitlines()[0] if text else type(err).__name__
 
 
 if __name__ == "__main__":

@@ -13,16 +13,13 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from datagen.format.cli import ConfigError, format_validation_error, load_yaml_mapping, one_line
 from yolopose.data.dataset import DataConfig
 from yolopose.model.detector import ModelConfig
 from yolopose.model.losses import LossConfig
 
 # Configs shipped inside the package, so a wheel install has them: `yolopose train small`.
 BUILTIN_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
-
-class ConfigError(ValueError):
-    """A config file or override that cannot be used; the message is one line naming the file and the field."""
 
 
 class _Strict(BaseModel):
@@ -114,7 +111,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as err:
-        raise ConfigError(f"override {text!r}: the value is not valid YAML ({_first_line(err)})") from None
+        raise ConfigError(f"override {text!r}: the value is not valid YAML ({one_line(err)})") from None
     return key.split("."), value
 
 
@@ -148,19 +145,6 @@ def _list_index(node: list, key: str, path: list[str], text: str) -> int:
     return int(key)
 
 
-def format_validation_error(err: ValidationError, source: str) -> str:
-    """The first problem as 'source: field.path: message (got value)', plus how many more there are."""
-    errors = err.errors(include_url=False)
-    first = errors[0]
-    loc = ".".join(str(part) for part in first["loc"]) or "(top level)"
-    message = first["msg"].removeprefix("Value error, ")
-    # A whole section as the input (model-level checks) would only repeat the config: show values only.
-    shown = "input" in first and first["type"] != "missing" and not isinstance(first["input"], dict)
-    got = f" (got {_short(first['input'])})" if shown else ""
-    more = f" [and {len(errors) - 1} more problem(s)]" if len(errors) > 1 else ""
-    return f"{source}: {loc}: {message}{got}{more}"
-
-
 def builtin_config(name: str) -> Path:
     """The path of a config shipped with the package (`yolopose/configs/NAME.yaml`)."""
     return BUILTIN_CONFIG_DIR / f"{name}.yaml"
@@ -178,16 +162,8 @@ def resolve_config_path(path_or_name: str | Path) -> Path:
 
 
 def load_config_tree(path_or_name: str | Path) -> dict:
-    path = resolve_config_path(path_or_name)
-    try:
-        tree = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not valid YAML ({_first_line(err)})") from None
-    if tree is None:
-        return {}
-    if not isinstance(tree, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(tree).__name__}")
-    return tree
+    """The YAML tree of a config file or built-in config name, not validated yet."""
+    return load_yaml_mapping(resolve_config_path(path_or_name), "sections")
 
 
 def load_train_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> TrainConfig:
@@ -215,13 +191,3 @@ def config_from_json(text: str) -> TrainConfig:
         return TrainConfig.model_validate_json(text)
     except ValidationError as err:
         raise ConfigError(format_validation_error(err, "checkpoint config")) from None
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _first_line(err: Exception) -> str:
-    lines = str(err).strip().splitlines()
-    return " ".join(line.strip() for line in lines[:2]) if lines else type(err).__name__
