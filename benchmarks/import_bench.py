@@ -16,7 +16,7 @@ import statistics
 import time
 from pathlib import Path
 
-from datagen.bop import export_bop, import_bop
+from datagen.bop import ImportConfig, export_bop, import_bop
 from datagen.format.shards import completed_shards
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.objects import load_bop_models
@@ -59,17 +59,15 @@ def time_import(
 ) -> tuple[float, int, int]:
     shutil.rmtree(out, ignore_errors=True)
     start = time.perf_counter()
-    summary = import_bop(
-        bop_root,
-        "train_synt",
-        out,
+    config = ImportConfig(
+        dataset_root=bop_root,
+        split="train_synt",
         models_dir=MODELS_DIR,
         obj_ids=obj_ids,
-        workers=workers,
         frames_per_shard=100,
-        progress=False,
         **kwargs,
     )
+    summary = import_bop(config, out, workers=workers, progress=False)
     elapsed = time.perf_counter() - start
     size = sum(r.bytes for r in completed_shards(out).values())
     return elapsed, summary.frames, size

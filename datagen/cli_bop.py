@@ -1,11 +1,16 @@
-"""`datagen import-bop` and `datagen export-bop`: parse, validate, call datagen.bop (datagen.cli prints errors)."""
+"""`datagen import-bop` and `datagen export-bop`: parse, validate, call datagen.bop (datagen.cli prints errors).
+
+The import flags are the fields of `ImportConfig` (dest = field name; defaults and help come from the config), so
+the options are spelled once: a flag that is not given leaves the config's default.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from datagen.bop import export_bop, import_bop
+from datagen.bop import ImportConfig, export_bop, import_bop
+from datagen.format.cli import field_help, int_list
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,26 +21,24 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _add_import(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import-bop", help="import a BOP split (real or synthetic) into shards (resumes)")
-    p.add_argument("root", type=Path, metavar="BOP_ROOT", help="BOP dataset root, e.g. .../ycbv")
-    p.add_argument("split", metavar="SPLIT", help="split folder under the root: test, train_real, train_pbr, ...")
+
+    def option(*flags: str, dest: str, **kwargs: object) -> None:
+        p.add_argument(*flags, dest=dest, help=field_help(ImportConfig, dest), **kwargs)
+
+    p.add_argument("dataset_root", type=Path, metavar="BOP_ROOT", help=field_help(ImportConfig, "dataset_root"))
+    p.add_argument("split", metavar="SPLIT", help=field_help(ImportConfig, "split"))
     p.add_argument("out", type=Path, metavar="OUT", help="dataset directory (created, or resumed)")
-    p.add_argument("--models", type=Path, dest="models_dir", help="BOP models dir (default ROOT/models, models_eval)")
-    p.add_argument("--obj-ids", type=_int_list, help="only these objects; other instances are dropped (default: all)")
-    p.add_argument("--scene-ids", type=_int_list, help="comma-separated scene ids (default: all, or the lists')")
-    p.add_argument("--im-ids", type=_int_list, help="comma-separated image ids, in every selected scene")
-    p.add_argument("--keyframes", type=Path, dest="keyframes_file", help="YCB-V keyframe.txt (lines 0048/000001)")
-    p.add_argument("--targets", type=Path, dest="targets_file", help="BOP targets JSON, e.g. test_targets_bop19.json")
-    p.add_argument("--frames-per-shard", type=int, default=500, help="frames per shard file (default 500)")
-    p.add_argument(
-        "--encoding",
-        choices=["jpeg", "png"],
-        default="jpeg",
-        dest="image_encoding",
-        help="image encoding in the shards (default jpeg)",
-    )
-    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality 1..100 (default 90)")
-    p.add_argument("--depth", action="store_true", dest="with_depth", help="import depth/ (needs it in every scene)")
-    p.add_argument("--masks", action="store_true", dest="with_masks", help="import mask_visib/ as one label image")
+    option("--models", type=Path, dest="models_dir")
+    option("--obj-ids", type=int_list, dest="obj_ids")
+    option("--scene-ids", type=int_list, dest="scene_ids")
+    option("--im-ids", type=int_list, dest="im_ids")
+    option("--keyframes", type=Path, dest="keyframes_file")
+    option("--targets", type=Path, dest="targets_file")
+    option("--frames-per-shard", type=int, dest="frames_per_shard")
+    option("--encoding", choices=["jpeg", "png"], dest="image_encoding")
+    option("--jpeg-quality", type=int, dest="jpeg_quality")
+    option("--depth", action="store_true", dest="with_depth")
+    option("--masks", action="store_true", dest="with_masks")
     p.add_argument("--workers", type=int, default=1, help="worker processes, one shard each (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_import)
@@ -62,32 +65,14 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_export)
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+def import_config(args: argparse.Namespace) -> ImportConfig:
+    """The ImportConfig of the flags that were given (the others keep the config's defaults)."""
+    given = {name: getattr(args, name) for name in ImportConfig.model_fields if getattr(args, name, None) is not None}
+    return ImportConfig.model_validate(given)
 
 
 def run_import(args: argparse.Namespace) -> int:
-    summary = import_bop(
-        args.root,
-        args.split,
-        args.out,
-        models_dir=args.models_dir,
-        obj_ids=args.obj_ids,
-        scene_ids=args.scene_ids,
-        im_ids=args.im_ids,
-        keyframes_file=args.keyframes_file,
-        targets_file=args.targets_file,
-        frames_per_shard=args.frames_per_shard,
-        workers=args.workers,
-        image_encoding=args.image_encoding,
-        jpeg_quality=args.jpeg_quality,
-        with_depth=args.with_depth,
-        with_masks=args.with_masks,
-        progress=not args.no_progress,
-    )
+    summary = import_bop(import_config(args), args.out, workers=args.workers, progress=not args.no_progress)
     print(summary.format())
     return 0
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.bop import BopFormatError, export_bop, import_bop, load_scene_gt, read_keyframes
+from datagen.bop import BopFormatError, ImportConfig, export_bop, import_bop, load_scene_gt, read_keyframes
 from datagen.cli import main as datagen_main
 from datagen.format.shards import DatasetError, DatasetReader, completed_shards
 from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
@@ -31,7 +31,8 @@ def real_root(ycbv_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def real_import(real_root: Path, ycbv_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> DatasetReader:
     out = tmp_path_factory.mktemp("imported") / "ds"
-    summary = import_bop(real_root, "test", out, models_dir=ycbv_models_dir, progress=False)
+    config = ImportConfig(dataset_root=real_root, split="test", models_dir=ycbv_models_dir)
+    summary = import_bop(config, out, progress=False)
     assert (summary.frames, summary.instances, summary.shards_written, summary.source) == (
         1,
         5,
@@ -101,9 +102,8 @@ def test_real_frame_overlay_lands_on_objects(real_import: DatasetReader, tmp_pat
 
 
 def test_real_frame_obj_ids_restriction_drops_instances(real_root: Path, ycbv_models_dir: Path, tmp_path: Path) -> None:
-    summary = import_bop(
-        real_root, "test", tmp_path / "ds", models_dir=ycbv_models_dir, obj_ids=[6, 20], progress=False
-    )
+    config = ImportConfig(dataset_root=real_root, split="test", models_dir=ycbv_models_dir, obj_ids=[6, 20])
+    summary = import_bop(config, tmp_path / "ds", progress=False)
     assert (summary.instances, summary.dropped_instances) == (2, 3)
     reader = DatasetReader(tmp_path / "ds")
     assert reader.objects.obj_ids.tolist() == [6, 20] and reader.labels(0)[3].obj_id.tolist() == [6, 20]
@@ -173,18 +173,17 @@ def test_export_second_split_needs_same_camera(generated: Path, tmp_path: Path) 
 
 def test_round_trip(exported: Path, generated: Path, ycbv_models_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "reimported"
-    summary = import_bop(
-        exported,
-        "train_synt",
-        out,
+    config = ImportConfig(
+        dataset_root=exported,
+        split="train_synt",
         models_dir=ycbv_models_dir,
         obj_ids=GEN_OBJ_IDS,
         frames_per_shard=4,
         image_encoding="png",
         with_depth=True,
         with_masks=True,
-        progress=False,
     )
+    summary = import_bop(config, out, progress=False)
     assert (summary.frames, summary.shards, summary.source) == (6, 2, f"bop:{exported.name}/train_synt")
     before, after = DatasetReader(generated), DatasetReader(out)
     np.testing.assert_array_equal(before.scene_ids, after.scene_ids)
@@ -208,16 +207,18 @@ def test_round_trip(exported: Path, generated: Path, ycbv_models_dir: Path, tmp_
 
 
 def test_resume_and_workers_give_identical_shards(exported: Path, ycbv_models_dir: Path, tmp_path: Path) -> None:
-    kwargs = dict(models_dir=ycbv_models_dir, obj_ids=GEN_OBJ_IDS, frames_per_shard=2, progress=False)
-    serial = import_bop(exported, "train_synt", tmp_path / "a", **kwargs)
-    parallel = import_bop(exported, "train_synt", tmp_path / "b", workers=2, **kwargs)
+    config = ImportConfig(
+        dataset_root=exported, split="train_synt", models_dir=ycbv_models_dir, obj_ids=GEN_OBJ_IDS, frames_per_shard=2
+    )
+    serial = import_bop(config, tmp_path / "a", progress=False)
+    parallel = import_bop(config, tmp_path / "b", workers=2, progress=False)
     assert serial.shards == parallel.shards == 3
     sha = {d: {i: r.sha256 for i, r in completed_shards(tmp_path / d).items()} for d in "ab"}
     assert sha["a"] == sha["b"]
-    again = import_bop(exported, "train_synt", tmp_path / "a", **kwargs)
+    again = import_bop(config, tmp_path / "a", progress=False)
     assert (again.shards_written, again.shards_skipped) == (0, 3)
     with pytest.raises(DatasetError, match="different config"):
-        import_bop(exported, "train_synt", tmp_path / "a", **{**kwargs, "frames_per_shard": 3})
+        import_bop(config.model_copy(update={"frames_per_shard": 3}), tmp_path / "a", progress=False)
 
 
 def test_keyframes_and_targets_select_frames(exported: Path, ycbv_models_dir: Path, tmp_path: Path) -> None:
@@ -233,20 +234,23 @@ def test_keyframes_and_targets_select_frames(exported: Path, ycbv_models_dir: Pa
         )
     )
     assert read_keyframes(keyframes) == [(0, 1), (1, 0), (1, 2)]
-    kwargs = dict(models_dir=ycbv_models_dir, obj_ids=GEN_OBJ_IDS, progress=False)
-    import_bop(exported, "train_synt", tmp_path / "k", keyframes_file=keyframes, **kwargs)
+    kwargs = dict(dataset_root=exported, split="train_synt", models_dir=ycbv_models_dir, obj_ids=GEN_OBJ_IDS)
+    import_bop(ImportConfig(keyframes_file=keyframes, **kwargs), tmp_path / "k", progress=False)
     reader = DatasetReader(tmp_path / "k")
     assert list(zip(reader.scene_ids.tolist(), reader.im_ids.tolist(), strict=True)) == [(0, 1), (1, 0), (1, 2)]
-    import_bop(exported, "train_synt", tmp_path / "kt", keyframes_file=keyframes, targets_file=targets, **kwargs)
+    config = ImportConfig(keyframes_file=keyframes, targets_file=targets, **kwargs)
+    import_bop(config, tmp_path / "kt", progress=False)
     reader = DatasetReader(tmp_path / "kt")
     assert list(zip(reader.scene_ids.tolist(), reader.im_ids.tolist(), strict=True)) == [(0, 1), (1, 2)]
-    import_bop(exported, "train_synt", tmp_path / "s", scene_ids=[1], im_ids=[0, 2], **kwargs)
+    import_bop(ImportConfig(scene_ids=[1], im_ids=[0, 2], **kwargs), tmp_path / "s", progress=False)
     assert DatasetReader(tmp_path / "s").im_ids.tolist() == [0, 2]
 
 
 def _expect_error(root: Path, out: Path, match: str, ycbv_models_dir: Path, **kwargs: object) -> None:
     with pytest.raises(BopFormatError, match=match):
-        import_bop(root, "test", out, models_dir=ycbv_models_dir, progress=False, **kwargs)
+        import_bop(
+            ImportConfig(dataset_root=root, split="test", models_dir=ycbv_models_dir, **kwargs), out, progress=False
+        )
     assert not out.exists(), "bad input must leave no dataset directory behind"
 
 
@@ -358,15 +362,14 @@ def test_failure_in_a_worker_keeps_completed_shards_only(exported: Path, ycbv_mo
     assert cv2.imwrite(str(mask), np.zeros((60, 80), np.uint8))
     out = tmp_path / "ds"
     with pytest.raises(BopFormatError, match=r"000001/mask_visib/000000_000000\.png is 80x60, its image .* is not"):
-        import_bop(
-            root,
-            "train_synt",
-            out,
+        config = ImportConfig(
+            dataset_root=root,
+            split="train_synt",
             models_dir=ycbv_models_dir,
             obj_ids=GEN_OBJ_IDS,
             frames_per_shard=1,
             with_masks=True,
-            progress=False,
         )
+        import_bop(config, out, progress=False)
     assert sorted(completed_shards(out)) == [0, 1, 2]
     assert sorted(p.name for p in out.glob("shard_*")) == ["shard_000000.h5", "shard_000001.h5", "shard_000002.h5"]

@@ -1,0 +1,455 @@
+"""Import: BOP scene folders -> shards. Every selected file is checked before anything is written (docs/bop.md)."""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from PIL import Image
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
+from tqdm import tqdm
+
+from datagen.bop.io import (
+    MODELS_DIRS,
+    BopFormatError,
+    DatasetPaths,
+    ScenePaths,
+    load_camera,
+    load_scene_camera,
+    load_scene_gt,
+    load_scene_gt_info,
+    models_info_path,
+    scene_folders,
+)
+from datagen.bop.selection import check_split, listed_frames
+from datagen.format.codecs import decode_image
+from datagen.format.objects import ObjectSetMeta, read_models_info
+from datagen.format.shards import (
+    Frame,
+    FrameLabels,
+    ShardRecord,
+    ShardWriter,
+    completed_shards,
+    init_dataset,
+)
+from datagen.labels import project_points
+from datagen.objects import load_bop_models
+
+
+class ImportConfig(BaseModel):
+    """Everything that determines an imported dataset: the one spelling of the import options (the `datagen
+    import-bop` flags take their defaults and help from here). Stored in the manifest, so a resume must match it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    dataset_root: Path = Field(description="BOP dataset root, e.g. .../ycbv")
+    split: str = Field(min_length=1, description="split folder under the root: test, train_real, train_pbr, ...")
+    models_dir: Path | None = Field(None, description="BOP models dir (default ROOT/models, models_eval)")
+    obj_ids: list[int] | None = Field(
+        None, description="only these objects; other instances are dropped (default: all)"
+    )
+    scene_ids: list[int] | None = Field(None, description="comma-separated scene ids (default: all, or the lists')")
+    im_ids: list[int] | None = Field(None, description="comma-separated image ids, in every selected scene")
+    keyframes_file: Path | None = Field(None, description="YCB-V keyframe.txt (lines 0048/000001)")
+    targets_file: Path | None = Field(None, description="BOP targets JSON, e.g. test_targets_bop19.json")
+    frames_per_shard: int = Field(500, gt=0, le=10_000, description="frames per shard file")
+    image_encoding: Literal["jpeg", "png"] = Field("jpeg", description="image encoding in the shards")
+    jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality 1..100")
+    with_depth: bool = Field(False, description="import depth/ (needs it in every scene)")
+    with_masks: bool = Field(False, description="import mask_visib/ as one label image")
+
+    @field_serializer("dataset_root", "models_dir", "keyframes_file", "targets_file")
+    def _absolute(self, value: Path | None) -> str | None:
+        # Stored in the manifest: absolute paths make a resume from another working directory match.
+        return None if value is None else str(value.expanduser().absolute())
+
+    @field_validator("split")
+    @classmethod
+    def _plain_split(cls, value: str) -> str:
+        return check_split(value)
+
+    @field_validator("obj_ids", "scene_ids", "im_ids")
+    @classmethod
+    def _sorted_ids(cls, value: list[int] | None) -> list[int] | None:
+        if value is None:
+            return None
+        if not value or min(value) < 0:
+            raise ValueError(f"an id list must be non-empty and non-negative (or omitted for all), got {value}")
+        return sorted(set(value))
+
+    def with_models_dir(self) -> ImportConfig:
+        """This config with models_dir filled in: BOP ships `models/` and `models_eval/`, the first with models_info."""
+        if self.models_dir is not None:
+            return self
+        for name in MODELS_DIRS:
+            models_dir = DatasetPaths(self.dataset_root).models_dir(name)
+            if models_info_path(models_dir).is_file():
+                return self.model_copy(update={"models_dir": models_dir})
+        raise BopFormatError(
+            f"{self.dataset_root} has no models/models_info.json or models_eval/models_info.json; pass models_dir"
+        )
+
+
+@dataclass(frozen=True)
+class ImportSummary:
+    """What import_bop did: counts over the whole selection (also the part an earlier run already imported)."""
+
+    out_dir: Path
+    source: str
+    scenes: int
+    frames: int
+    instances: int
+    invisible_instances: int  # visib_fract == 0: kept (see docs/bop.md)
+    dropped_instances: int  # objects outside a restricted obj_ids
+    shards: int
+    shards_written: int
+    shards_skipped: int  # already in the manifest (resume)
+
+    def format(self) -> str:
+        return (
+            f"{self.out_dir}: {self.frames} frames from {self.scenes} scenes of {self.source}, "
+            f"{self.instances} instances ({self.invisible_instances} with visib_fract 0, kept; "
+            f"{self.dropped_instances} of objects outside --obj-ids dropped); "
+            f"{self.shards} shards ({self.shards_written} written, {self.shards_skipped} already complete)"
+        )
+
+
+@dataclass(frozen=True)
+class _FrameSource:
+    """One BOP image and its kept instances, validated and in shard units (metres), ready for a worker."""
+
+    scene_id: int
+    im_id: int
+    rgb: Path
+    size: tuple[int, int]  # height, width
+    K: np.ndarray
+    depth: Path | None
+    depth_scale: float | None
+    masks: tuple[Path, ...] | None  # mask_visib file of each kept instance
+    obj_id: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    bbox_obj: np.ndarray
+    bbox_visib: np.ndarray
+    px_count_all: np.ndarray
+    px_count_visib: np.ndarray
+    visib_fract: np.ndarray
+    dropped: int  # instances of objects outside a restricted obj_ids
+
+
+@dataclass(frozen=True)
+class _Checks:
+    """What every selected frame is checked against."""
+
+    config: ImportConfig  # with models_dir filled in
+    all_ids: set[int]  # every object id of models_info.json
+    camera_size: tuple[int, int] | None  # (height, width) from the root's camera.json, if it has one
+
+    @property
+    def camera_json(self) -> Path:
+        return DatasetPaths(self.config.dataset_root).camera
+
+
+def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progress: bool = True) -> ImportSummary:
+    """Import (or resume importing) the frames `config` selects of `<dataset_root>/<split>` into a shard dataset.
+
+    Shard s holds frames s*k .. s*k+k-1 of the sorted (scene_id, im_id) selection (k = frames_per_shard), so a rerun
+    gives the same shards and skips those already in the manifest. Every selected scene, list file, image header,
+    depth and mask file is checked before anything is written: bad input raises BopFormatError and leaves no files.
+    `workers` and `progress` do not change the dataset, so they are not part of the config.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    config = config.with_models_dir()
+    # Everything cheap is checked before the meshes are loaded, so bad input fails fast.
+    all_ids = set(read_models_info(config.models_dir))
+    unknown = sorted(set(config.obj_ids or ()) - all_ids)
+    if unknown:
+        raise BopFormatError(
+            f"obj_ids {unknown} are not in {models_info_path(config.models_dir)} (it has {sorted(all_ids)})"
+        )
+    frames = _collect_frames(_Checks(config, all_ids, _camera_size(config.dataset_root)))
+    meta = load_bop_models(config.models_dir, config.obj_ids).meta()
+    source = f"bop:{config.dataset_root.absolute().name}/{config.split}"
+    stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
+    k = config.frames_per_shard
+    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
+
+    out_dir = Path(out_dir)
+    init_dataset(out_dir, stored)
+    done = completed_shards(out_dir)
+    todo = [s for s in range(len(chunks)) if s not in done]
+    tasks = [(out_dir, s, chunks[s], meta, source, stored) for s in todo]
+    bar = tqdm(
+        total=len(frames),
+        initial=len(frames) - sum(len(chunks[s]) for s in todo),
+        unit="frame",
+        desc=f"import {source}",
+        disable=not progress,
+    )
+    with bar:
+        _run_import_tasks(tasks, workers, bar)
+    return ImportSummary(
+        out_dir=out_dir,
+        source=source,
+        scenes=len({f.scene_id for f in frames}),
+        frames=len(frames),
+        instances=sum(len(f.obj_id) for f in frames),
+        invisible_instances=sum(int(np.sum(f.visib_fract <= 0.0)) for f in frames),
+        dropped_instances=sum(f.dropped for f in frames),
+        shards=len(chunks),
+        shards_written=len(todo),
+        shards_skipped=len(chunks) - len(todo),
+    )
+
+
+def _selection_digest(frames: list[_FrameSource]) -> str:
+    # The frame list decides the shard boundaries: a resume with another list (e.g. an edited keyframe file) must fail.
+    text = ";".join(f"{f.scene_id}/{f.im_id}" for f in frames)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _collect_frames(checks: _Checks) -> list[_FrameSource]:
+    """All selected frames in (scene_id, im_id) order, fully validated."""
+    config = checks.config
+    split_dir = DatasetPaths(config.dataset_root).split_dir(config.split)
+    scenes = scene_folders(split_dir)
+    listed = listed_frames(config.keyframes_file, config.targets_file)
+    wanted_scenes = config.scene_ids
+    if wanted_scenes is None:
+        wanted_scenes = sorted({s for s, _ in listed}) if listed is not None else sorted(scenes)
+    missing = [s for s in wanted_scenes if s not in scenes]
+    if missing:
+        lists = [str(p) for p in (config.keyframes_file, config.targets_file) if p]
+        origin = "scene_ids" if config.scene_ids is not None else " and ".join(lists)
+        raise BopFormatError(f"scenes {missing} (from {origin}) have no folder in {split_dir}")
+    frames: list[_FrameSource] = []
+    for scene_id in wanted_scenes:
+        wanted = None if listed is None else sorted(im for s, im in listed if s == scene_id)
+        if config.im_ids is not None:
+            wanted = config.im_ids if wanted is None else sorted(set(wanted) & set(config.im_ids))
+        frames.extend(_scene_frames(checks, scenes[scene_id], scene_id, wanted))
+    if not frames:
+        raise BopFormatError(f"the selection names no frames of {split_dir}")
+    return frames
+
+
+def _camera_size(dataset_root: Path) -> tuple[int, int] | None:
+    """(height, width) from the dataset's camera.json, if it has one (YCB-V ships camera_uw.json / camera_cmu.json)."""
+    path = DatasetPaths(dataset_root).camera
+    if not path.is_file():
+        return None
+    camera = load_camera(path)
+    return int(camera["height"]), int(camera["width"])
+
+
+def _scene_frames(checks: _Checks, scene: ScenePaths, scene_id: int, wanted: list[int] | None) -> list[_FrameSource]:
+    gt_path, info_path, cam_path = (
+        _check_inside(path, scene.dir) for path in (scene.scene_gt, scene.scene_gt_info, scene.scene_camera)
+    )
+    scene_gt, gt_info, cameras = load_scene_gt(gt_path), load_scene_gt_info(info_path), load_scene_camera(cam_path)
+    im_ids = sorted(scene_gt) if wanted is None else wanted
+    keep = None if checks.config.obj_ids is None else set(checks.config.obj_ids)
+    frames = []
+    for im_id in im_ids:
+        if im_id not in scene_gt:
+            raise BopFormatError(f"{gt_path} has no image {im_id} (selected by the frame list / im_ids)")
+        gt = scene_gt[im_id]
+        info = gt_info.get(im_id)
+        if info is None or len(info) != len(gt):
+            count = "no entry" if info is None else f"{len(info)} instances"
+            raise BopFormatError(f"{info_path}: image {im_id} has {count} but {gt_path} lists {len(gt)}")
+        if im_id not in cameras:
+            raise BopFormatError(f"{cam_path} has no camera for image {im_id}")
+        for k, inst in enumerate(gt):
+            if inst["obj_id"] not in checks.all_ids:
+                raise BopFormatError(
+                    f"{gt_path}: image {im_id} instance {k} has object id {inst['obj_id']}, "
+                    f"which is not in {models_info_path(checks.config.models_dir)}"
+                )
+        kept = [k for k, inst in enumerate(gt) if keep is None or inst["obj_id"] in keep]
+        frames.append(_frame_source(checks, scene, scene_id, im_id, (gt, info, cameras[im_id]), kept))
+    return frames
+
+
+def _frame_source(
+    checks: _Checks,
+    scene: ScenePaths,
+    scene_id: int,
+    im_id: int,
+    annotations: tuple[list[dict], list[dict], dict],
+    kept: list[int],
+) -> _FrameSource:
+    """Check the files of one image (headers only) and gather its kept instances; annotations = (gt, info, camera)."""
+    gt, info, camera = annotations
+    scene_dir = scene.dir
+    rgb = scene.find_rgb(im_id)
+    if rgb is None:
+        raise BopFormatError(f"{scene.rgb(im_id)} (or .jpg) is missing: image {im_id} of {scene.scene_gt}")
+    size = _image_size(rgb, scene_dir)
+    camera_size = checks.camera_size
+    if camera_size is not None and size != camera_size:
+        raise BopFormatError(
+            f"{rgb} is {size[1]}x{size[0]} but {checks.camera_json} says {camera_size[1]}x{camera_size[0]}"
+        )
+    K = camera["cam_K"]
+    if not (0.0 < K[0, 2] < size[1] and 0.0 < K[1, 2] < size[0]):
+        raise BopFormatError(
+            f"{scene.scene_camera}: image {im_id} has its principal point "
+            f"({K[0, 2]}, {K[1, 2]}) outside the {size[1]}x{size[0]} image {rgb}"
+        )
+    depth = None
+    if checks.config.with_depth:
+        if camera["depth_scale"] is None:
+            raise BopFormatError(f"{scene.scene_camera}: image {im_id} has no depth_scale (needed for depth)")
+        depth = scene.depth(im_id)
+        _check_same_size(depth, size, rgb, scene_dir)
+    masks = None
+    if checks.config.with_masks:
+        masks = tuple(scene.mask_visib(im_id, k) for k in kept)
+        # Existence only: train_pbr has ~20 masks per image, too many to open twice; sizes are checked on decode.
+        for mask in masks:
+            if not mask.is_file():
+                raise BopFormatError(f"{mask} is missing (instance of image {im_id} in {scene.scene_gt})")
+            _check_inside(mask, scene_dir)
+    return _FrameSource(
+        scene_id=scene_id,
+        im_id=im_id,
+        rgb=rgb,
+        size=size,
+        K=K,
+        depth=depth,
+        depth_scale=camera["depth_scale"],
+        masks=masks,
+        obj_id=np.array([gt[k]["obj_id"] for k in kept], np.int32),
+        R=np.array([gt[k]["cam_R_m2c"] for k in kept], np.float32).reshape(-1, 3, 3),
+        t=(np.array([gt[k]["cam_t_m2c"] for k in kept], np.float64).reshape(-1, 3) / 1000.0).astype(np.float32),
+        bbox_obj=np.array([info[k]["bbox_obj"] for k in kept], np.float32).reshape(-1, 4),
+        bbox_visib=np.array([info[k]["bbox_visib"] for k in kept], np.float32).reshape(-1, 4),
+        px_count_all=np.array([info[k]["px_count_all"] for k in kept], np.int32),
+        px_count_visib=np.array([info[k]["px_count_visib"] for k in kept], np.int32),
+        visib_fract=np.array([info[k]["visib_fract"] for k in kept], np.float32),
+        dropped=len(gt) - len(kept),
+    )
+
+
+def _check_inside(path: Path, scene_dir: Path) -> Path:
+    """A scene folder may itself be a symlink (e.g. onto shared storage), but its files must not lead out of it."""
+    if path.is_symlink() and not path.resolve().is_relative_to(scene_dir.resolve()):
+        raise BopFormatError(f"{path} is a symlink to {path.resolve()}, outside its scene folder {scene_dir}")
+    return path
+
+
+def _image_size(path: Path, scene_dir: Path) -> tuple[int, int]:
+    """(height, width) from the file header only."""
+    if not path.is_file():
+        raise BopFormatError(f"{path} is missing")
+    _check_inside(path, scene_dir)
+    try:
+        with Image.open(path) as image:
+            return image.height, image.width
+    except (OSError, ValueError) as err:
+        raise BopFormatError(f"{path} is not a readable image: {err}") from None
+
+
+def _check_same_size(path: Path, size: tuple[int, int], rgb: Path, scene_dir: Path) -> None:
+    other = _image_size(path, scene_dir)
+    if other != size:
+        raise BopFormatError(f"{path} is {other[1]}x{other[0]} but {rgb} is {size[1]}x{size[0]}")
+
+
+def _run_import_tasks(tasks: list[tuple], workers: int, bar: tqdm) -> None:
+    if workers == 1 or len(tasks) <= 1:
+        for task in tasks:
+            _write_import_shard(*task)
+            bar.update(len(task[2]))
+        return
+    # 'spawn': the parent may hold threads (torch, BLAS) that a forked child would inherit in a locked state.
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        pending = {pool.submit(_write_import_shard, *task): len(task[2]) for task in tasks}
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_EXCEPTION)
+            for future in finished:
+                if future.exception() is not None:
+                    # Shards already running finish and stay valid (a rerun skips them); queued ones are dropped.
+                    pool.shutdown(cancel_futures=True)
+                    raise future.exception()
+                bar.update(pending.pop(future))
+
+
+def _write_import_shard(
+    out_dir: Path, shard_index: int, frames: list[_FrameSource], meta: ObjectSetMeta, source: str, config: dict
+) -> ShardRecord:
+    """Read and label the frames of one shard and commit it; the writer removes its temp file on any error."""
+    with ShardWriter(
+        out_dir,
+        shard_index,
+        objects=meta,
+        source=source,
+        seed=-1,
+        config=config,
+        image_encoding=config["image_encoding"],
+        jpeg_quality=config["jpeg_quality"],
+    ) as writer:
+        for frame in frames:
+            writer.add(_read_frame(frame, meta))
+        return writer.commit()
+
+
+def _read_frame(src: _FrameSource, meta: ObjectSetMeta) -> Frame:
+    """Decode one validated BOP frame and label it: IBB-32 keypoints are projected from the pose and the 3D box."""
+    image = _decode(src.rgb, decode_image)
+    if image.shape[:2] != src.size:
+        raise BopFormatError(f"{src.rgb} decodes to {image.shape[1]}x{image.shape[0]}, its header says otherwise")
+    classes = meta.class_index(src.obj_id)
+    keypoints = np.array(
+        [project_points(meta.keypoints_ibb[c], R, t, src.K) for c, R, t in zip(classes, src.R, src.t, strict=True)],
+        np.float32,
+    ).reshape(-1, meta.keypoints_ibb.shape[1], 2)
+    labels = FrameLabels(
+        obj_id=src.obj_id,
+        R=src.R,
+        t=src.t,
+        bbox_obj=src.bbox_obj,
+        bbox_visib=src.bbox_visib,
+        px_count_all=src.px_count_all,
+        px_count_visib=src.px_count_visib,
+        visib_fract=src.visib_fract,
+        keypoints_2d=keypoints,
+    )
+    depth = None
+    if src.depth is not None:
+        raw = _decode(src.depth, _decode_single_channel)
+        depth = (raw.astype(np.float64) * (src.depth_scale / 1000.0)).astype(np.float32)
+    mask = None
+    if src.masks is not None:
+        mask = np.zeros(src.size, np.uint16)
+        # BOP's visible masks do not overlap; if a dataset's do, the later instance wins the pixel.
+        for k, path in enumerate(src.masks):
+            instance = _decode(path, _decode_single_channel)
+            if instance.shape != src.size:
+                raise BopFormatError(f"{path} is {instance.shape[1]}x{instance.shape[0]}, its image {src.rgb} is not")
+            mask[instance > 0] = k + 1
+    return Frame(
+        image=image, K=src.K, scene_id=src.scene_id, im_id=src.im_id, labels=labels, depth=depth, mask_visib=mask
+    )
+
+
+def _decode_single_channel(data: bytes) -> np.ndarray:
+    array = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if array is None or array.ndim != 2:
+        raise ValueError("not a single-channel PNG")
+    return array
+
+
+def _decode(path: Path, decoder: Any) -> np.ndarray:
+    try:
+        return decoder(path.read_bytes())
+    except (OSError, ValueError) as err:
+        raise BopFormatError(f"{path} cannot be decoded: {err}") from None
