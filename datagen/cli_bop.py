@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import get_args
 
 from datagen.bop import ImportConfig, export_bop, import_bop
 from datagen.format.cli import field_help, int_list
@@ -35,7 +36,9 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     option("--keyframes", type=Path, dest="keyframes_file")
     option("--targets", type=Path, dest="targets_file")
     option("--frames-per-shard", type=int, dest="frames_per_shard")
-    option("--encoding", choices=["jpeg", "png"], dest="image_encoding")
+    option(
+        "--encoding", choices=get_args(ImportConfig.model_fields["image_encoding"].annotation), dest="image_encoding"
+    )
     option("--jpeg-quality", type=int, dest="jpeg_quality")
     option("--depth", action="store_true", dest="with_depth")
     option("--masks", action="store_true", dest="with_masks")

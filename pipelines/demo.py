@@ -9,10 +9,10 @@ A CPU-scale model trained for minutes on a few dozen images will not estimate po
 pipeline, not the paper's accuracy (docs/training.md for the paper's setting).
 """
 
-import argparse
 import time
 from pathlib import Path
 
+from datagen.format.cli import OneLineParser
 from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
 from datagen.scene import CameraConfig
 from yolopose.config import builtin_config, load_train_config
@@ -37,7 +37,9 @@ def generate(out: Path, seed: int, sequences: int, frames: int, obj_ids: list[in
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description="generate -> train (small config) -> evaluate -> overlays")
+    parser = OneLineParser(
+        prog="pipelines.demo", description="generate -> train (small config) -> evaluate -> overlays"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="built-in stand-in ids")
     parser.add_argument("--sequences", type=int, default=6, help="training sequences")

@@ -13,7 +13,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from datagen.format.cli import ConfigError, format_validation_error, load_yaml_mapping, one_line
+from datagen.format.cli import ConfigError, format_validation_error, load_yaml_mapping, yaml_problem
 from yolopose.data.dataset import DataConfig
 from yolopose.model.detector import ModelConfig
 from yolopose.model.losses import LossConfig
@@ -111,7 +111,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as err:
-        raise ConfigError(f"override {text!r}: the value is not valid YAML ({one_line(err)})") from None
+        raise ConfigError(f"override {text!r}: the value is not valid YAML ({yaml_problem(err)})") from None
     return key.split("."), value
 
 

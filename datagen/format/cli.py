@@ -45,10 +45,11 @@ def int_list(text: str) -> list[int]:
 
 
 def field_help(model: type[BaseModel], name: str) -> str:
-    """A flag's help: the config field's description, plus its default unless that is None or a switch's False."""
+    """A flag's help: the config field's description, plus its plain default (none for None, switches, factories)."""
     field = model.model_fields[name]
     default = field.default
-    shown = default is not None and not isinstance(default, bool)
+    shown = not field.is_required() and field.default_factory is None
+    shown = shown and default is not None and not isinstance(default, bool)
     return f"{field.description}{f' (default {default})' if shown else ''}"
 
 
@@ -59,12 +60,21 @@ def load_yaml_mapping(path: Path, content: str = "fields") -> dict[str, Any]:
     except OSError as err:
         raise ConfigError(f"{path}: cannot read it: {err.strerror}") from None
     except (yaml.YAMLError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not valid YAML ({one_line(err)})") from None
+        raise ConfigError(f"{path}: not valid YAML ({yaml_problem(err)})") from None
     if tree is None:
         return {}
     if not isinstance(tree, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of {content}, got {type(tree).__name__}")
     return tree
+
+
+def yaml_problem(err: Exception) -> str:
+    """What is wrong with a YAML text, on one line: 'line L, column C: problem, context' when PyYAML knows where."""
+    if isinstance(err, yaml.MarkedYAMLError) and err.problem and err.problem_mark is not None:
+        mark = err.problem_mark
+        context = f", {err.context}" if err.context else ""
+        return f"line {mark.line + 1}, column {mark.column + 1}: {err.problem}{context}"
+    return one_line(err)
 
 
 def format_validation_error(err: ValidationError, source: str) -> str:
