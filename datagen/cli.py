@@ -99,7 +99,7 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
 def _add_preview(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("preview", help="write a contact sheet of frames with boxes, IBB keypoints and names")
     p.add_argument("dataset", type=Path, metavar="DIR")
-    p.add_argument("--out", type=Path, required=True, help="output PNG")
+    p.add_argument("--out", type=Path, required=True, help="output image: .png, or .jpg for JPEG")
     p.add_argument("--frames", type=int, default=12, help="number of frames, evenly spread (default 12)")
     p.add_argument("--columns", type=int, default=4, help="grid columns (default 4)")
     p.add_argument("--indices", type=int_list, help="comma-separated frame indices instead of --frames")

@@ -69,7 +69,7 @@ def write_contact_sheet(
     columns: int = 4,
     frame_indices: Sequence[int] | None = None,
 ) -> Path:
-    """Write a PNG grid of frames with their labels drawn; returns its path. Written atomically (temp + rename)."""
+    """Write a grid of frames with their labels drawn (PNG; JPEG for .jpg); returns its path. Written atomically."""
     if n_frames < 1 or columns < 1:
         raise ValueError(f"n_frames and columns must be positive, got {n_frames} and {columns}")
     reader = DatasetReader(dataset_dir)
