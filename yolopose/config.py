@@ -15,6 +15,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from datagen.format.cli import ConfigError, format_validation_error, load_yaml_mapping, one_line, yaml_problem
 from datagen.format.objects import POSECNN_SYMMETRIC_IDS
 from yolopose.data.dataset import DataConfig
 from yolopose.model.detector import ModelConfig
@@ -22,10 +23,6 @@ from yolopose.model.losses import LossConfig
 
 # Configs shipped inside the package, so a wheel install has them: `yolopose train small`.
 BUILTIN_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
-
-class ConfigError(ValueError):
-    """A config file or override that cannot be used; the message is one line naming the file and the field."""
 
 
 class _Strict(BaseModel):
@@ -107,7 +104,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as err:
-        raise ConfigError(f"override {text!r}: the value is not valid YAML ({_first_line(err)})") from None
+        raise ConfigError(f"override {text!r}: the value is not valid YAML ({yaml_problem(err)})") from None
     return key.split("."), value
 
 
@@ -141,19 +138,6 @@ def _list_index(node: list, key: str, path: list[str], text: str) -> int:
     return int(key)
 
 
-def format_validation_error(err: ValidationError, source: str) -> str:
-    """The first problem as 'source: field.path: message (got value)', plus how many more there are."""
-    errors = err.errors(include_url=False)
-    first = errors[0]
-    loc = ".".join(str(part) for part in first["loc"]) or "(top level)"
-    message = first["msg"].removeprefix("Value error, ")
-    # A whole section as the input (model-level checks) would only repeat the config: show values only.
-    shown = "input" in first and first["type"] != "missing" and not isinstance(first["input"], dict)
-    got = f" (got {_short(first['input'])})" if shown else ""
-    more = f" [and {len(errors) - 1} more problem(s)]" if len(errors) > 1 else ""
-    return f"{source}: {loc}: {message}{got}{more}"
-
-
 def builtin_config(name: str) -> Path:
     """The path of a config shipped with the package (`yolopose/configs/NAME.yaml`)."""
     return BUILTIN_CONFIG_DIR / f"{name}.yaml"
@@ -171,16 +155,8 @@ def resolve_config_path(path_or_name: str | Path) -> Path:
 
 
 def load_config_tree(path_or_name: str | Path) -> dict:
-    path = resolve_config_path(path_or_name)
-    try:
-        tree = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not valid YAML ({_first_line(err)})") from None
-    if tree is None:
-        return {}
-    if not isinstance(tree, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(tree).__name__}")
-    return tree
+    """The YAML tree of a config file or built-in config name, not validated yet."""
+    return load_yaml_mapping(resolve_config_path(path_or_name), "sections")
 
 
 def load_train_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> TrainConfig:
@@ -207,7 +183,7 @@ def config_from_json(text: str) -> TrainConfig:
     try:
         tree = json.loads(text)
     except json.JSONDecodeError as err:
-        raise ConfigError(f"checkpoint config: not JSON ({_first_line(err)})") from None
+        raise ConfigError(f"checkpoint config: not JSON ({one_line(err)})") from None
     try:
         return TrainConfig.model_validate(upgrade_stored_config(tree) if isinstance(tree, dict) else tree)
     except ValidationError as err:
@@ -229,13 +205,3 @@ def upgrade_stored_config(tree: dict) -> dict:
     if isinstance(loss, dict) and tuple(loss.get("symmetric_obj_ids", ())) == POSECNN_SYMMETRIC_IDS:
         del loss["symmetric_obj_ids"]
     return tree
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _first_line(err: Exception) -> str:
-    lines = str(err).strip().splitlines()
-    return " ".join(line.strip() for line in lines[:2]) if lines else type(err).__name__
