@@ -1,5 +1,6 @@
 """yolopose.data.dataset over real HDF5 shards written here from synthetic frames with exactly projected labels."""
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +83,8 @@ def make_labels(rng: np.random.Generator, objects: ObjectSetMeta, n: int) -> Fra
 
 def write_dataset(root: Path, objects: ObjectSetMeta, scenes_per_shard: list[list[int]], frames_per_scene: int) -> Path:
     init_dataset(root, {"test": True})
-    rng = np.random.default_rng(abs(hash(root.name)) % 2**32)
+    # crc32, not hash(): str hashes are salted per process, which made the fixture data (and tests) vary by run.
+    rng = np.random.default_rng(zlib.crc32(root.name.encode()))
     for shard_index, scene_ids in enumerate(scenes_per_shard):
         with ShardWriter(root, shard_index, objects=objects, source="generated", seed=0, config={}) as writer:
             for scene_id in scene_ids:

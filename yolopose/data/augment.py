@@ -175,12 +175,17 @@ def color_jitter(image: np.ndarray, rng: np.random.Generator, config: Photometri
     blend = s * np.eye(3) + (1.0 - s) * np.outer(np.ones(3), LUMA)
     matrix = np.concatenate([c * b * blend, np.full((3, 1), (1.0 - c) * mean_grey)], axis=1)
     out = cv2.transform(image, matrix.astype(np.float32))
-    if hue_shift != 0.0:
-        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
-        # OpenCV stores 8-bit hue in 0..179 (degrees / 2).
-        hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + int(round(hue_shift * 180))) % 180).astype(np.uint8)
-        out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    # OpenCV stores 8-bit hue in 0..179 (degrees / 2); a shift that rounds to 0 skips the lossy HSV round trip.
+    hue_steps = int(round(hue_shift * 180))
+    if hue_steps != 0:
+        out = cv2.cvtColor(cv2.LUT(cv2.cvtColor(out, cv2.COLOR_RGB2HSV), _hue_lut(hue_steps)), cv2.COLOR_HSV2RGB)
     return out
+
+
+def _hue_lut(steps: int) -> np.ndarray:
+    """A (1, 256, 3) cv2.LUT table rotating the hue channel of an 8-bit HSV image by `steps`, S and V unchanged."""
+    identity = np.arange(256)
+    return np.stack([(identity + steps) % 180, identity, identity], axis=-1).astype(np.uint8)[None]
 
 
 def gaussian_blur(image: np.ndarray, rng: np.random.Generator, config: PhotometricConfig) -> np.ndarray:
@@ -194,7 +199,8 @@ def gaussian_noise(image: np.ndarray, rng: np.random.Generator, config: Photomet
     # OpenCV's generator is ~3x faster than numpy's normal here; seeding it from rng keeps the sample reproducible
     # (its state is per thread, and each loader worker draws its samples one after another).
     cv2.setRNGSeed(int(rng.integers(2**31)))
-    noise = np.empty(image.shape, np.int16)
+    # float32 noise, rounded by the saturating add: faster than drawing int16 and adding that (same distribution).
+    noise = np.empty(image.shape, np.float32)
     channels = image.shape[2]
     cv2.randn(noise, (0.0,) * channels, (std,) * channels)  # per channel: scalars would noise channel 0 only
     return cv2.add(image, noise, dtype=cv2.CV_8U)

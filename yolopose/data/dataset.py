@@ -324,11 +324,27 @@ class SequentialSampler(Sampler[SampleKey]):
         return iter(self.keys)
 
 
+class BatchTargets(list):
+    """The per-frame target dicts of a batch; a loader worker sends them to the main process as numpy arrays.
+
+    A pickled tensor goes through shared memory with one file descriptor passed per tensor, which for a batch of 8
+    frames with 11 small tensors each took longer than decoding the frames (docs/data.md, "Throughput"); small
+    arrays pickled by value cost microseconds. Unpickling gives a plain list of dicts of tensors again.
+    """
+
+    def __reduce__(self) -> tuple:
+        return _targets_from_numpy, ([{key: value.numpy() for key, value in t.items()} for t in self],)
+
+
+def _targets_from_numpy(targets: list[dict[str, np.ndarray]]) -> list[dict[str, torch.Tensor]]:
+    return [{key: torch.from_numpy(value) for key, value in t.items()} for t in targets]
+
+
 def collate(
     batch: Sequence[tuple[torch.Tensor, dict[str, torch.Tensor]]],
 ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, torch.Tensor]]]:
     """Stack images (B, 3, H, W) and cameras (B, 3, 3); targets stay a list (their instance counts differ)."""
-    targets = [target for _, target in batch]
+    targets = BatchTargets(target for _, target in batch)
     # default_collate stacks into shared memory inside a worker, so batches reach the main process without a copy.
     return default_collate([image for image, _ in batch]), default_collate([t["K"] for t in targets]), targets
 
