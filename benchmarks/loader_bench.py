@@ -14,6 +14,7 @@ import json
 import statistics
 import tempfile
 import time
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 import cv2
@@ -23,7 +24,15 @@ from scipy.spatial.transform import Rotation
 from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
 from yolopose.data.augment import AugmentConfig
-from yolopose.data.dataset import DataConfig, MixedDataset, PoseDataset, SourceConfig, build_loader, project
+from yolopose.data.dataset import (
+    DataConfig,
+    MixedDataset,
+    PoseDataset,
+    SourceConfig,
+    build_loader,
+    collate,
+    project,
+)
 
 HW = (480, 640)
 K = np.array([[1066.8, 0.0, 312.99], [0.0, 1067.5, 241.31], [0.0, 0.0, 1.0]])  # YCB-V's camera
@@ -216,6 +225,19 @@ def frame_times(first: PoseDataset, second: PoseDataset, step: str) -> tuple[flo
     return statistics.median(times[0]), statistics.median(times[1])
 
 
+def transfer_ms(dataset: PoseDataset, batch_size: int) -> float:
+    """Median milliseconds per frame to collate a batch and pickle it to another process and back, as a loader
+    worker's queue does (tensors through shared memory); shared by both readers."""
+    samples = [dataset.load(i, None) for i in range(len(dataset))]
+    times = []
+    for start in range(0, len(samples) - batch_size + 1, batch_size):
+        begin = time.perf_counter()
+        batch = collate(samples[start : start + batch_size])
+        ForkingPickler.loads(ForkingPickler.dumps(batch))
+        times.append((time.perf_counter() - begin) * 1000.0 / batch_size)
+    return statistics.median(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=96)
@@ -238,10 +260,20 @@ def main() -> None:
         config = DataConfig(sources=[SourceConfig(path=shards)])
         shard_data = PoseDataset(config.sources[0], config)
         folder_data = FolderDataset(folder, config, shard_data.objects)
-        print(f"{'step':<8} {'shards ms/frame':>16} {'folder ms/frame':>16} {'ratio':>6}   (one process, medians)")
-        for step in ("read", "load", "augment"):
-            shard_ms, folder_ms = frame_times(shard_data, folder_data, step)
-            print(f"{step:<8} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
+        print(f"{'step':<16} {'shards ms/frame':>16} {'folder ms/frame':>16} {'ratio':>6}   (one process, medians)")
+        totals = {step: frame_times(shard_data, folder_data, step) for step in ("read", "load", "augment")}
+        # The split: each step's total minus the previous one; only 'read' differs between the two paths.
+        rows = {
+            "read": totals["read"],
+            "resize+targets": tuple(a - b for a, b in zip(totals["load"], totals["read"], strict=True)),
+            "augment": tuple(a - b for a, b in zip(totals["augment"], totals["load"], strict=True)),
+            "collate+transfer": (transfer_ms(shard_data, args.batch_size),) * 2,
+        }
+        for step, (shard_ms, folder_ms) in rows.items():
+            print(f"{step:<16} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
+        for step in ("load", "augment"):
+            shard_ms, folder_ms = totals[step]
+            print(f"{'total ' + step:<16} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
         print(f"DataLoader, batch {args.batch_size}: medians over epochs; ratio = median of per-epoch shards / folder")
         print(f"{'augment':<8} {'workers':>7} {'shards img/s':>13} {'folder img/s':>13} {'ratio':>6}")
         for augment in (True, False):
