@@ -14,12 +14,12 @@ import json
 import statistics
 import tempfile
 import time
-from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
+from torch.utils.data import DataLoader, Dataset
 
 from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
@@ -225,17 +225,32 @@ def frame_times(first: PoseDataset, second: PoseDataset, step: str) -> tuple[flo
     return statistics.median(times[0]), statistics.median(times[1])
 
 
-def transfer_ms(dataset: PoseDataset, batch_size: int) -> float:
-    """Median milliseconds per frame to collate a batch and pickle it to another process and back, as a loader
-    worker's queue does (tensors through shared memory); shared by both readers."""
+class CachedSamples(Dataset):
+    """Samples loaded beforehand: a loader over them times only collate, the worker queue and the main process."""
+
+    def __init__(self, samples: list) -> None:
+        self.samples = samples
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> tuple:
+        return self.samples[index]
+
+
+def transfer_ms(dataset: PoseDataset, batch_size: int, epochs: int) -> float:
+    """Median milliseconds per frame of collating batches in one worker and sending them to this process; the
+    same for both readers (a worker runs torch single-threaded, as this measures it)."""
     samples = [dataset.load(i, None) for i in range(len(dataset))]
+    loader = DataLoader(
+        CachedSamples(samples), batch_size=batch_size, num_workers=1, collate_fn=collate, persistent_workers=True
+    )
     times = []
-    for start in range(0, len(samples) - batch_size + 1, batch_size):
-        begin = time.perf_counter()
-        batch = collate(samples[start : start + batch_size])
-        ForkingPickler.loads(ForkingPickler.dumps(batch))
-        times.append((time.perf_counter() - begin) * 1000.0 / batch_size)
-    return statistics.median(times)
+    for _ in range(epochs + 1):  # the first epoch starts the worker: not timed
+        start = time.perf_counter()
+        frames = sum(len(targets) for _, _, targets in loader)
+        times.append((time.perf_counter() - start) * 1000.0 / frames)
+    return statistics.median(times[1:])
 
 
 def main() -> None:
@@ -267,7 +282,7 @@ def main() -> None:
             "read": totals["read"],
             "resize+targets": tuple(a - b for a, b in zip(totals["load"], totals["read"], strict=True)),
             "augment": tuple(a - b for a, b in zip(totals["augment"], totals["load"], strict=True)),
-            "collate+transfer": (transfer_ms(shard_data, args.batch_size),) * 2,
+            "collate+transfer": (transfer_ms(shard_data, args.batch_size, args.epochs),) * 2,
         }
         for step, (shard_ms, folder_ms) in rows.items():
             print(f"{step:<16} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
