@@ -1,6 +1,7 @@
 """yolopose.data.dataset over real HDF5 shards written here from synthetic frames with exactly projected labels."""
 
 import zlib
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 import numpy as np
@@ -319,6 +320,19 @@ def test_collate_stacks_images_and_cameras(datasets):
     images, K, targets = collate(batch)
     assert images.shape == (2, 3, 480, 640) and K.shape == (2, 3, 3) and K.dtype == torch.float32
     assert len(targets) == 2 and torch.equal(K[1], targets[1]["K"])
+
+
+def test_batch_targets_cross_processes_by_value(datasets):
+    config = config_for(datasets["a"])
+    dataset = PoseDataset(config.sources[0], config)
+    _, _, targets = collate([dataset[i] for i in range(3)])
+    # ForkingPickler is what a loader worker's queue uses: tensors would go through shared memory, one fd each.
+    received = ForkingPickler.loads(ForkingPickler.dumps(targets))
+    assert type(received) is list and len(received) == 3
+    for sent, got in zip(targets, received, strict=True):
+        assert sent.keys() == got.keys()
+        assert all(torch.equal(sent[k], got[k]) and sent[k].dtype == got[k].dtype for k in sent)
+        assert not any(value.is_shared() for value in sent.values())  # pickled by value, not moved to shm
 
 
 def _epoch(loader, epoch):
