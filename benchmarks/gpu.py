@@ -201,9 +201,9 @@ def inference_rows(
     return rows
 
 
-def render_rate(frames: int) -> dict:
-    """Frames/s of `datagen generate` at 640 x 480 with EGL (built-in objects), after a 2-frame warm-up run."""
-    result: dict = {"width": 640, "height": 480, "backend": "egl", "frames": frames}
+def render_rate(frames: int, backend: str = "egl") -> dict:
+    """Frames/s of `datagen generate` at 640 x 480 (built-in objects), after a 2-frame warm-up run."""
+    result: dict = {"width": 640, "height": 480, "backend": backend, "frames": frames}
     try:
         from datagen.generate import GeneratorConfig, generate_dataset
         from datagen.scene import CameraConfig
@@ -212,7 +212,7 @@ def render_rate(frames: int) -> dict:
         with tempfile.TemporaryDirectory() as tmp:
             for name, count in (("warmup", 2), ("timed", frames)):
                 config = GeneratorConfig(
-                    num_sequences=1, frames_per_sequence=count, sequences_per_shard=1, camera=camera, backend="egl"
+                    num_sequences=1, frames_per_sequence=count, sequences_per_shard=1, camera=camera, backend=backend
                 )
                 start = time.perf_counter()
                 generate_dataset(config, Path(tmp) / name, progress=False)
@@ -241,7 +241,8 @@ def print_table(report: dict) -> None:
     if "skipped" in render:
         print(f"rendering: skipped: {render['skipped']}")
     else:
-        print(f"rendering: {render['frames_per_s']:.1f} frames/s ({render['frames']} frames, 640x480, EGL)")
+        rate, frames, backend = render["frames_per_s"], render["frames"], render["backend"]
+        print(f"rendering: {rate:.1f} frames/s ({frames} frames, 640x480, {backend})")
     print(f"total {report['seconds']:.0f} s")
 
 
@@ -258,6 +259,7 @@ def main() -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=None, help="default 8 16 (smoke: 2)")
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile measurements")
     parser.add_argument("--render-frames", type=int, default=20)
+    parser.add_argument("--render-backend", default="egl", choices=["egl", "osmesa"])
     args = parser.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
         sys.exit(
@@ -288,7 +290,7 @@ def main() -> None:
             for batch in args.batch_sizes or ([2] if args.smoke else [8, 16])
         ],
         "inference": inference_rows(config, objects, device, infer_repeats, not (args.smoke or args.no_compile)),
-        "render": {"skipped": "smoke mode"} if args.smoke else render_rate(args.render_frames),
+        "render": {"skipped": "smoke mode"} if args.smoke else render_rate(args.render_frames, args.render_backend),
     }
     report["seconds"] = time.perf_counter() - begin
     print_table(report)
