@@ -19,13 +19,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
+from torch.utils.data import DataLoader, Dataset
 
 from datagen.format.camera import Camera
 from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
 from yolopose.data.augment import AugmentConfig
-from yolopose.data.dataset import DataConfig, MixedDataset, PoseDataset, SourceConfig, build_loader
+from yolopose.data.dataset import (
+    DataConfig,
+    MixedDataset,
+    PoseDataset,
+    SourceConfig,
+    build_loader,
+    collate,
+)
 
 HW = (480, 640)
 K = Camera().K  # YCB-V's camera
@@ -218,6 +226,34 @@ def frame_times(first: PoseDataset, second: PoseDataset, step: str) -> tuple[flo
     return statistics.median(times[0]), statistics.median(times[1])
 
 
+class CachedSamples(Dataset):
+    """Samples loaded beforehand: a loader over them times only collate, the worker queue and the main process."""
+
+    def __init__(self, samples: list) -> None:
+        self.samples = samples
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> tuple:
+        return self.samples[index]
+
+
+def transfer_ms(dataset: PoseDataset, batch_size: int, epochs: int) -> float:
+    """Median milliseconds per frame of collating batches in one worker and sending them to this process; the
+    same for both readers (a worker runs torch single-threaded, as this measures it)."""
+    samples = [dataset.load(i, None) for i in range(len(dataset))]
+    loader = DataLoader(
+        CachedSamples(samples), batch_size=batch_size, num_workers=1, collate_fn=collate, persistent_workers=True
+    )
+    times = []
+    for _ in range(epochs + 1):  # the first epoch starts the worker: not timed
+        start = time.perf_counter()
+        frames = sum(len(targets) for _, _, targets in loader)
+        times.append((time.perf_counter() - start) * 1000.0 / frames)
+    return statistics.median(times[1:])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=96)
@@ -240,10 +276,20 @@ def main() -> None:
         config = DataConfig(sources=[SourceConfig(path=shards)])
         shard_data = PoseDataset(config.sources[0], config)
         folder_data = FolderDataset(folder, config, shard_data.objects)
-        print(f"{'step':<8} {'shards ms/frame':>16} {'folder ms/frame':>16} {'ratio':>6}   (one process, medians)")
-        for step in ("read", "load", "augment"):
-            shard_ms, folder_ms = frame_times(shard_data, folder_data, step)
-            print(f"{step:<8} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
+        print(f"{'step':<16} {'shards ms/frame':>16} {'folder ms/frame':>16} {'ratio':>6}   (one process, medians)")
+        totals = {step: frame_times(shard_data, folder_data, step) for step in ("read", "load", "augment")}
+        # The split: each step's total minus the previous one; only 'read' differs between the two paths.
+        rows = {
+            "read": totals["read"],
+            "resize+targets": tuple(a - b for a, b in zip(totals["load"], totals["read"], strict=True)),
+            "augment": tuple(a - b for a, b in zip(totals["augment"], totals["load"], strict=True)),
+            "collate+transfer": (transfer_ms(shard_data, args.batch_size, args.epochs),) * 2,
+        }
+        for step, (shard_ms, folder_ms) in rows.items():
+            print(f"{step:<16} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
+        for step in ("load", "augment"):
+            shard_ms, folder_ms = totals[step]
+            print(f"{'total ' + step:<16} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
         print(f"DataLoader, batch {args.batch_size}: medians over epochs; ratio = median of per-epoch shards / folder")
         print(f"{'augment':<8} {'workers':>7} {'shards img/s':>13} {'folder img/s':>13} {'ratio':>6}")
         for augment in (True, False):
