@@ -5,10 +5,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import box_object_meta
 from scipy.spatial.transform import Rotation
 
 from datagen.objects import ObjectSetMeta
+from datagen.shards import Frame, FrameLabels, ShardWriter, init_dataset
+from yolopose.data import DataConfig, PoseDataset, SourceConfig
 from yolopose.detections import ImageDetections
+from yolopose.evaluate import GroundTruth, evaluation_data_config
 from yolopose.pose_eval import COLUMNS, evaluate_poses
 
 # Three objects: two non-symmetric with diameters 0.1 m and 0.4 m, and the symmetric bowl (id 13).
@@ -110,19 +114,90 @@ def test_several_instances_of_one_object_are_matched_by_score_then_translation()
     np.testing.assert_allclose(res.add, [0.005, 0.0], atol=1e-6)
 
 
-def test_missed_and_below_threshold_detections_are_infinite_errors():
+def test_missed_objects_are_infinite_errors_and_the_threshold_only_counts():
     meta = make_meta()
     gt = [(1, 1, labels([1, 5], [T, T + [0.1, 0, 0]])), (1, 2, labels([1], [T])), (1, 3, labels([], []))]
     detections = [dets(1, 1, [1, 5], [T, T + [0.1, 0, 0]], scores=[0.9, 0.2]), dets(1, 3, [13], [T])]
     res = evaluate_poses(gt, detections, meta, score_threshold=0.5)
     assert res.n_images == 3
-    assert len(res.add) == 3 and res.n_missed == 2
-    assert np.isinf(res.add[1]) and np.isinf(res.add[2])
+    # Image 2 has no detection of object 1: its instance is the only miss. The score-0.2 detection of object 5
+    # is below the threshold but still scores the pose (PoseCNN's protocol).
+    assert len(res.add) == 3 and res.n_missed == 1
+    assert np.isinf(res.add[2]) and res.add[1] == pytest.approx(0.0, abs=1e-6)
+    assert res.inst_score[1] == pytest.approx(0.2)
     # |2 - 1| (one detection under the threshold), |1 - 0| (no detections), |0 - 1| (a false positive)
     assert res.cardinality_error == pytest.approx(1.0)
-    # Class 1 has errors [0, inf]: the AUC of ADD(-S) is half of the perfect one.
+    # Class 1 has errors [0, inf]: the AUC of ADD(-S) is half of the perfect one; class 5 has [0]: 100.
     assert res.per_class["auc_add_s"][0] == pytest.approx(50.0)
-    assert res.per_class["auc_add_s"][1] == 0.0
+    assert res.per_class["auc_add_s"][1] == pytest.approx(100.0)
+    assert res.class_mean["auc_add_s"] == pytest.approx(75.0)
+
+
+def test_top_scoring_detection_is_used_even_when_a_lower_scored_one_is_better():
+    meta = make_meta()
+    gt = [(1, 1, labels([1], [T]))]
+    # Both below the threshold: the 0.3 one is 4 cm off, the exact 0.1 one is ignored.
+    det = dets(1, 1, [1, 1], [T + [0.04, 0, 0], T], scores=[0.3, 0.1])
+    res = evaluate_poses(gt, [det], meta, score_threshold=0.5)
+    assert res.add[0] == pytest.approx(0.04, abs=1e-6)
+    assert res.inst_score[0] == pytest.approx(0.3)
+    # One instance with error 0.04 <= 0.1 m scores 100 (toolbox rule); at 0.1 d = 1 cm it is a failure: 0.
+    assert res.per_class["auc_add_s"][0] == pytest.approx(100.0)
+    assert res.per_class["auc_add_s_01d"][0] == 0.0
+    assert res.cardinality_error == 1.0  # |1 - 0|: nothing reaches the threshold
+
+
+def test_no_threshold_on_the_auc():
+    meta = make_meta()
+    # Errors 2 cm and 5 cm from detections of score 0.9 and 0.05, and one image without a detection of object 5.
+    gt = [(1, k, labels([5], [T])) for k in range(3)]
+    detections = [dets(1, 0, [5], [T + [0.02, 0, 0]], scores=[0.9]), dets(1, 1, [5], [T + [0.05, 0, 0]], scores=[0.05])]
+    expected = (0.02 * 1 / 3 + 0.03 * 2 / 3 + 0.05 * 2 / 3) / 0.1 * 100  # [0.02, 0.05, inf]: 60.0
+    for threshold in (0.0, 0.5, 0.95):
+        res = evaluate_poses(gt, detections, meta, score_threshold=threshold)
+        assert res.per_class["auc_add_s"][1] == pytest.approx(expected, abs=1e-3)
+        assert res.n_missed == 1
+    # Only the cardinality error moves: |1-1|+|1-0|+|1-0| at 0.5 -> 2/3; every image |1-0| at 0.95 -> 1.
+    assert evaluate_poses(gt, detections, meta, score_threshold=0.5).cardinality_error == pytest.approx(2 / 3)
+    assert evaluate_poses(gt, detections, meta, score_threshold=0.95).cardinality_error == pytest.approx(1.0)
+
+
+def test_detections_of_another_object_leave_the_instance_missed():
+    meta = make_meta()
+    gt = [(1, 1, labels([1], [T]))]
+    res = evaluate_poses(gt, [dets(1, 1, [5, 13], [T, T], scores=[0.9, 0.8])], meta)
+    assert np.isinf(res.add[0]) and np.isinf(res.adds[0]) and res.n_missed == 1
+    assert res.per_class["auc_adds"][0] == 0.0
+
+
+def test_invisible_ground_truth_is_evaluated(tmp_path):
+    meta = box_object_meta((1, 5))  # a shard needs full object geometry (1500 model points)
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    # Object 1 visible (box 10 x 8 px), object 5 fully occluded: visib_fract 0 and BOP's no-box [-1, -1, -1, -1].
+    frame_labels = FrameLabels(
+        obj_id=np.array([1, 5], np.int32),
+        R=np.stack([R0, R0]),
+        t=np.stack([T, T + [0.1, 0, 0]]),
+        bbox_obj=np.array([[20, 20, 10, 8], [40, 20, 10, 8]], np.float32),
+        bbox_visib=np.array([[20, 20, 10, 8], [-1, -1, -1, -1]], np.float32),
+        px_count_all=np.array([80, 80], np.int32),
+        px_count_visib=np.array([80, 0], np.int32),
+        visib_fract=np.array([1.0, 0.0], np.float32),
+        keypoints_2d=np.zeros((2, 32, 2)),
+    )
+    init_dataset(tmp_path, {"test": True})
+    with ShardWriter(tmp_path, 0, objects=meta, source="generated", seed=0, config={}) as writer:
+        writer.add(Frame(np.zeros((48, 64, 3), np.uint8), K, 0, 0, frame_labels))
+        writer.commit()
+    train_data = DataConfig(sources=[SourceConfig(path=tmp_path)], input_size=(48, 64), augment={"enabled": False})
+    assert PoseDataset(train_data.sources[0], train_data)[0][1]["obj_id"].tolist() == [1]  # training drops it
+    eval_data = evaluation_data_config(train_data, tmp_path)
+    target = PoseDataset(eval_data.sources[0], eval_data)[0][1]
+    assert target["obj_id"].tolist() == [1, 5]
+    gt = [(0, 0, GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy()))]
+    res = evaluate_poses(gt, [dets(0, 0, [1], [T])], meta)
+    # Object 1 exact (100), object 5 missed (0): the class mean is 50, not the 100 of dropping the instance.
+    assert res.n_missed == 1 and res.class_mean["auc_adds"] == pytest.approx(50.0)
 
 
 def test_relative_threshold_uses_each_objects_diameter():

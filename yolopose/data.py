@@ -60,6 +60,9 @@ class DataConfig(BaseModel):
     keypoints: Literal["ibb32", "bb8", "fps8"] = "ibb32"
     min_visib_fract: float = Field(0.0, ge=0.0, le=1.0)
     min_box_size: float = Field(0.0, ge=0.0, description="minimum visible box width and height, model input px")
+    keep_all_instances: bool = Field(
+        False, description="evaluation ground truth: ignore the filters and keep invisible instances (zero box)"
+    )
     epoch_length: int | None = Field(None, ge=1, description="draws per training epoch; None: all selected frames")
     augment: AugmentConfig = AugmentConfig()
 
@@ -160,7 +163,7 @@ class PoseDataset(Dataset):
         boxes, kept_area = clip_boxes(affine.boxes(np.asarray(labels.bbox_visib, np.float64)), (h, w))
         # Cropping removes visible pixels; the kept share of the visible box approximates the kept share of them.
         visib = np.asarray(labels.visib_fract, np.float64) * kept_area
-        keep = (
+        keep = self.config.keep_all_instances | (
             (boxes[:, 2] > 0)
             & (boxes[:, 3] > 0)
             & (visib >= self.config.min_visib_fract)

@@ -103,6 +103,7 @@ def evaluation_data_config(train_data: DataConfig, data_dir: str | Path, max_fra
         sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames)],
         input_size=train_data.input_size,
         keypoints=train_data.keypoints,
+        keep_all_instances=True,
         augment={"enabled": False},
     )
 

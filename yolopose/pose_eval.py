@@ -70,7 +70,7 @@ class PoseEvalResult:
     inst_scene_id: np.ndarray  # (I,) int64
     inst_im_id: np.ndarray  # (I,) int64
     inst_class: np.ndarray  # (I,) class index into obj_ids
-    inst_score: np.ndarray  # (I,) score of the matched detection, NaN if missed
+    inst_score: np.ndarray  # (I,) score of the matched detection (any score), NaN if the image has none of its object
     add: np.ndarray  # (I,)
     adds: np.ndarray  # (I,)
     add_s: np.ndarray  # (I,) ADD-S for symmetric objects, ADD otherwise
@@ -252,7 +252,9 @@ def evaluate_poses(
     """Evaluate detections against the ground truth of a set of images.
 
     `ground_truth` yields (scene_id, im_id, labels) per image, including images without objects (they count for
-    the cardinality error). Detections below `score_threshold` are dropped before matching and counting.
+    the cardinality error). As in PoseCNN's protocol, each ground-truth instance is scored with the top-scoring
+    detection of its object whatever its score; `score_threshold` only selects the detections that the
+    cardinality error counts.
     Detections of images not in the ground truth are ignored, except for the inference time, which is taken over
     all given ImageDetections whose time_s is finite and >= 0 (BOP's -1 means unknown).
     """
@@ -276,8 +278,8 @@ def evaluate_poses(
         seen.add(key)
         classes = meta.class_index(labels.obj_id)
         dets = dets_by_image.get(key)
-        dets = None if dets is None else dets.above(score_threshold)
-        cardinality.append(abs(len(classes) - (0 if dets is None else len(dets))))
+        # PoseCNN's protocol: poses are scored whatever the detection score; only counting uses the threshold.
+        cardinality.append(abs(len(classes) - (0 if dets is None else len(dets.above(score_threshold)))))
         for k, d in enumerate(_match_image(labels, dets)):
             c = int(classes[k])
             if d < 0:

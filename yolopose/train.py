@@ -236,8 +236,9 @@ class Trainer:
     def _build_val_loader(self) -> DataLoader | None:
         if self.config.val is None or self.config.schedule.eval_every == 0:
             return None
+        # Evaluation ground truth holds every instance, invisible ones included (docs/evaluation.md).
         loader = build_loader(
-            self.config.val.data,
+            self.config.val.data.model_copy(update={"keep_all_instances": True}),
             batch_size=self.config.loader.batch_size // self.env.world_size,
             workers=self.config.loader.workers,
             rank=self.env.rank,
