@@ -1,0 +1,165 @@
+"""Train on generated sequences of real YCB-V objects and evaluate on held-out sequences along the way (CPU recipe).
+
+The held-out sequences share the objects but not the seed: other arrangements, lights and camera paths. Training
+uses `assets/configs/cpu.yaml`; the trainer evaluates on the held-out set every --eval-every epochs (metrics.jsonl),
+and this script turns those records into the curve (minutes since the start, data generation included; epoch;
+loss; held-out class-mean AUC ADD-S and AUC ADD(-S); cardinality error), printed and written as curve.json and
+curve.png. The final checkpoint is evaluated into OUT/eval (tables, accuracy curves, BOP CSV).
+
+    python -m benchmarks.generalize --out runs/generalize
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
+from datagen.scene import CameraConfig, SceneConfig
+from yolopose.config import load_train_config
+from yolopose.evaluate import evaluate_checkpoint, summary_line
+from yolopose.logger import read_metrics
+from yolopose.train import LAST, train
+
+ROOT = Path(__file__).resolve().parents[1]
+CPU = ROOT / "assets" / "configs" / "cpu.yaml"
+SHARED = ROOT.parent / "shared"
+MODELS = SHARED / "ycbv" / "models_bop_textured"
+GENERATION_RECORD = "generation.json"
+
+
+def make_data(out: Path, args: argparse.Namespace, seed: int, sequences: int) -> float:
+    """Generate (or resume) one dataset; returns the seconds generation took, stored so a rerun can add them."""
+    record = out / GENERATION_RECORD
+    if record.is_file():
+        return json.loads(record.read_text())["seconds"]
+    start = time.monotonic()
+    config = GeneratorConfig(
+        objects=str(args.models),
+        obj_ids=args.obj_ids,
+        num_sequences=sequences,
+        frames_per_sequence=args.frames,
+        sequences_per_shard=max(1, sequences // args.workers),
+        seed=seed,
+        camera=scale_camera(CameraConfig(), args.width, args.height),
+        scene=SceneConfig(
+            objects_per_scene=tuple(args.objects_per_scene),
+            distractors_per_scene=(0, 2),
+            camera_distance=tuple(args.camera_distance),
+        ),
+    )
+    generate_dataset(config, out, workers=args.workers, progress=False)
+    seconds = time.monotonic() - start
+    record.write_text(json.dumps({"seconds": seconds}) + "\n")
+    return seconds
+
+
+def overrides(train_dir: Path, test_dir: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
+    return [
+        f"data.sources.0.path={train_dir}",
+        f"val.data.sources=[{{path: {test_dir}}}]",
+        f"schedule.epochs={args.epochs}",
+        f"schedule.eval_every={args.eval_every}",
+        f"run.dir={run_dir}",
+        *args.overrides,
+    ]
+
+
+def read_curve(run_dir: Path, data_seconds: float, train_start: float) -> list[dict]:
+    """One row per held-out evaluation of the run: its metrics, the epoch's mean loss, minutes since the start."""
+    records = read_metrics(run_dir / "metrics.jsonl")
+    losses = {r["epoch"]: r["loss"] for r in records if r["kind"] == "epoch"}
+    return [
+        {
+            "minutes": (data_seconds + r["time"] - train_start) / 60.0,
+            "epoch": r["epoch"] + 1,
+            "loss": losses[r["epoch"]],
+            "auc_adds": r["auc_adds"],
+            "auc_add_s": r["auc_add_s"],
+            "cardinality_error": r["cardinality_error"],
+        }
+        for r in records
+        if r["kind"] == "eval"
+    ]
+
+
+def plot(curve: list[dict], path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13, 3.5))
+    FigureCanvasAgg(fig)
+    loss_ax, auc_ax, ce_ax = fig.subplots(1, 3)
+    minutes = [row["minutes"] for row in curve]
+    loss_ax.plot(minutes, [row["loss"] for row in curve], "o-")
+    loss_ax.set(xlabel="minutes", ylabel="train loss", yscale="log", title="loss")
+    auc_ax.plot(minutes, [row["auc_adds"] for row in curve], "o-", label="AUC ADD-S")
+    auc_ax.plot(minutes, [row["auc_add_s"] for row in curve], "s-", label="AUC ADD(-S)")
+    auc_ax.set(xlabel="minutes", ylabel="held-out class-mean AUC [%]", ylim=(0, 100), title="held-out sequences")
+    auc_ax.legend()
+    ce_ax.plot(minutes, [row["cardinality_error"] for row in curve], "o-")
+    ce_ax.set(xlabel="minutes", ylabel="cardinality error", ylim=(0, None), title="held-out cardinality error")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "generalize")
+    parser.add_argument("--models", type=Path, default=MODELS)
+    parser.add_argument("--obj-ids", type=int, nargs="+", default=[2, 3, 5, 10, 12])
+    parser.add_argument("--sequences", type=int, default=48, help="training sequences")
+    parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
+    parser.add_argument("--frames", type=int, default=20, help="frames per sequence")
+    parser.add_argument("--width", type=int, default=160)
+    parser.add_argument("--height", type=int, default=120)
+    parser.add_argument("--objects-per-scene", type=int, nargs=2, default=[3, 5])
+    parser.add_argument("--camera-distance", type=float, nargs=2, default=[0.6, 1.25], help="metres")
+    parser.add_argument("--epochs", type=int, default=12)
+    parser.add_argument("--eval-every", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=2, help="generator processes")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides of the cpu config")
+    args = parser.parse_args()
+
+    if not args.models.is_dir():
+        print(f"skipped: no YCB-V models at {args.models} (the shared directory is absent)")
+        return
+    torch.set_num_threads(args.threads)
+    data_seconds = make_data(args.out / "data" / "train", args, 0, args.sequences)
+    data_seconds += make_data(args.out / "data" / "test", args, 1, args.test_sequences)
+    print(f"data generated in {data_seconds / 60:.1f} min", flush=True)
+
+    run_dir = args.out / "run"
+    if (run_dir / "metrics.jsonl").is_file():
+        sys.exit(f"{run_dir} holds a run already: remove it (the data may stay) to measure a fresh one")
+    train_dir, test_dir = args.out / "data" / "train", args.out / "data" / "test"
+    config = load_train_config(CPU, overrides(train_dir, test_dir, run_dir, args))
+    train_start = time.time()  # the clock of the metrics.jsonl records
+    result = train(config)
+    if result.preempted:
+        print(f"preempted at epoch {result.progress.epoch}; rerun the same command to continue")
+        return
+
+    curve = read_curve(run_dir, data_seconds, train_start)
+    print("minutes  epoch  loss      AUC_ADD-S  AUC_ADD(-S)  card_err")
+    for row in curve:
+        print(
+            f"{row['minutes']:7.1f}  {row['epoch']:5d}  {row['loss']:8.3f}  {row['auc_adds']:9.1f}  "
+            f"{row['auc_add_s']:11.1f}  {row['cardinality_error']:8.2f}"
+        )
+    (args.out / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")
+    plot(curve, args.out / "curve.png")
+    final = evaluate_checkpoint(
+        run_dir / LAST, test_dir, args.out / "eval", score_threshold=config.val.score_threshold, device="cpu"
+    )
+    print(f"final (last.pt) on the held-out sequences: {summary_line(final)}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
