@@ -116,14 +116,17 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=48, help="training sequences")
     parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
     parser.add_argument("--frames", type=int, default=20, help="frames per sequence")
-    parser.add_argument("--width", type=int, default=160)
-    parser.add_argument("--height", type=int, default=120)
+    # Rendered at the model input size (cpu.yaml: 96 x 128): no pixels are rendered only to be resized away.
+    parser.add_argument("--width", type=int, default=128)
+    parser.add_argument("--height", type=int, default=96)
     parser.add_argument("--objects-per-scene", type=int, nargs=2, default=[3, 5])
     parser.add_argument("--camera-distance", type=float, nargs=2, default=[0.6, 1.25], help="metres")
     parser.add_argument("--epochs", type=int, default=12)
     parser.add_argument("--eval-every", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2, help="generator processes")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    # On this shared 2-core machine one thread measured 11 img/s alone and ~4 img/s beside other jobs (load ~9),
+    # two threads 18 img/s alone but 0.5-2.5 img/s beside them: a second thread stalls whenever the other waits.
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides of the cpu config")
     args = parser.parse_args()
 
