@@ -1,0 +1,108 @@
+"""Which part of a trained model limits its poses: detection, keypoints, translation, or rotation (RotEst vs EPnP).
+
+Each ground-truth instance is paired with the top-scoring prediction of its object in the image, as the evaluation
+does (docs/evaluation.md). Prints, for one data directory: the share of instances whose object is predicted at all
+and at score >= --score-threshold, then over the predicted ones the medians of the keypoint error (pixels of the
+model input), the translation error, the rotation error of RotEst and of OpenCV EPnP on the predicted keypoints,
+and ADD with either rotation source.
+
+    python -m benchmarks.diagnose runs/generalize/run/last.pt runs/generalize/data/test
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from datagen.objects import ObjectSetMeta
+from yolopose.checkpoint import load_trained_model
+from yolopose.detections import ImageDetections
+from yolopose.evaluate import evaluation_loader
+from yolopose.metrics import add_error
+from yolopose.model import postprocess
+
+# Columns of one instance row; NaN where the image has no prediction of the object.
+COLUMNS = ("predicted", "confident", "kp_px", "t_m", "rot_deg", "epnp_rot_deg", "add_m", "epnp_add_m")
+
+
+def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def instance_row(
+    target: dict,
+    j: int,
+    det: ImageDetections,
+    K: np.ndarray,
+    meta: ObjectSetMeta,
+    keypoints_3d: np.ndarray,
+    threshold: float,
+) -> list[float]:
+    """The COLUMNS of ground-truth instance j of one image."""
+    obj_id = int(target["obj_id"][j])
+    candidates = np.flatnonzero(det.obj_id == obj_id)
+    if len(candidates) == 0:
+        return [0.0, 0.0, *[np.nan] * (len(COLUMNS) - 2)]
+    d = candidates[np.argmax(det.score[candidates])]
+    c = int(meta.class_index(np.array([obj_id]))[0])
+    h, w = target["image_size"].tolist()
+    R, t = target["R"][j].numpy().astype(np.float64), target["t"][j].numpy().astype(np.float64)
+    keypoints = det.keypoints_2d[d].astype(np.float64)
+    kp_error = np.linalg.norm(keypoints - target["keypoints"][j].numpy() * [w, h], axis=1)
+    _, rvec, tvec = cv2.solvePnP(keypoints_3d[c], keypoints, K, None, flags=cv2.SOLVEPNP_EPNP)
+    R_epnp = cv2.Rodrigues(rvec)[0]
+    points = meta.model_points[c]
+    return [
+        1.0,
+        float(det.score[d] >= threshold),
+        float(np.median(kp_error)),
+        float(np.linalg.norm(det.t[d] - t)),
+        rotation_error_deg(det.R[d].astype(np.float64), R),
+        rotation_error_deg(R_epnp, R),
+        add_error(R, t, det.R[d], det.t[d], points),
+        add_error(R, t, R_epnp, tvec.ravel(), points),
+    ]
+
+
+@torch.no_grad()
+def diagnose(checkpoint: Path, data_dir: Path, max_frames: int | None, threshold: float) -> np.ndarray:
+    """One row of COLUMNS per ground-truth instance of data_dir (at the model input size)."""
+    model, config, meta = load_trained_model(checkpoint, "cpu")
+    keypoints_3d = meta.keypoints(config.data.keypoints).astype(np.float64)
+    rows = []
+    for images, K, targets in evaluation_loader(config, data_dir, 8, 0, max_frames):
+        sizes = torch.stack([t["image_size"] for t in targets])
+        detections = postprocess(model(images, K), K, sizes, meta, 0.0)
+        for target, det, camera in zip(targets, detections, K.numpy().astype(np.float64), strict=True):
+            for j in range(len(target["obj_id"])):
+                rows.append(instance_row(target, j, det, camera, meta, keypoints_3d, threshold))
+    return np.array(rows, np.float64).reshape(-1, len(COLUMNS))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("data_dir", type=Path)
+    parser.add_argument("--max-frames", type=int, help="evenly spaced subset")
+    parser.add_argument("--score-threshold", type=float, default=0.5)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    rows = diagnose(args.checkpoint, args.data_dir, args.max_frames, args.score_threshold)
+    median = dict(zip(COLUMNS, np.nanmedian(rows, axis=0), strict=True))
+    share = dict(zip(COLUMNS[:2], 100.0 * np.mean(rows[:, :2], axis=0), strict=True))
+    print(
+        f"{args.data_dir}: {len(rows)} instances; object predicted {share['predicted']:.1f} %, at score >= "
+        f"{args.score_threshold:g} {share['confident']:.1f} %; medians: keypoints {median['kp_px']:.1f} px, "
+        f"translation {100 * median['t_m']:.1f} cm, rotation RotEst {median['rot_deg']:.1f} deg / EPnP "
+        f"{median['epnp_rot_deg']:.1f} deg, ADD RotEst {100 * median['add_m']:.1f} cm / EPnP "
+        f"{100 * median['epnp_add_m']:.1f} cm"
+    )
+
+
+if __name__ == "__main__":
+    main()
