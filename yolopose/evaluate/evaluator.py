@@ -130,6 +130,7 @@ def evaluation_data_config(train_data: DataConfig, data_dir: str | Path, max_fra
     return DataConfig(
         sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames)],
         input_size=train_data.input_size,
+        keep_all_instances=True,
         augment={"enabled": False},
     )
 

@@ -16,6 +16,8 @@ from torch.utils.tensorboard import SummaryWriter
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 
+METRICS_NAME = "metrics.jsonl"
+
 
 class RunLogger:
     """Writes `{"kind": ..., "step": ..., "epoch": ..., "time": ..., **values}` lines and `kind/name` scalars."""
@@ -28,7 +30,7 @@ class RunLogger:
         if enabled:
             run_dir = Path(run_dir)
             run_dir.mkdir(parents=True, exist_ok=True)
-            path = run_dir / "metrics.jsonl"
+            path = run_dir / METRICS_NAME
             if resume_step is not None and path.is_file():
                 _truncate_after(path, resume_step)
             self._file = open(path, "a", encoding="utf-8")  # closed in close()
@@ -75,38 +77,52 @@ def read_metrics(path: str | Path, kind: str | None = None) -> list[dict]:
     return [r for r in records if kind is None or r["kind"] == kind]
 
 
-def plot_learning_curve(metrics_path: str | Path, out_png: str | Path) -> Path:
-    """Training loss and held-out AUC (ADD-S, ADD(-S)) against wall minutes, from a run's metrics.jsonl, as a PNG."""
-    import matplotlib
+def learning_curve(
+    metrics_path: str | Path, start_time: float | None = None, offset_minutes: float = 0.0
+) -> list[dict]:
+    """One row per held-out evaluation of a run: minutes, epoch (1-based), the epoch's mean loss and the metrics.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    Minutes count from `start_time` (a `time.time()` value; default: the first record) plus `offset_minutes` (e.g. the
+    data generation before training).
+    """
     records = read_metrics(metrics_path)
     if not records:
         raise ValueError(f"{metrics_path} holds no records")
-    start = records[0]["time"]
-    epochs = [r for r in records if r["kind"] == "epoch" and r.get("loss") is not None]
-    evals = [r for r in records if r["kind"] == "eval"]
-    figure, loss_axis = plt.subplots(figsize=(7, 4))
-    loss_axis.plot(_minutes(epochs, start), [r["loss"] for r in epochs], color="tab:gray", label="training loss")
-    loss_axis.set_xlabel("wall time (minutes)")
-    loss_axis.set_ylabel("training loss (epoch mean)")
-    auc_axis = loss_axis.twinx()
-    for key, label, colour in (("auc_adds", "AUC ADD-S", "tab:blue"), ("auc_add_s", "AUC ADD(-S)", "tab:orange")):
-        rows = [r for r in evals if r.get(key) is not None]
-        auc_axis.plot(_minutes(rows, start), [r[key] for r in rows], "o-", color=colour, label=f"held-out {label}")
-    auc_axis.set_ylabel("held-out AUC (class mean)")
-    auc_axis.set_ylim(0, 100)
-    handles = loss_axis.get_legend_handles_labels()[0] + auc_axis.get_legend_handles_labels()[0]
-    loss_axis.legend(handles=handles, loc="center right", fontsize=8)
+    start = records[0]["time"] if start_time is None else start_time
+    losses = {r["epoch"]: r.get("loss") for r in records if r["kind"] == "epoch"}
+    return [
+        {
+            "minutes": offset_minutes + (r["time"] - start) / 60.0,
+            "epoch": r["epoch"] + 1,
+            "loss": losses.get(r["epoch"]),
+            "auc_adds": r.get("auc_adds"),
+            "auc_add_s": r.get("auc_add_s"),
+            "cardinality_error": r.get("cardinality_error"),
+        }
+        for r in records
+        if r["kind"] == "eval"
+    ]
+
+
+def plot_learning_curve(curve: list[dict], out_png: str | Path) -> Path:
+    """The rows of `learning_curve` as a PNG: training loss, held-out AUC and cardinality error against minutes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(13, 3.5))
+    FigureCanvasAgg(figure)
+    loss_axis, auc_axis, ce_axis = figure.subplots(1, 3)
+    minutes = [row["minutes"] for row in curve]
+    loss_axis.plot(minutes, [row["loss"] for row in curve], "o-")
+    loss_axis.set(xlabel="minutes", ylabel="training loss (epoch mean)", yscale="log", title="loss")
+    auc_axis.plot(minutes, [row["auc_adds"] for row in curve], "o-", label="AUC ADD-S")
+    auc_axis.plot(minutes, [row["auc_add_s"] for row in curve], "s-", label="AUC ADD(-S)")
+    auc_axis.set(xlabel="minutes", ylabel="held-out class-mean AUC [%]", ylim=(0, 100), title="held-out AUC")
+    auc_axis.legend()
+    ce_axis.plot(minutes, [row["cardinality_error"] for row in curve], "o-")
+    ce_axis.set(xlabel="minutes", ylabel="cardinality error", ylim=(0, None), title="held-out cardinality error")
     figure.tight_layout()
     buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=110)
-    plt.close(figure)
+    figure.savefig(buffer, format="png", dpi=100)
     write_bytes_atomic(out_png, buffer.getvalue())
     return Path(out_png)
-
-
-def _minutes(records: list[dict], start: float) -> list[float]:
-    return [(r["time"] - start) / 60.0 for r in records]

@@ -51,9 +51,10 @@ from yolopose.model.losses import build_criterion
 from yolopose.model.pretrained import load_pretrained
 from yolopose.runtime import DistEnv, all_reduce_sum, amp_dtype, cleanup_distributed, init_distributed
 from yolopose.train.engine import StepRecord, StepTotals, train_one_epoch
-from yolopose.train.logger import RunLogger
+from yolopose.train.logger import METRICS_NAME, RunLogger, learning_curve, plot_learning_curve
 
 LAST = "last.pt"
+LEARNING_CURVE = "learning_curve.png"
 BEST = "best.pt"
 CONFIG_NAME = "config.json"
 PREEMPT_SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
@@ -241,8 +242,9 @@ class Trainer:
     def _build_val_loader(self) -> DataLoader | None:
         if self.config.val is None or self.config.schedule.eval_every == 0:
             return None
+        # Evaluation ground truth holds every instance, invisible ones included (docs/evaluation.md).
         loader = build_loader(
-            self.config.val.data,
+            self.config.val.data.model_copy(update={"keep_all_instances": True}),
             keypoints=self.config.model.keypoints,
             batch_size=self.config.loader.batch_size // self.env.world_size,
             workers=self.config.loader.workers,
@@ -440,6 +442,8 @@ class Trainer:
             result = evaluation.result
             shared[0] = {**result.class_mean, "cardinality_error": result.cardinality_error}
             self.logger.log("eval", self.progress.step, epoch, shared[0])
+            # Kept current after every evaluation, so a run (or a killed one) always has its curve to look at.
+            plot_learning_curve(learning_curve(self.run_dir / METRICS_NAME), self.run_dir / LEARNING_CURVE)
             if self.config.run.progress:
                 tqdm.write(f"eval after epoch {epoch}: {summary_line(result)}", file=sys.stderr)
         if self.env.is_distributed:
