@@ -1,81 +1,84 @@
-"""The end-to-end demo: generate a small dataset -> train the small config for a few minutes -> evaluate -> overlays.
+"""The main job: generate sequences -> train the CPU recipe -> evaluate on held-out sequences -> curve and overlays.
 
-    python -m pipelines.demo --out runs/demo
+    python -m pipelines.demo --out runs/demo            # about 10 minutes on a 2-core CPU
+    python -m pipelines.demo --out runs/demo --scale 3  # 3x the sequences and epochs, for users with more time
 
-Writes `data/train`, `data/test` (built-in stand-in objects, generator defaults but few sequences and a 160 x 120
-camera), `run/` (checkpoints, metrics.jsonl, tensorboard/), `eval/` (table.md, table.csv, metrics.json,
-accuracy_curve.png, results_bop19.csv) and `overlays/` (per-image JSON and PNG: ground truth green, predictions blue).
-A CPU-scale model trained for minutes on a few dozen images will not estimate poses well; the demo shows the
-pipeline, not the paper's accuracy (docs/training.md for the paper's setting).
+Built-in stand-in objects (no downloads), the recipe of docs/training.md ("A CPU recipe that generalizes"): training
+and held-out sequences come from different seeds, so the table measures frames the model has never seen. Writes
+`data/train`, `data/test`, `run/` (checkpoints, metrics.jsonl, learning_curve.png, tensorboard/), `eval/` (table.md,
+table.csv, metrics.json, accuracy_curve.png, BOP CSV) and `overlays/` (ground truth green, predictions blue).
+Rerunning the same command resumes: finished data and epochs are kept.
 """
 
 import time
 from pathlib import Path
 
-from datagen.format.camera import Camera
 from datagen.format.cli import OneLineParser
-from datagen.generate import GeneratorConfig, generate_dataset
+from pipelines.recipe import HELD_OUT_SEED, TRAIN_SEED, RecipeData, generate_recipe_data
 from yolopose.config import builtin_config, load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
 from yolopose.predict import predict_path
-from yolopose.train.trainer import BEST, LAST, train
+from yolopose.train.trainer import LAST, LEARNING_CURVE, train
 
-SMALL = builtin_config("small")
+CPU = builtin_config("cpu")
 
 
-def generate(out: Path, seed: int, sequences: int, frames: int, obj_ids: list[int]) -> Path:
-    config = GeneratorConfig(
-        obj_ids=obj_ids,
-        num_sequences=sequences,
-        frames_per_sequence=frames,
-        sequences_per_shard=sequences,
-        seed=seed,
-        camera=Camera().scaled(160, 120),
-    )
-    generate_dataset(config, out, progress=False)  # resumes: a rerun skips finished shards
-    return out
+def _step(start: float, text: str) -> None:
+    print(f"[{(time.monotonic() - start) / 60:4.1f} min] {text}", flush=True)
 
 
 def main() -> None:
-    parser = OneLineParser(
-        prog="pipelines.demo", description="generate -> train (small config) -> evaluate -> overlays"
-    )
+    parser = OneLineParser(prog="pipelines.demo", description="generate -> train (CPU recipe) -> evaluate held-out")
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="built-in stand-in ids")
-    parser.add_argument("--sequences", type=int, default=6, help="training sequences")
-    parser.add_argument("--frames", type=int, default=8, help="frames per sequence")
-    parser.add_argument("--epochs", type=int, default=20)
-    parser.add_argument("--score-threshold", type=float, default=0.5, help="for the evaluation")
-    # A model trained for minutes is rarely confident: the overlays show what it predicts at a lower threshold.
-    parser.add_argument("--overlay-threshold", type=float, default=0.3, help="for the overlays")
-    parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides of the small config")
+    parser.add_argument("--sequences", type=int, default=40, help="training sequences (x --scale)")
+    parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
+    parser.add_argument("--epochs", type=int, default=8, help="training epochs (x --scale)")
+    parser.add_argument("--scale", type=int, default=1, help="multiply sequences and epochs: longer, better runs")
+    parser.add_argument("--workers", type=int, default=2, help="generator processes")
+    parser.add_argument("--score-threshold", type=float, default=0.5, help="cardinality error and overlays")
+    parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides of the cpu config")
     args = parser.parse_args()
+    if args.scale < 1 or args.sequences < 1 or args.epochs < 1:
+        parser.error("--scale, --sequences and --epochs must be >= 1")
 
     start = time.monotonic()
-    train_dir = generate(args.out / "data" / "train", 0, args.sequences, args.frames, args.obj_ids)
-    test_dir = generate(args.out / "data" / "test", 1, 2, args.frames, args.obj_ids)
-    print(f"data ready after {time.monotonic() - start:.0f} s: {train_dir}, {test_dir}", flush=True)
+    recipe = RecipeData(obj_ids=args.obj_ids)
+    train_dir, test_dir, run_dir = args.out / "data" / "train", args.out / "data" / "test", args.out / "run"
+    sequences, epochs = args.sequences * args.scale, args.epochs * args.scale
+    _step(start, f"generating {sequences} training sequences x {recipe.frames_per_sequence} frames -> {train_dir}")
+    generate_recipe_data(recipe, train_dir, sequences, TRAIN_SEED, workers=args.workers)
+    _step(start, f"generating {args.test_sequences} held-out sequences (another seed) -> {test_dir}")
+    generate_recipe_data(recipe, test_dir, args.test_sequences, HELD_OUT_SEED, workers=args.workers)
 
     overrides = [
         f"data.sources.0.path={train_dir}",
-        f"val.data.sources=[{{path: {test_dir}}}]",
-        "val.data.input_size=[96,128]",
-        f"schedule.epochs={args.epochs}",
-        f"schedule.lr_drop_epochs=[{max(1, args.epochs * 3 // 4)}]",
-        f"run.dir={args.out / 'run'}",
+        f"val.data.sources.0.path={test_dir}",
+        f"val.score_threshold={args.score_threshold}",
+        f"schedule.epochs={epochs}",
+        f"schedule.lr_drop_epochs=[{max(1, epochs * 5 // 6)}]",
+        f"schedule.eval_every={max(1, epochs // 4)}",
+        f"run.dir={run_dir}",
+        "run.progress=true",
         *args.overrides,
     ]
-    train(load_train_config(SMALL, overrides))
-    run_dir = args.out / "run"
-    checkpoint = run_dir / BEST if (run_dir / BEST).is_file() else run_dir / LAST
-    print(f"trained after {(time.monotonic() - start) / 60:.1f} min; evaluating {checkpoint}", flush=True)
+    _step(start, f"training the cpu config for {epochs} epochs, held-out evaluation every {max(1, epochs // 4)}")
+    result = train(load_train_config(CPU, overrides))
+    if result.preempted:
+        _step(start, "stopped; run the same command again to continue")
+        return
 
+    _step(start, f"evaluating {run_dir / LAST} on the held-out sequences")
     eval_dir = args.out / "eval"
-    result = evaluate_checkpoint(checkpoint, test_dir, eval_dir, workers=0, score_threshold=args.score_threshold)
-    predict_path(checkpoint, test_dir, args.out / "overlays", max_frames=6, score_threshold=args.overlay_threshold)
-    print(result.to_markdown())
-    print(summary_line(result))
-    print(f"done in {(time.monotonic() - start) / 60:.1f} min: {args.out / 'eval'}, {args.out / 'overlays'}")
+    evaluation = evaluate_checkpoint(run_dir / LAST, test_dir, eval_dir, score_threshold=args.score_threshold)
+    overlays = args.out / "overlays"
+    predict_path(run_dir / LAST, test_dir, overlays, max_frames=8, score_threshold=args.score_threshold)
+    print(evaluation.to_markdown())
+    print(f"held-out: {summary_line(evaluation)}")
+    _step(
+        start,
+        f"done: table {eval_dir / 'table.md'}, learning curve {run_dir / LEARNING_CURVE}, overlays {overlays}/",
+    )
 
 
 if __name__ == "__main__":

@@ -1,0 +1,68 @@
+"""The CPU recipe's data: generated sequences rendered at the model input size (docs/training.md, "A CPU recipe that
+generalizes"). One home for its generator settings, used by the demo, benchmarks/generalize.py and the studies.
+
+Training and held-out sets differ only in their seed: other arrangements, lights and camera paths, same objects.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from datagen.format.atomic import write_text_atomic
+from datagen.format.camera import Camera
+from datagen.generate import GeneratorConfig, generate_dataset
+from datagen.scene import SceneConfig
+
+TRAIN_SEED = 0
+HELD_OUT_SEED = 1
+GENERATION_RECORD = "generation.json"
+
+
+class RecipeData(BaseModel):
+    """How the recipe's sequences are generated (defaults: the committed recipe)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    objects: str = Field("builtin", description="'builtin' for the stand-ins, else a BOP models directory")
+    obj_ids: list[int] | None = None
+    frames_per_sequence: int = Field(20, gt=0)
+    # Rendered at the input size of yolopose/configs/cpu.yaml: no pixels are rendered only to be resized away.
+    width: int = Field(128, gt=0)
+    height: int = Field(96, gt=0)
+    objects_per_scene: tuple[int, int] = (3, 5)
+    distractors_per_scene: tuple[int, int] = (0, 2)
+    camera_distance: tuple[float, float] = (0.6, 1.25)
+
+    def generator_config(self, sequences: int, seed: int, workers: int = 1) -> GeneratorConfig:
+        return GeneratorConfig(
+            objects=self.objects,
+            obj_ids=self.obj_ids,
+            num_sequences=sequences,
+            frames_per_sequence=self.frames_per_sequence,
+            sequences_per_shard=max(1, sequences // max(1, workers)),
+            seed=seed,
+            camera=Camera().scaled(self.width, self.height),
+            scene=SceneConfig(
+                objects_per_scene=self.objects_per_scene,
+                distractors_per_scene=self.distractors_per_scene,
+                camera_distance=self.camera_distance,
+            ),
+        )
+
+
+def generate_recipe_data(
+    recipe: RecipeData, out: Path, sequences: int, seed: int, *, workers: int = 1, progress: bool = True
+) -> float:
+    """Generate (or resume) one dataset; returns the seconds generation took, recorded so a rerun reports them too."""
+    record = Path(out) / GENERATION_RECORD
+    if record.is_file():
+        return float(json.loads(record.read_text())["seconds"])
+    start = time.monotonic()
+    generate_dataset(recipe.generator_config(sequences, seed, workers), Path(out), workers=workers, progress=progress)
+    seconds = time.monotonic() - start
+    write_text_atomic(record, json.dumps({"seconds": seconds}) + "\n")
+    return seconds
