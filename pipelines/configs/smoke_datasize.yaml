@@ -1,0 +1,22 @@
+# CPU smoke run (about 20 minutes on 2 cores): the paper's nesting (each subset = the previous + the same number of
+# new sequences, all + the same synthetic set) at a fifth of its scale in sequences and far fewer frames.
+out: runs/datasize_smoke
+# The training recipe: switch to the CPU recipe (`cpu`) in this one line once it lands.
+base_config: small
+train_overrides:
+  - data.epoch_length=64  # equal compute per subset: 8 steps per epoch whatever the subset size
+  - schedule.epochs=16
+  - schedule.lr_drop_epochs=[12]
+  - schedule.eval_every=0
+  - run.progress=false
+subsets: [2, 4, 6, 8, 10]
+generated:
+  objects: builtin
+  obj_ids: [1, 2, 3, 4, 5]
+  width: 160
+  height: 120
+  frames_per_sequence: 4
+  test_sequences: 4
+  synthetic_images: 20
+  seed: 0
+score_threshold: 0.3

@@ -1,0 +1,356 @@
+"""Study: the dataset size-accuracy trade-off (the paper's Fig. "video_subset", Section "Dataset Size-Accuracy ...").
+
+    yolopose-study-datasize run smoke --out runs/datasize
+
+Nested training subsets of sequences (the paper: 16, 32, 48, 64, 80 of YCB-V's 80 training videos, each subset the
+previous one plus 16 more), every subset supplemented with the same synthetic set; one model per subset, all tested
+on the same held-out sequences: AUC of ADD-S and ADD(-S) (class means) and the cardinality error per subset.
+
+Data: `real_train` / `real_test` name imported BOP shards (`datagen bop import`, scene_id = BOP scene = video);
+without them the generator films each arrangement as a sequence (scene_id = sequence) with `generated.seed` for
+training and another seed for the test sequences. `synthetic` names shards of the synthetic supplement; without it
+the generator renders single-frame arrangements (like PoseCNN's synthetic images) with a third seed. The order in
+which sequences join the subsets is a seeded permutation, fixed in data/sequences.json, so the subsets are nested.
+
+Parts: one per subset (`seqNNN`): train `base_config` (a built-in name or a path: switch to the CPU recipe in one
+line) with `train_overrides`, then evaluate last.pt on the test shards.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from datagen.format.atomic import write_text_atomic
+from datagen.format.shards import DatasetReader
+from pipelines.study import (
+    Study,
+    StudyConfig,
+    StudyError,
+    new_figure,
+    part_dir,
+    read_json,
+    run_step,
+    save_figure,
+    study_main,
+    write_table,
+)
+
+NAME = "datasize"
+# The paper's figure (tex, fig:video_subset): YOLOPose A trained on 16 .. 80 YCB-V videos + all synthetic images.
+PAPER = {
+    "sequences": (16, 32, 48, 64, 80),
+    "auc_adds": (83.5, 87.31, 87.32, 89.32, 91.2),
+    "auc_add_s": (75.4, 79.4, 79.1, 80.4, 83.3),
+    "cardinality_error": (0.23, 0.18, 0.12, 0.07, 0.04),
+}
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class GeneratedData(_Strict):
+    """How the generator makes the data that is not given as shards."""
+
+    objects: str = Field("builtin", description="'builtin' stand-ins or a BOP models directory")
+    obj_ids: list[int] | None = None
+    width: int = Field(160, gt=0)
+    height: int = Field(120, gt=0)
+    frames_per_sequence: int = Field(8, gt=0)
+    train_sequences: int | None = Field(None, gt=0, description="the sequence pool; default: the largest subset")
+    test_sequences: int = Field(12, gt=0)
+    synthetic_images: int = Field(80, gt=0, description="single-frame arrangements")
+    seed: int = Field(0, ge=0, description="training sequences; the test uses seed + 1, the synthetic set seed + 2")
+    workers: int = Field(1, gt=0)
+
+
+class DatasizeConfig(StudyConfig):
+    out: str = "runs/datasize"
+    base_config: str = Field("small", description="training config: a built-in name or a YAML path")
+    train_overrides: list[str] = Field(default_factory=list, description="dotted.key=value for every training")
+    subsets: list[int] = Field(default_factory=lambda: [16, 32, 48, 64, 80], min_length=1)
+    sequence_order_seed: int = Field(0, ge=0, description="the permutation in which sequences join the subsets")
+    real_train: Path | None = Field(None, description="imported BOP shards of the training sequences")
+    real_test: Path | None = Field(None, description="imported BOP shards of the test sequences")
+    synthetic: Path | None = Field(None, description="shards of the synthetic supplement")
+    generated: GeneratedData = Field(default_factory=GeneratedData)
+    synthetic_weight: float | None = Field(
+        None, gt=0, lt=1, description="share of training draws from the synthetic set; None: uniform over all frames"
+    )
+    score_threshold: float = Field(0.5, ge=0, le=1)
+    eval_max_frames: int | None = Field(None, ge=1)
+    eval_device: Literal["auto", "cpu", "cuda"] = "auto"
+
+    @field_validator("subsets")
+    @classmethod
+    def _nested(cls, value: list[int]) -> list[int]:
+        if min(value) < 1 or value != sorted(set(value)):
+            raise ValueError(f"subsets must be positive and strictly ascending (nested), got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _test_with_real_train(self) -> DatasizeConfig:
+        if self.real_train is not None and self.real_test is None:
+            raise ValueError("real_train needs real_test (the held-out sequences of the same dataset)")
+        return self
+
+
+def part_name(sequences: int) -> str:
+    return f"seq{sequences:03d}"
+
+
+def parts(config: DatasizeConfig) -> list[str]:
+    return [part_name(n) for n in config.subsets]
+
+
+def data_dirs(config: DatasizeConfig, out: Path) -> dict[str, Path]:
+    """Where each dataset is: the given shards, or the generated ones under out/data."""
+    given = {"train": config.real_train, "test": config.real_test, "synthetic": config.synthetic}
+    return {name: path if path is not None else out / "data" / name for name, path in given.items()}
+
+
+def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
+    from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
+    from datagen.scene import CameraConfig
+
+    gen = config.generated
+    sequences, frames, seed = {
+        "train": (gen.train_sequences or max(config.subsets), gen.frames_per_sequence, gen.seed),
+        "test": (gen.test_sequences, gen.frames_per_sequence, gen.seed + 1),
+        "synthetic": (gen.synthetic_images, 1, gen.seed + 2),
+    }[name]
+    generator = GeneratorConfig(
+        objects=gen.objects,
+        obj_ids=gen.obj_ids,
+        num_sequences=sequences,
+        frames_per_sequence=frames,
+        sequences_per_shard=max(1, min(sequences, 1000 // frames)),
+        seed=seed,
+        camera=scale_camera(CameraConfig(), gen.width, gen.height),
+    )
+    generate_dataset(generator, out_dir, workers=gen.workers, progress=False)  # resumes unfinished shards
+    return {"path": str(out_dir), "sequences": sequences, "frames": sequences * frames, "seed": seed}
+
+
+def prepare(config: DatasizeConfig, out: Path) -> None:
+    """Generate what is not given, then fix the order in which the training sequences join the subsets."""
+    dirs = data_dirs(config, out)
+    for name, path in dirs.items():
+        if path.is_relative_to(out / "data"):
+            run_step(out / "data" / f"{name}.json", lambda n=name, p=path: _generate(config, p, n), f"data {name}")
+        elif not path.is_dir():
+            raise StudyError(f"{name} shards {path} do not exist")
+    run_step(out / "data" / "sequences.json", lambda: _sequence_order(config, dirs["train"]), "sequence order")
+
+
+def _sequence_order(config: DatasizeConfig, train_dir: Path) -> dict:
+    pool = np.unique(DatasetReader(train_dir).scene_ids)
+    if len(pool) < max(config.subsets):
+        raise StudyError(f"{train_dir} has {len(pool)} sequences, the largest subset needs {max(config.subsets)}")
+    order = np.random.default_rng(config.sequence_order_seed).permutation(pool)
+    return {"train_dir": str(train_dir), "order": [int(s) for s in order]}
+
+
+def training_overrides(config: DatasizeConfig, out: Path, sequences: int) -> list[str]:
+    """The base config's overrides for one subset: its sequences plus the synthetic set, the run dir, no val."""
+    dirs = data_dirs(config, out)
+    scene_ids = read_json(out / "data" / "sequences.json")["order"][:sequences]
+    train_scenes = DatasetReader(dirs["train"]).scene_ids
+    real_frames = int(np.isin(train_scenes, scene_ids).sum())
+    synthetic_frames = len(DatasetReader(dirs["synthetic"]))
+    if config.synthetic_weight is None:  # every frame of the union equally likely, as training on the union
+        weights = (real_frames, synthetic_frames)
+    else:
+        weights = (1.0 - config.synthetic_weight, config.synthetic_weight)
+    sources = [
+        {"path": str(dirs["train"]), "scene_ids": scene_ids, "weight": float(weights[0])},
+        {"path": str(dirs["synthetic"]), "weight": float(weights[1])},
+    ]
+    run_dir = part_dir(out, part_name(sequences)) / "run"
+    # JSON is YAML: the list of sources goes in as one override value.
+    return [*config.train_overrides, f"data.sources={json.dumps(sources)}", "val=null", f"run.dir={run_dir}"]
+
+
+def _train(config: DatasizeConfig, out: Path, sequences: int) -> dict:
+    from yolopose.config import load_train_config
+    from yolopose.train import LAST, train
+
+    overrides = training_overrides(config, out, sequences)
+    train_config = load_train_config(config.base_config, overrides)
+    result = train(train_config)
+    if result.preempted:
+        raise StudyError(f"the training of {part_name(sequences)} was preempted; rerun to resume it")
+    return {"checkpoint": str(Path(train_config.run.dir) / LAST), "overrides": overrides}
+
+
+def _evaluate(config: DatasizeConfig, out: Path, checkpoint: Path, name: str) -> dict:
+    from yolopose.evaluate import evaluate_checkpoint
+
+    result = evaluate_checkpoint(
+        checkpoint,
+        data_dirs(config, out)["test"],
+        part_dir(out, name) / "eval",
+        score_threshold=config.score_threshold,
+        max_frames=config.eval_max_frames,
+        device=config.eval_device,
+    )
+    return result.to_json()
+
+
+def run_part(config: DatasizeConfig, out: Path, name: str) -> dict:
+    sequences = next(n for n in config.subsets if part_name(n) == name)
+    directory = part_dir(out, name)
+    trained = run_step(directory / "trained.json", lambda: _train(config, out, sequences), f"training {name}")
+    evaluation = run_step(
+        directory / "evaluated.json", lambda: _evaluate(config, out, Path(trained["checkpoint"]), name), f"eval {name}"
+    )
+    dirs = data_dirs(config, out)
+    scene_ids = read_json(out / "data" / "sequences.json")["order"][:sequences]
+    return {
+        "sequences": sequences,
+        "scene_ids": scene_ids,
+        "real_frames": int(np.isin(DatasetReader(dirs["train"]).scene_ids, scene_ids).sum()),
+        "synthetic_frames": len(DatasetReader(dirs["synthetic"])),
+        "auc_adds": evaluation["class_mean"]["auc_adds"],
+        "auc_add_s": evaluation["class_mean"]["auc_add_s"],
+        "cardinality_error": evaluation["cardinality_error"],
+        "pooled_auc_adds": evaluation["pooled"]["auc_adds"],
+        "pooled_auc_add_s": evaluation["pooled"]["auc_add_s"],
+        "test_images": evaluation["n_images"],
+        "test_instances": evaluation["n_instances"],
+        "missed": evaluation["n_missed"],
+        "checkpoint": trained["checkpoint"],
+    }
+
+
+COLUMNS = (
+    ("sequences", "training sequences", "d"),
+    ("real_frames", "sequence frames", "d"),
+    ("synthetic_frames", "synthetic frames", "d"),
+    ("auc_adds", "AUC ADD-S", ".1f"),
+    ("auc_add_s", "AUC ADD(-S)", ".1f"),
+    ("cardinality_error", "CE", ".2f"),
+    ("paper_sequences", "paper sequences", "d"),
+    ("paper_auc_adds", "paper AUC ADD-S", ".1f"),
+    ("paper_auc_add_s", "paper AUC ADD(-S)", ".1f"),
+    ("paper_cardinality_error", "paper CE", ".2f"),
+)
+
+
+def table_rows(config: DatasizeConfig, metrics: dict[str, dict]) -> list[dict]:
+    """One row per finished subset; the paper's row of the same rank beside it (the smoke scale keeps the ranks)."""
+    rows = []
+    for rank, n in enumerate(config.subsets):
+        row = dict(metrics.get(part_name(n), {"sequences": n}))
+        if len(config.subsets) == len(PAPER["sequences"]):
+            row.update({f"paper_{key}": values[rank] for key, values in PAPER.items()})
+        rows.append(row)
+    return rows
+
+
+def plot(rows: list[dict], path: Path) -> Path:
+    """The paper's chart: per subset, bars of AUC ADD-S and AUC ADD(-S) in [0, 1] and the cardinality error."""
+    figure = new_figure(12, 4.5)
+    axes = figure.subplots(1, 2, sharey=True)
+    series = (("auc_adds", "AUC of ADD-S", 0.01), ("auc_add_s", "AUC of ADD-(S)", 0.01), ("cardinality_error", "CE", 1))
+    panels = [("this run", "")]
+    if "paper_sequences" in rows[0]:
+        panels.append(("paper (YOLOPose A, YCB-V)", "paper_"))
+    for ax, (title, prefix) in zip(axes, panels, strict=False):
+        x = np.arange(len(rows))
+        for k, (key, label, scale) in enumerate(series):
+            values = [np.nan if r.get(prefix + key) is None else r[prefix + key] * scale for r in rows]
+            bars = ax.bar(x + (k - 1) * 0.27, values, width=0.27, label=label)
+            ax.bar_label(bars, fmt="%.2f", fontsize=7, padding=1)
+        ax.set_xticks(x, [str(r[prefix + "sequences"]) for r in rows])
+        ax.set(title=title, xlabel="# training video sequences", ylim=(0, 1.1))
+        ax.legend(fontsize="small", loc="upper left", ncols=3)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0].set_ylabel("AUC & cardinality error")
+    if len(panels) == 1:
+        axes[1].set_visible(False)
+    figure.tight_layout()
+    return save_figure(figure, path)
+
+
+def aggregate(config: DatasizeConfig, out: Path, metrics: dict[str, dict], missing: list[str]) -> list[Path]:
+    rows = table_rows(config, metrics)
+    columns = COLUMNS if "paper_sequences" in rows[0] else COLUMNS[:6]
+    written = write_table(out, "table", rows, columns)
+    written.append(plot(rows, out / "figure.png"))
+    report = out / "report.md"
+    write_text_atomic(report, report_text(config, rows, missing, (out / "table.md").read_text(encoding="utf-8")))
+    return [*written, report]
+
+
+def report_text(config: DatasizeConfig, rows: list[dict], missing: list[str], table: str) -> str:
+    gen = config.generated
+    source = (
+        f"imported sequences {config.real_train}, tested on {config.real_test}"
+        if config.real_train is not None
+        else f"generated sequences ({gen.frames_per_sequence} frames each, {gen.width}x{gen.height}, objects "
+        f"{gen.objects} {gen.obj_ids or 'all'}), tested on {gen.test_sequences} held-out generated sequences"
+    )
+    synthetic = str(config.synthetic) if config.synthetic is not None else f"{gen.synthetic_images} generated images"
+    mix = "uniform over all frames" if config.synthetic_weight is None else f"{config.synthetic_weight:g} synthetic"
+    lines = [
+        "# Dataset size-accuracy trade-off",
+        "",
+        f"Setting: nested subsets of {config.subsets} training sequences ({source}), each supplemented with the same "
+        f"synthetic set ({synthetic}; draws {mix}); one model per subset from `{config.base_config}` with "
+        f"{config.train_overrides}; evaluated on last.pt at score threshold {config.score_threshold:g}. AUC: class "
+        "means over the test objects (percent in the table, [0, 1] in the figure); CE: mean |#GT - #detections| per "
+        "image.",
+        "",
+        "The paper (YOLOPose A, YCB-V, 16..80 of the 80 training videos + 80k synthetic images): AUC ADD-S / ADD(-S) "
+        "83.5 / 75.4 with 16 videos and 91.2 / 83.3 with all 80; cardinality error 0.23 against 0.04 ('the need "
+        "for large datasets with a wide range of scene configurations').",
+        "",
+        "![figure](figure.png)",
+        "",
+        table,
+        comparison(rows),
+    ]
+    if missing:
+        lines.append(f"\nUnfinished parts (not in the figure): {', '.join(missing)}.")
+    return "\n".join(lines) + "\n"
+
+
+def comparison(rows: list[dict]) -> str:
+    done = [r for r in rows if r.get("auc_adds") is not None]
+    if len(done) < 2:
+        return "Fewer than two subsets have finished: no trend yet."
+    first, last = done[0], done[-1]
+    change = {k: last[k] - first[k] for k in ("auc_adds", "auc_add_s", "cardinality_error")}
+    monotone = all(b["auc_add_s"] >= a["auc_add_s"] for a, b in zip(done[:-1], done[1:], strict=True))
+    return (
+        f"From {first['sequences']} to {last['sequences']} sequences: AUC ADD-S {change['auc_adds']:+.1f}, "
+        f"AUC ADD(-S) {change['auc_add_s']:+.1f}, CE {change['cardinality_error']:+.2f} (the paper from 16 to 80: "
+        f"+7.7, +7.9, -0.19); AUC ADD(-S) {'rises with every subset' if monotone else 'does not rise monotonically'}."
+    )
+
+
+STUDY = Study(
+    name=NAME,
+    description="one model per nested subset of training sequences (+ the same synthetic set): AUC and CE",
+    config_cls=DatasizeConfig,
+    parts=parts,
+    prepare=prepare,
+    run_part=run_part,
+    aggregate=aggregate,
+)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return study_main(STUDY, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

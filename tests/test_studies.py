@@ -1,0 +1,159 @@
+"""The study pipelines at a tiny scale, as real code paths: outputs, --part, resume, aggregate, errors.
+
+Datasize: 1- and 2-sequence subsets of one-frame generated sequences at 64 x 48, one training step each. RotEst vs
+EPnP: the controlled part on two real YCB-V meshes with a 5-step RotEst, and the model part on the datasize
+study's checkpoint and test shards.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from pipelines import datasize, rotest_vs_epnp
+from pipelines.study import PARTS_DIR
+from tests.test_train import TINY
+
+
+def write_config(path: Path, tree: dict) -> Path:
+    path.write_text(yaml.safe_dump(tree), encoding="utf-8")
+    return path
+
+
+def datasize_tree() -> dict:
+    return {
+        "base_config": "small",
+        "train_overrides": [*TINY, "schedule.epochs=1", "schedule.lr_drop_epochs=[5]", "schedule.eval_every=0"],
+        "subsets": [1, 2],
+        "generated": {
+            "obj_ids": [1, 2, 3],
+            "width": 64,
+            "height": 48,
+            "frames_per_sequence": 1,
+            "test_sequences": 1,
+            "synthetic_images": 2,
+        },  # fmt: skip
+        "score_threshold": 0.0,
+    }
+
+
+@pytest.fixture(scope="module")
+def datasize_run(tmp_path_factory) -> dict:
+    """One part first (as a job-array task), then aggregate, then the whole study (which must skip that part)."""
+    root = tmp_path_factory.mktemp("datasize")
+    config = write_config(root / "tiny.yaml", datasize_tree())
+    out = root / "out"
+    logs = {}
+    assert datasize.main(["run", str(config), "--out", str(out), "--part", "1"]) == 0
+    logs["part_only"] = sorted(p.name for p in (out / PARTS_DIR).iterdir() if (p / "metrics.json").is_file())
+    assert datasize.main(["aggregate", str(config), "--out", str(out)]) == 0
+    logs["partial_report"] = (out / "report.md").read_text()
+    return {"config": config, "out": out, "logs": logs}
+
+
+def test_datasize_part_runs_one_subset_and_aggregate_collects_what_finished(datasize_run):
+    assert datasize_run["logs"]["part_only"] == ["seq002"]
+    assert "Unfinished parts (not in the figure): seq001" in datasize_run["logs"]["partial_report"]
+
+
+def test_datasize_full_run_skips_finished_parts_and_writes_the_figure_table_report(datasize_run, capsys):
+    config, out = datasize_run["config"], datasize_run["out"]
+    assert datasize.main(["run", str(config), "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert "skip part seq002: done" in log and "run part seq001" in log
+    assert "skip data train: done" in log
+    for name in ("figure.png", "table.md", "table.csv", "report.md", "parts_metrics.json"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "parts_metrics.json").read_text())
+    assert sorted(metrics) == ["seq001", "seq002"]
+    small, large = metrics["seq001"], metrics["seq002"]
+    assert set(large["scene_ids"]) > set(small["scene_ids"]), "the subsets are nested"
+    assert small["synthetic_frames"] == large["synthetic_frames"] == 2
+    assert all(0 <= m["auc_adds"] <= 100 and m["cardinality_error"] >= 0 for m in metrics.values())
+    rows = (out / "table.csv").read_text().splitlines()
+    assert rows[0].startswith("sequences,real_frames,synthetic_frames,auc_adds") and len(rows) == 3
+    assert "Unfinished" not in (out / "report.md").read_text()
+
+
+def test_datasize_resumes_inside_a_part(datasize_run, capsys):
+    config, out = datasize_run["config"], datasize_run["out"]
+    part = out / PARTS_DIR / "seq001"
+    assert datasize.main(["run", str(config), "--out", str(out)]) == 0  # after the full run (test order)
+    (part / "metrics.json").unlink()
+    (part / "evaluated.json").unlink()
+    capsys.readouterr()
+    assert datasize.main(["run", str(config), "--out", str(out), "--part", "0"]) == 0
+    log = capsys.readouterr().out
+    assert "skip training seq001: done" in log and "run eval seq001" in log and (part / "metrics.json").is_file()
+
+
+def test_datasize_errors_are_one_line(datasize_run, tmp_path, capsys):
+    bad = write_config(tmp_path / "bad.yaml", {**datasize_tree(), "subsets": [4, 2]})
+    assert datasize.main(["run", str(bad), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "subsets" in err and "ascending" in err
+    assert datasize.main(["run", str(datasize_run["config"]), "--out", str(tmp_path / "y"), "--part", "7"]) == 2
+    assert "--part 7 is not in 0..1" in capsys.readouterr().err
+    other = write_config(tmp_path / "other.yaml", {**datasize_tree(), "score_threshold": 0.5})
+    for command in ("run", "aggregate"):
+        assert datasize.main([command, str(other), "--out", str(datasize_run["out"])]) == 1
+        assert "holds results of another datasize config" in capsys.readouterr().err
+
+
+def test_parts_lists_the_job_array_indices(capsys):
+    assert datasize.main(["parts", "smoke"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["0\tseq002", "1\tseq004", "2\tseq006", "3\tseq008", "4\tseq010"]
+
+
+def test_error_bins_match_the_papers_figure():
+    errors = np.array([0.0, 1.99, 2.0, 19.99, 20.0, 100.0])
+    assert rotest_vs_epnp.bin_index(errors, 2.0, 20.0).tolist() == [0, 0, 1, 9, 10, 10]
+    assert rotest_vs_epnp.bin_labels(2.0, 20.0) == list(rotest_vs_epnp.PAPER_BINS)
+
+
+def test_epnp_recovers_the_pose_of_exact_keypoints():
+    config = rotest_vs_epnp.RansacConfig()
+    K = np.array([[1066.8, 0, 313.0], [0, 1067.5, 241.3], [0, 0, 1]])
+    points = np.random.default_rng(0).uniform(-0.05, 0.05, (2, 32, 3))
+    R = Rotation.random(2, random_state=1).as_matrix()
+    t = np.array([[0.05, -0.02, 0.8], [-0.1, 0.05, 1.1]])
+    image = np.einsum("nij,nkj->nki", R, points) + t[:, None]
+    image = (image @ K.T)[..., :2] / (image @ K.T)[..., 2:]
+    R_hat, t_hat = rotest_vs_epnp.epnp_rotations(points, image, K, config)
+    assert np.allclose(R_hat, R, atol=1e-5) and np.allclose(t_hat, t, atol=1e-5)
+
+
+def test_rotest_vs_epnp_both_parts(datasize_run, ycbv_models_dir, tmp_path, capsys):
+    data_dir = datasize_run["out"] / "data" / "test"
+    checkpoint = datasize_run["out"] / PARTS_DIR / "seq002" / "run" / "last.pt"
+    tree = {
+        "models_dir": str(ycbv_models_dir),
+        "controlled": {"obj_ids": [1, 2], "test_samples": 40, "seed": 3,
+                       "rotest": {"hidden_dim": 32, "layers": 2, "steps": 5, "batch_size": 16, "threads": 1}},
+        "model": {"checkpoint": str(checkpoint), "data_dir": str(data_dir), "score_threshold": 0.0, "device": "cpu"},
+    }  # fmt: skip
+    config = write_config(tmp_path / "tiny.yaml", tree)
+    out = tmp_path / "out"
+    assert rotest_vs_epnp.main(["run", str(config), "--out", str(out), "--part", "0"]) == 0
+    assert not (out / PARTS_DIR / "model").exists()
+    assert rotest_vs_epnp.main(["run", str(config), "--out", str(out)]) == 0
+    assert "skip part controlled: done" in capsys.readouterr().out
+    for name in ("figure_controlled.png", "table_controlled.md", "figure_model.png", "table_model.csv", "report.md"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "parts_metrics.json").read_text())
+    controlled = metrics["controlled"]
+    assert controlled["instances"] == 40 and controlled["bins"][-1]["bin"] == "all"
+    assert sum(b["count"] for b in controlled["bins"][:-1]) == 40
+    assert {"rotest_add", "epnp_adds", "epnp_own_t_add"} <= set(controlled["bins"][-1])
+    assert {"rotest_add", "epnp_add", "epnp_r_head_t_adds"} <= set(metrics["model"]["bins"][-1])
+    assert "paper EPnP ADD" in (out / "table_controlled.md").read_text()
+
+
+def test_rotest_vs_epnp_skips_the_controlled_part_without_meshes(tmp_path, capsys):
+    tree = {"models_dir": str(tmp_path / "absent"), "controlled": {"test_samples": 10}}
+    config = write_config(tmp_path / "c.yaml", tree)
+    assert rotest_vs_epnp.main(["run", str(config), "--out", str(tmp_path / "out"), "--part", "0"]) == 0
+    assert f"skip part controlled: no BOP models at {tmp_path / 'absent'}" in capsys.readouterr().out
