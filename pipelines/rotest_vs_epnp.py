@@ -81,6 +81,10 @@ class NoiseConfig(_Strict):
     sigma_max_px: float = Field(16.0, ge=0, description="Gaussian noise of every keypoint: sigma = s * this")
     outlier_fraction_max: float = Field(0.3, ge=0, le=1, description="a keypoint is an outlier with p = s * this")
     outlier_radius_max_px: float = Field(80.0, ge=0, description="outliers move uniformly in a disk of s * this")
+    # Errors of a network are not independent per keypoint: a wrong box shape moves many of them together.
+    affine_max: float = Field(
+        0.0, ge=0, description="a random 2D distortion I + s * this * N(0, 1) (2x2) of all keypoints about their mean"
+    )
 
 
 class RotEstTrainConfig(_Strict):
@@ -282,6 +286,10 @@ def sample_instances(
     angle = rng.uniform(0, 2 * np.pi, keypoints.shape[:2])
     offset = np.stack([np.cos(angle), np.sin(angle)], axis=-1) * radius[..., None]
     noisy = keypoints + gaussian + np.where(outlier[..., None], offset, 0.0)
+    if noise.affine_max > 0:  # drawn last, so the other draws do not depend on it
+        centre = keypoints.mean(axis=1, keepdims=True)
+        distortion = rng.normal(size=(n, 2, 2)) * (level * noise.affine_max)[:, None, None]
+        noisy = noisy + np.einsum("nij,nkj->nki", distortion, keypoints - centre)
     return {"classes": classes, "R": R, "t": t, "keypoints": keypoints, "noisy": noisy, "level": level}
 
 
@@ -468,7 +476,8 @@ def plot_bins(rows: list[dict], title: str, path: Path) -> Path:
         for metric, marker in (("add", "o"), ("adds", "s")):
             values = [np.nan if r[f"{method}_{metric}"] is None else r[f"{method}_{metric}"] for r in binned]
             label = f"{METHOD_TITLES[method]} {'ADD' if metric == 'add' else 'ADD-S'}"
-            ours.plot(x, values, marker=marker, color=colours[method], label=label)
+            style = "--" if method == "epnp_own_t" else "-"
+            ours.plot(x, values, style, marker=marker, color=colours[method], label=label)
     counts = ", ".join(str(r["count"]) for r in binned)
     ours.set(title=f"{title}\ninstances per bin: {counts}", xticks=x, xticklabels=labels)
     for key, values in PAPER_AUC.items():
@@ -524,18 +533,25 @@ def aggregate(config: RotEstVsEpnpConfig, out: Path, metrics: dict[str, dict], m
 
 
 def comparison(record: dict) -> str:
-    """One sentence: where RotEst and EPnP differ (ADD, per bin with at least 20 instances)."""
+    """Where RotEst and EPnP differ (AUC ADD, first and last bin with at least 20 instances), beside the paper."""
     rows = [r for r in record["bins"] if r["bin"] != "all" and r["count"] >= 20 and r["epnp_add"] is not None]
     if not rows:
         return "Too few instances per bin to compare."
-    diffs = [(r["bin"], r["rotest_add"] - r["epnp_add"]) for r in rows]
-    low, high = diffs[0], diffs[-1]
+    low, high = rows[0], rows[-1]
     overall = next(r for r in record["bins"] if r["bin"] == "all")
-    return (
-        f"AUC ADD RotEst minus EPnP: {low[1]:+.1f} in the lowest populated bin ({low[0]} px), {high[1]:+.1f} in the "
-        f"highest ({high[0]} px); over all {overall['count']} instances RotEst {overall['rotest_add']:.1f} / EPnP "
-        f"{overall['epnp_add']:.1f} (ADD), {overall['rotest_adds']:.1f} / {overall['epnp_adds']:.1f} (ADD-S)."
+    text = (
+        f"AUC ADD RotEst minus EPnP: {low['rotest_add'] - low['epnp_add']:+.1f} in the lowest populated bin "
+        f"({low['bin']} px), {high['rotest_add'] - high['epnp_add']:+.1f} in the highest ({high['bin']} px); the "
+        f"paper: +0.3 at 0-2 px, +32.1 beyond 20 px. Over all {overall['count']} instances RotEst "
+        f"{overall['rotest_add']:.1f} / EPnP {overall['epnp_add']:.1f} (ADD), {overall['rotest_adds']:.1f} / "
+        f"{overall['epnp_adds']:.1f} (ADD-S)."
     )
+    if "epnp_own_t_add" in low:
+        text += (
+            f" EPnP with its own translation falls from AUC ADD {low['epnp_own_t_add']:.1f} ({low['bin']} px) to "
+            f"{high['epnp_own_t_add']:.1f} ({high['bin']} px); the paper's EPnP from 92.6 to 26.3."
+        )
+    return text
 
 
 def part_section(name: str, record: dict, table: Path) -> str:
@@ -572,7 +588,8 @@ def report_text(config: RotEstVsEpnpConfig, sections: list[str], missing: list[s
             f"{c.depth_m[0]:g}-{c.depth_m[1]:g} m, {c.camera.width}x{c.camera.height} camera (fx {c.camera.fx:g}); "
             f"noise level s ~ U(0, 1) per instance: Gaussian sigma s*{c.noise.sigma_max_px:g} px on every keypoint, "
             f"each keypoint an outlier with p = s*{c.noise.outlier_fraction_max:g}, moved uniformly within "
-            f"s*{c.noise.outlier_radius_max_px:g} px. RotEst {c.rotest.layers} layers x {c.rotest.hidden_dim}, "
+            f"s*{c.noise.outlier_radius_max_px:g} px; all keypoints distorted about their mean by I + "
+            f"s*{c.noise.affine_max:g}*N(0, 1) (2x2). RotEst {c.rotest.layers} layers x {c.rotest.hidden_dim}, "
             f"{c.rotest.steps} steps of {c.rotest.batch_size} fresh samples, PLoss."
         )
     if missing:

@@ -182,14 +182,26 @@ def select_part(parts: list[str], index: int) -> str:
 
 
 def claim_out_dir(config: StudyConfig, out: Path, study: str) -> None:
-    """Record the config in the out folder, or refuse if the folder holds another config's results."""
+    """Record the config in the out folder, or refuse if the folder holds another config's results.
+
+    The recorded config is read back through the current config class, so a field added later with a default does
+    not make an old folder look foreign.
+    """
     record = out / CONFIG_RECORD
-    current = {"study": study, "config": config.model_dump(mode="json", exclude={"out"})}
+    current = config.model_dump(mode="json", exclude={"out"})
     if record.is_file():
-        if read_json(record) != current:
+        stored = read_json(record)
+        try:
+            same = (
+                stored.get("study") == study
+                and type(config).model_validate(stored["config"]).model_dump(mode="json", exclude={"out"}) == current
+            )
+        except (ValidationError, KeyError, AttributeError):
+            same = False
+        if not same:
             raise StudyError(f"{out} holds results of another {study} config ({record}); use another --out")
         return
-    write_json(record, current)
+    write_json(record, {"study": study, "config": current})
 
 
 def run_study(study: Study, config: C, out: Path, part: int | None = None) -> list[Path]:
