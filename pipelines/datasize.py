@@ -87,6 +87,8 @@ class DatasizeConfig(StudyConfig):
     score_threshold: float = Field(0.5, ge=0, le=1)
     eval_max_frames: int | None = Field(None, ge=1)
     eval_device: Literal["auto", "cpu", "cuda"] = "auto"
+    # On a shared 2-core machine one thread is several times faster than two (measured: 8x for small matrices).
+    torch_threads: int | None = Field(None, ge=1, description="torch CPU threads for training and evaluation")
 
     @field_validator("subsets")
     @classmethod
@@ -178,10 +180,18 @@ def training_overrides(config: DatasizeConfig, out: Path, sequences: int) -> lis
     return [*config.train_overrides, f"data.sources={json.dumps(sources)}", "val=null", f"run.dir={run_dir}"]
 
 
+def _set_threads(config: DatasizeConfig) -> None:
+    if config.torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(config.torch_threads)
+
+
 def _train(config: DatasizeConfig, out: Path, sequences: int) -> dict:
     from yolopose.config import load_train_config
     from yolopose.train import LAST, train
 
+    _set_threads(config)
     overrides = training_overrides(config, out, sequences)
     train_config = load_train_config(config.base_config, overrides)
     result = train(train_config)
@@ -193,6 +203,7 @@ def _train(config: DatasizeConfig, out: Path, sequences: int) -> dict:
 def _evaluate(config: DatasizeConfig, out: Path, checkpoint: Path, name: str) -> dict:
     from yolopose.evaluate import evaluate_checkpoint
 
+    _set_threads(config)
     result = evaluate_checkpoint(
         checkpoint,
         data_dirs(config, out)["test"],

@@ -20,3 +20,4 @@ generated:
   synthetic_images: 20
   seed: 0
 score_threshold: 0.3
+torch_threads: 1
