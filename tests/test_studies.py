@@ -37,6 +37,7 @@ def datasize_tree() -> dict:
             "synthetic_images": 2,
         },  # fmt: skip
         "score_threshold": 0.0,
+        "torch_threads": 1,
     }
 
 
