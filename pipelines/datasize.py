@@ -270,6 +270,8 @@ def plot(rows: list[dict], path: Path) -> Path:
     """The paper's chart: per subset, bars of AUC ADD-S and AUC ADD(-S) in [0, 1] and the cardinality error."""
     figure = new_figure(12, 4.5)
     axes = figure.subplots(1, 2, sharey=True)
+    # The paper's axis ends at 1.1; a cardinality error above 1 (an untrained detector) widens it.
+    top = max([1.1] + [1.15 * r["cardinality_error"] for r in rows if r.get("cardinality_error") is not None])
     series = (("auc_adds", "AUC of ADD-S", 0.01), ("auc_add_s", "AUC of ADD-(S)", 0.01), ("cardinality_error", "CE", 1))
     panels = [("this run", "")]
     if "paper_sequences" in rows[0]:
@@ -281,7 +283,7 @@ def plot(rows: list[dict], path: Path) -> Path:
             bars = ax.bar(x + (k - 1) * 0.27, values, width=0.27, label=label)
             ax.bar_label(bars, fmt="%.2f", fontsize=7, padding=1)
         ax.set_xticks(x, [str(r[prefix + "sequences"]) for r in rows])
-        ax.set(title=title, xlabel="# training video sequences", ylim=(0, 1.1))
+        ax.set(title=title, xlabel="# training video sequences", ylim=(0, top))
         ax.legend(fontsize="small", loc="upper left", ncols=3)
         ax.grid(True, axis="y", alpha=0.3)
     axes[0].set_ylabel("AUC & cardinality error")
@@ -340,12 +342,27 @@ def comparison(rows: list[dict]) -> str:
         return "Fewer than two subsets have finished: no trend yet."
     first, last = done[0], done[-1]
     change = {k: last[k] - first[k] for k in ("auc_adds", "auc_add_s", "cardinality_error")}
-    monotone = all(b["auc_add_s"] >= a["auc_add_s"] for a, b in zip(done[:-1], done[1:], strict=True))
-    return (
+    steps = [b["auc_add_s"] - a["auc_add_s"] for a, b in zip(done[:-1], done[1:], strict=True)]
+    trend = (
+        "is the same for every subset"
+        if not any(steps)
+        else "rises with every added subset"
+        if all(d > 0 for d in steps)
+        else "does not rise with every added subset"
+    )
+    text = (
         f"From {first['sequences']} to {last['sequences']} sequences: AUC ADD-S {change['auc_adds']:+.1f}, "
         f"AUC ADD(-S) {change['auc_add_s']:+.1f}, CE {change['cardinality_error']:+.2f} (the paper from 16 to 80: "
-        f"+7.7, +7.9, -0.19); AUC ADD(-S) {'rises with every subset' if monotone else 'does not rise monotonically'}."
+        f"+7.7, +7.9, -0.19); AUC ADD(-S) {trend}."
     )
+    undetected = [str(r["sequences"]) for r in done if r["missed"] == r["test_instances"]]
+    if undetected:
+        text += (
+            f" The models of {', '.join(undetected)} sequences detected no test instance at the score threshold: "
+            "their recipe has not learnt to detect yet (train longer, or switch base_config to a recipe that "
+            "generalizes), so these rows measure the pipeline, not the trade-off."
+        )
+    return text
 
 
 STUDY = Study(
