@@ -380,7 +380,7 @@ def run_controlled(config: RotEstVsEpnpConfig, out: Path) -> dict:
 
 def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
     from yolopose.checkpoint import load_trained_model
-    from yolopose.evaluate.evaluator import check_object_set, evaluation_loader
+    from yolopose.evaluate.evaluator import GroundTruth, check_object_set, evaluation_loader
     from yolopose.evaluate.pose_eval import _match_image
     from yolopose.runtime import select_device
 
@@ -401,7 +401,7 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
         # predict() keeps the detections at or above the threshold, in pixels of the model input (K is its camera).
         detections = model.predict(images.to(device), K.to(device), source.score_threshold, scene_ids, im_ids)
         for target, det in zip(targets, detections, strict=True):
-            labels = _Labels(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy())
+            labels = GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy())
             h, w = target["image_size"].tolist()
             gt_keypoints = target["keypoints"].numpy().astype(np.float64) * (w, h)
             classes = meta.class_index(labels.obj_id)
@@ -436,13 +436,6 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
         "translation": "RotEst: the translation head; EPnP: its own t; EPnP R + head t: the head's",
         "bins": binned_auc(data["kp_error"], errors, config.bin_px, config.max_binned_px),
     }
-
-
-class _Labels:
-    """The ground truth `_match_image` reads (PoseLabels)."""
-
-    def __init__(self, obj_id: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
-        self.obj_id, self.R, self.t = obj_id, R, t
 
 
 # ---- the study ----
