@@ -381,7 +381,7 @@ def run_controlled(config: RotEstVsEpnpConfig, out: Path) -> dict:
 def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
     from yolopose.checkpoint import load_trained_model
     from yolopose.evaluate.evaluator import GroundTruth, check_object_set, evaluation_loader
-    from yolopose.evaluate.pose_eval import _match_image
+    from yolopose.evaluate.pose_eval import match_image
     from yolopose.runtime import select_device
 
     source = config.model
@@ -405,7 +405,7 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
             h, w = target["image_size"].tolist()
             gt_keypoints = target["keypoints"].numpy().astype(np.float64) * (w, h)
             classes = meta.class_index(labels.obj_id)
-            for k, d in enumerate(_match_image(labels, det)):
+            for k, d in enumerate(match_image(labels, det)):
                 if d < 0 or meta.symmetric[classes[k]]:
                     continue  # missed instances have no keypoints to bin; symmetric objects are excluded
                 keypoints = det.keypoints_2d[d].astype(np.float64)

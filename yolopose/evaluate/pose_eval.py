@@ -220,7 +220,7 @@ class PoseEvalResult:
         write_bytes_atomic(path, buf.getvalue())
 
 
-def _match_image(labels: PoseLabels, dets: ImageDetections | None) -> np.ndarray:
+def match_image(labels: PoseLabels, dets: ImageDetections | None) -> np.ndarray:
     """For each ground-truth instance the index of its detection in `dets`, -1 if none.
 
     Per obj_id, detections are taken in descending score; each takes the still unmatched ground-truth instance of
@@ -280,7 +280,7 @@ def evaluate_poses(
         dets = dets_by_image.get(key)
         # PoseCNN's protocol: poses are scored whatever the detection score; only counting uses the threshold.
         cardinality.append(abs(len(classes) - (0 if dets is None else len(dets.above(score_threshold)))))
-        for k, d in enumerate(_match_image(labels, dets)):
+        for k, d in enumerate(match_image(labels, dets)):
             c = int(classes[k])
             if d < 0:
                 rows.append((*key, c, np.nan, np.inf, np.inf))
