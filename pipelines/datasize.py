@@ -119,8 +119,8 @@ def data_dirs(config: DatasizeConfig, out: Path) -> dict[str, Path]:
 
 
 def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
-    from datagen.generate import GeneratorConfig, generate_dataset, scale_camera
-    from datagen.scene import CameraConfig
+    from datagen.format.camera import Camera
+    from datagen.generate import GeneratorConfig, generate_dataset
 
     gen = config.generated
     sequences, frames, seed = {
@@ -135,7 +135,7 @@ def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
         frames_per_sequence=frames,
         sequences_per_shard=max(1, min(sequences, 1000 // frames)),
         seed=seed,
-        camera=scale_camera(CameraConfig(), gen.width, gen.height),
+        camera=Camera().scaled(gen.width, gen.height),
     )
     generate_dataset(generator, out_dir, workers=gen.workers, progress=False)  # resumes unfinished shards
     return {"path": str(out_dir), "sequences": sequences, "frames": sequences * frames, "seed": seed}

@@ -33,8 +33,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial.transform import Rotation
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
+from datagen.format.camera import Camera
+from datagen.format.geometry import project_points
 from datagen.format.objects import POSECNN_SYMMETRIC_IDS, ObjectSetMeta
-from datagen.scene import CameraConfig
 from pipelines.study import (
     PartSkipped,
     Study,
@@ -104,7 +105,7 @@ class RotEstTrainConfig(_Strict):
 
 class ControlledConfig(_Strict):
     obj_ids: list[int] | None = Field(None, description="default: the non-symmetric objects of models_dir")
-    camera: CameraConfig = Field(default_factory=CameraConfig)
+    camera: Camera = Field(default_factory=Camera)
     depth_m: tuple[float, float] = (0.5, 1.3)
     centre_margin: float = Field(0.1, ge=0, lt=0.5, description="object centres project inside this margin")
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
@@ -266,7 +267,6 @@ def sample_instances(
 ) -> dict[str, np.ndarray]:
     """Random classes, rotations (uniform on SO(3)), translations (centre in the image, depth in depth_m), the GT
     IBB-32 projections and their corrupted copies."""
-    from yolopose.data.dataset import project
 
     camera = config.camera
     K = camera.K
@@ -277,7 +277,7 @@ def sample_instances(
     v = rng.uniform(margin, 1 - margin, n) * camera.height
     z = rng.uniform(*config.depth_m, n)
     t = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(n)], axis=1) * z[:, None]
-    keypoints = project(meta.keypoints_ibb[classes].astype(np.float64), R, t, K)
+    keypoints = project_points(meta.keypoints_ibb[classes].astype(np.float64), R, t, K)
     level = rng.uniform(0.0, 1.0, n)
     noise = config.noise
     gaussian = rng.normal(size=keypoints.shape) * (level * noise.sigma_max_px)[:, None, None]
@@ -391,8 +391,8 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
     model, train_config, meta = load_trained_model(source.checkpoint, device)
     loader = evaluation_loader(train_config, source.data_dir, source.batch_size, 0, source.max_frames)
     check_object_set(loader.dataset.objects, meta, str(source.data_dir))
-    if train_config.data.keypoints != "ibb32":
-        raise PartSkipped(f"{source.checkpoint} predicts {train_config.data.keypoints} keypoints, not ibb32")
+    if train_config.model.keypoints != "ibb32":
+        raise PartSkipped(f"{source.checkpoint} predicts {train_config.model.keypoints} keypoints, not ibb32")
     kp3d_table = meta.keypoints_ibb.astype(np.float64)
     rows: dict[str, list] = {k: [] for k in ("classes", "R_gt", "t_gt", "kp_error", "kp", "K", "R", "t")}
     for images, K, targets in loader:
