@@ -13,11 +13,12 @@ import json
 import time
 from pathlib import Path
 
+from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.scene import SceneConfig
 from yolopose.config import builtin_config, load_train_config
-from yolopose.train.logger import read_metrics
+from yolopose.train.logger import plot_learning_curve, read_metrics
 from yolopose.train.trainer import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,24 +61,6 @@ def overrides(data: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
     ]
 
 
-def plot(curve: list[dict], path: Path) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(9, 3.5))
-    FigureCanvasAgg(fig)
-    loss_ax, auc_ax = fig.subplots(1, 2)
-    epochs = [row["epoch"] for row in curve]
-    loss_ax.plot(epochs, [row["loss"] for row in curve], "o-")
-    loss_ax.set(xlabel="epoch", ylabel="train loss", yscale="log", title="loss")
-    auc_ax.plot(epochs, [row["auc_adds"] for row in curve], "o-", label="AUC ADD-S")
-    auc_ax.plot(epochs, [row["auc_add_s"] for row in curve], "s-", label="AUC ADD(-S)")
-    auc_ax.set(xlabel="epoch", ylabel="AUC [%] on the training images", ylim=(0, 100), title="overfit")
-    auc_ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "overfit")
@@ -113,8 +96,8 @@ def main() -> None:
         row = {"epoch": epochs, "loss": loss, **result.last_eval, "minutes": minutes}
         curve.append(row)
         print(f"{epochs:5d}  {loss:8.3f}  {row['auc_adds']:9.1f}  {row['auc_add_s']:11.1f}  {minutes:7.1f}", flush=True)
-        (args.out / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")
-        plot(curve, args.out / "curve.png")
+        write_text_atomic(args.out / "curve.json", json.dumps(curve, indent=1) + "\n")
+        plot_learning_curve(curve, args.out / "curve.png", evaluated_on="training-image")
         if row["auc_adds"] > args.goal or minutes > args.max_minutes:
             break
     reached = curve[-1]["auc_adds"] > args.goal

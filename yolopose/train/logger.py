@@ -104,8 +104,8 @@ def learning_curve(
     ]
 
 
-def plot_learning_curve(curve: list[dict], out_png: str | Path) -> Path:
-    """The rows of `learning_curve` as a PNG: training loss, held-out AUC and cardinality error against minutes."""
+def plot_learning_curve(curve: list[dict], out_png: str | Path, evaluated_on: str = "held-out") -> Path:
+    """Rows like `learning_curve`'s as a PNG: training loss, AUC and cardinality error (on `evaluated_on`) by minute."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -117,10 +117,12 @@ def plot_learning_curve(curve: list[dict], out_png: str | Path) -> Path:
     loss_axis.set(xlabel="minutes", ylabel="training loss (epoch mean)", yscale="log", title="loss")
     auc_axis.plot(minutes, [row["auc_adds"] for row in curve], "o-", label="AUC ADD-S")
     auc_axis.plot(minutes, [row["auc_add_s"] for row in curve], "s-", label="AUC ADD(-S)")
-    auc_axis.set(xlabel="minutes", ylabel="held-out class-mean AUC [%]", ylim=(0, 100), title="held-out AUC")
+    auc_axis.set(
+        xlabel="minutes", ylabel=f"{evaluated_on} class-mean AUC [%]", ylim=(0, 100), title=f"{evaluated_on} AUC"
+    )
     auc_axis.legend()
     ce_axis.plot(minutes, [row["cardinality_error"] for row in curve], "o-")
-    ce_axis.set(xlabel="minutes", ylabel="cardinality error", ylim=(0, None), title="held-out cardinality error")
+    ce_axis.set(xlabel="minutes", ylabel="cardinality error", ylim=(0, None), title=f"{evaluated_on} cardinality error")
     figure.tight_layout()
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=100)
