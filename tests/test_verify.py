@@ -177,3 +177,17 @@ def test_summary_counts_and_text(dataset: Path, objects):
     assert summary["image_sizes"] == [{"height": 48, "width": 64, "frames": 7}]
     text = format_summary(summary)
     assert "7 in 2 sequences" in text and "64 x 48 px" in text and "box_5" in text
+
+
+def test_the_next_writer_of_a_killed_shard_removes_its_orphan(dataset: Path, objects):
+    """Every producer (generator, BOP import) writes through ShardWriter, so the clean-up holds for all of them."""
+    child = multiprocessing.get_context("fork").Process(target=_write_and_get_killed, args=(dataset, objects))
+    child.start()
+    child.join(timeout=60)
+    orphan = dataset / f"shard_000002.h5.tmp-{child.pid}"
+    assert orphan.is_file()
+    with ShardWriter(dataset, 2, objects=objects, source="bop:ycbv/test", seed=0, config=CONFIG) as writer:
+        assert not orphan.exists()
+        writer.add(make_frames(5, 1)[0])
+        writer.commit()
+    assert verify(dataset) == []
