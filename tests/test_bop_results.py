@@ -81,3 +81,13 @@ def test_rejects_bad_files(tmp_path):
     path.write_text(f"{BOP19_HEADER}\n1,1,1,0.5,1 0 0 0 1 0 0,0 0 500,0.1\n")
     with pytest.raises(BopResultsError, match="R must have 9 values"):
         read_bop_results_csv(path)
+
+
+def test_times_within_a_millisecond_are_one_image_time(tmp_path):
+    """bop_toolkit accepts per-image times that differ by under 1 ms (its writers round them)."""
+    path = tmp_path / "near.csv"
+    path.write_text(
+        f"{BOP19_HEADER}\n1,1,1,0.5,1 0 0 0 1 0 0 0 1,0 0 500,0.1\n1,1,2,0.5,1 0 0 0 1 0 0 0 1,0 0 500,0.1009\n"
+    )
+    (image,) = read_bop_results_csv(path)
+    assert image.time_s == pytest.approx(0.1) and len(image) == 2

@@ -36,13 +36,13 @@ def test_evaluate_writes_tables_metrics_curve_and_bop_csv(trained, tmp_path, cap
     assert main(["evaluate", str(checkpoint), str(data), "--out", str(out), "--score-threshold", "0.0",
                  "--workers", "0", "--device", "cpu"]) == 0  # fmt: skip
     assert "AUC ADD-S" in capsys.readouterr().out
-    names = {"table.md", "table.csv", "metrics.json", "accuracy_curve.png", "results_bop19.csv"}
+    names = {"table.md", "table.csv", "metrics.json", "accuracy_curve.png", "yolopose_synth-test.csv"}
     assert {p.name for p in out.iterdir()} == names
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["n_images"] == 6 and metrics["score_threshold"] == 0.0
     assert metrics["cardinality_error"] is not None
     assert metrics["inference_time_ms"]["images"] == 4  # the first 2 batches (of 1) are timing warm-up
-    rows = (out / "results_bop19.csv").read_text().splitlines()
+    rows = (out / "yolopose_synth-test.csv").read_text().splitlines()
     assert rows[0] == "scene_id,im_id,obj_id,score,R,t,time"
     assert len(rows) > 1 and all(len(r.split(",")) == 7 for r in rows[1:])
     assert "MEAN" in (out / "table.md").read_text()
@@ -134,3 +134,40 @@ def test_evaluation_and_prediction_never_import_training():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
+
+
+def _ground_truth_as_results(reader: DatasetReader, frames: range) -> list[str]:
+    rows = ["scene_id,im_id,obj_id,score,R,t,time"]
+    for i in frames:
+        scene_id, im_id, _, labels = reader.labels(i)
+        for k in range(len(labels)):
+            R = " ".join(f"{v:.9g}" for v in labels.R[k].reshape(9))
+            t = " ".join(f"{v * 1000:.9g}" for v in labels.t[k])
+            rows.append(f"{scene_id},{im_id},{labels.obj_id[k]},0.9,{R},{t},0.05")
+    return rows
+
+
+def test_evaluate_scores_another_methods_bop_csv(trained, tmp_path, capsys):
+    """A results CSV instead of a checkpoint: the ground truth written as results scores 100 with no cardinality
+    error; leaving out one image's rows counts its instances as missed."""
+    _, data = trained
+    reader = DatasetReader(data)
+    exact = tmp_path / "other-method_ycbv-test.csv"
+    exact.write_text("\n".join(_ground_truth_as_results(reader, range(len(reader)))) + "\n")
+    assert main(["evaluate", str(exact), str(data), "--out", str(tmp_path / "exact")]) == 0
+    metrics = json.loads((tmp_path / "exact" / "metrics.json").read_text())
+    assert metrics["n_images"] == len(reader) and metrics["cardinality_error"] == 0.0
+    assert metrics["class_mean"]["auc_adds"] > 99.9 and metrics["class_mean"]["auc_add_s"] > 99.9
+    assert "AUC ADD-S" in capsys.readouterr().out
+
+    missing = tmp_path / "missing.csv"
+    missing.write_text("\n".join(_ground_truth_as_results(reader, range(1, len(reader)))) + "\n")
+    assert main(["evaluate", str(missing), str(data), "--out", str(tmp_path / "missing")]) == 0
+    metrics = json.loads((tmp_path / "missing" / "metrics.json").read_text())
+    assert metrics["cardinality_error"] == pytest.approx(len(reader.labels(0)[3]) / len(reader))
+
+    unknown = tmp_path / "bad.csv"
+    unknown.write_text("scene_id,im_id,obj_id,score,R,t,time\n0,0,99,0.5,1 0 0 0 1 0 0 0 1,0 0 500,0.1\n")
+    assert main(["evaluate", str(unknown), str(data), "--out", str(tmp_path / "bad")]) == 2
+    assert "object ids [99] are not in the object set" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

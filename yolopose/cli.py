@@ -18,7 +18,7 @@ from datagen.format.shards import DatasetError
 from yolopose.checkpoint import CheckpointError
 from yolopose.config import ConfigError, load_train_config
 from yolopose.data.dataset import DataError
-from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
+from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluate_results_csv, summary_line
 from yolopose.export import export_checkpoint
 from yolopose.predict import predict_path
 from yolopose.train.trainer import TrainingError, train
@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--resume", type=Path, help="checkpoint to resume (default: RUN_DIR/last.pt if it exists)")
 
     evaluate = commands.add_parser("evaluate", help="AUC tables, cardinality error, ms/frame and BOP CSV")
-    evaluate.add_argument("checkpoint", type=Path)
+    evaluate.add_argument("checkpoint", type=Path, help="a checkpoint (.pt), or any method's BOP19 results CSV (.csv)")
     evaluate.add_argument("data_dir", type=Path, help="dataset directory of shards")
     evaluate.add_argument("--out", type=Path, required=True, help="output directory")
     evaluate.add_argument("--score-threshold", type=float, default=0.5)
@@ -79,18 +79,23 @@ def _train(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     _check_positive(batch_size=args.batch_size, max_frames=args.max_frames)
     _check_threshold(args.score_threshold)
-    result = evaluate_checkpoint(
-        args.checkpoint,
-        args.data_dir,
-        args.out,
-        batch_size=args.batch_size,
-        workers=args.workers,
-        score_threshold=args.score_threshold,
-        max_frames=args.max_frames,
-        device=args.device,
-    )
+    if args.checkpoint.suffix.lower() == ".csv":  # another method's poses: nothing to run, only to score
+        result = evaluate_results_csv(
+            args.checkpoint, args.data_dir, args.out, score_threshold=args.score_threshold, max_frames=args.max_frames
+        )
+    else:
+        result = evaluate_checkpoint(
+            args.checkpoint,
+            args.data_dir,
+            args.out,
+            batch_size=args.batch_size,
+            workers=args.workers,
+            score_threshold=args.score_threshold,
+            max_frames=args.max_frames,
+            device=args.device,
+        )
     print(summary_line(result))
-    print(f"wrote {args.out}/table.md, table.csv, metrics.json, accuracy_curve.png, results_bop19.csv")
+    print(f"wrote {', '.join(sorted(p.name for p in args.out.iterdir()))} into {args.out}")
     return 0
 
 

@@ -16,6 +16,8 @@ from datagen.format.atomic import write_text_atomic
 from yolopose.detections import ImageDetections
 
 BOP19_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+# bop_toolkit accepts rows of one image whose times differ by less than this (its own rounding of per-image times).
+SAME_TIME_TOLERANCE_S = 1e-3
 
 
 class BopResultsError(ValueError):
@@ -72,7 +74,8 @@ def read_bop_results_csv(path: str | Path) -> list[ImageDetections]:
     """Read a BOP19 results CSV into one ImageDetections per image, in order of first appearance.
 
     bbox is (n, 4) zeros and keypoints_2d (n, 0, 2): the format has neither. t is converted to metres; time_s is
-    the file's time (-1.0 if unknown). Rows of one image with different times are rejected (BOP requires one time).
+    the file's time (-1.0 if unknown), the first row's. Rows of one image whose times differ by 1 ms or more are
+    rejected (BOP requires one time per image; bop_toolkit tolerates less than 1 ms).
     """
     path = Path(path)
     lines = path.read_text().splitlines()
@@ -93,7 +96,7 @@ def read_bop_results_csv(path: str | Path) -> list[ImageDetections]:
             msg = "scene_id, im_id, obj_id must be integers, score and time numbers"
             raise BopResultsError(f"{where}: {msg}") from None
         image = images.setdefault((scene_id, im_id), {"time": time_s, "obj_id": [], "score": [], "R": [], "t": []})
-        if image["time"] != time_s:
+        if abs(image["time"] - time_s) > SAME_TIME_TOLERANCE_S:
             raise BopResultsError(f"{where}: time {time_s} differs from {image['time']} on an earlier row of the image")
         image["obj_id"].append(obj_id)
         image["score"].append(score)

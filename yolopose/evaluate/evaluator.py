@@ -3,8 +3,9 @@
 `evaluate_model` scores a model on an evaluation loader (every process its share under torch.distributed): the
 training loop's periodic validation calls it; `evaluate_checkpoint` is the `yolopose evaluate CKPT DATA_DIR --out DIR`
 command. Evaluation is the lower layer: it never imports yolopose.train. Outputs (docs/training.md): table.md,
-table.csv, metrics.json, accuracy_curve.png (yolopose.evaluate.pose_eval) and results_bop19.csv
-(yolopose.evaluate.bop_results).
+table.csv, metrics.json, accuracy_curve.png (yolopose.evaluate.pose_eval) and the BOP19 CSV
+`yolopose_DATASET-SPLIT.csv`, the name bop_toolkit's parser reads (yolopose.evaluate.bop_results).
+`evaluate_results_csv` scores any method's BOP19 CSV against shards the same way.
 """
 
 from __future__ import annotations
@@ -20,16 +21,18 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from datagen.format.objects import ObjectSetMeta
+from datagen.format.shards import DatasetReader
 from yolopose.checkpoint import check_object_set, load_trained_model
 from yolopose.config import TrainConfig
-from yolopose.data.dataset import DataConfig, SourceConfig, build_loader
+from yolopose.data.dataset import DataConfig, SourceConfig, build_loader, select_frames
 from yolopose.detections import ImageDetections
-from yolopose.evaluate.bop_results import write_bop_results_csv
+from yolopose.evaluate.bop_results import BopResultsError, read_bop_results_csv, write_bop_results_csv
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
 from yolopose.model.detector import YOLOPose, postprocess
 from yolopose.runtime import amp_dtype, autocast, select_device
 
-BOP_RESULTS_NAME = "results_bop19.csv"
+# bop_toolkit reads METHOD_DATASET-SPLIT.csv (no "_" in METHOD); shards of other origin are named as a test split.
+BOP_METHOD = "yolopose"
 # The first batches pay for lazy initialisation (cuDNN autotuning, allocator growth): not part of ms/frame.
 TIMING_WARMUP_BATCHES = 2
 
@@ -159,8 +162,45 @@ def evaluate_checkpoint(
     assert evaluation is not None  # one process: rank 0
     out_dir = Path(out_dir)
     evaluation.result.write(out_dir)
-    write_bop_results_csv(out_dir / BOP_RESULTS_NAME, [d.above(score_threshold) for d in evaluation.detections])
+    csv_path = out_dir / bop_results_name(loader.dataset.datasets[0].reader)
+    write_bop_results_csv(csv_path, [d.above(score_threshold) for d in evaluation.detections])
     return evaluation.result
+
+
+def bop_results_name(reader: DatasetReader) -> str:
+    """`yolopose_ycbv-test.csv` for shards imported from BOP's ycbv/test, `yolopose_synth-test.csv` otherwise."""
+    source = str(reader.shard_attributes(0)["source"])
+    dataset, _, split = source.removeprefix("bop:").partition("/")
+    if not source.startswith("bop:") or not dataset or not split:
+        dataset, split = "synth", "test"
+    return f"{BOP_METHOD}_{dataset.replace('_', '-')}-{split.replace('_', '')}.csv"
+
+
+def evaluate_results_csv(
+    results_csv: str | Path,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    score_threshold: float = 0.5,
+    max_frames: int | None = None,
+) -> PoseEvalResult:
+    """Score any method's BOP19 results CSV (poses in mm) against a dataset of shards: the same tables and curve.
+
+    The ground truth is every instance of the selected frames (invisible ones included), the object set the data's.
+    """
+    detections = read_bop_results_csv(results_csv)
+    reader = DatasetReader(Path(data_dir))
+    frames = select_frames(np.asarray(reader.scene_ids), SourceConfig(path=Path(data_dir), max_frames=max_frames))
+    ground_truth = []
+    for frame in frames:
+        scene_id, im_id, _, labels = reader.labels(int(frame))
+        ground_truth.append((scene_id, im_id, GroundTruth(labels.obj_id, labels.R, labels.t)))
+    unknown = sorted({int(i) for det in detections for i in det.obj_id} - set(reader.objects.obj_ids.tolist()))
+    if unknown:
+        raise BopResultsError(f"{results_csv}: object ids {unknown} are not in the object set of {data_dir}")
+    result = evaluate_poses(ground_truth, detections, reader.objects, score_threshold)
+    result.write(Path(out_dir))
+    return result
 
 
 def evaluation_loader(
