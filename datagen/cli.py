@@ -124,7 +124,9 @@ def generator_config(args: argparse.Namespace) -> GeneratorConfig:
     values.update({name: getattr(args, name) for name in flags if getattr(args, name) is not None})
     if args.width is not None or args.height is not None:
         camera = Camera.model_validate(values.get("camera", {}))
-        camera = camera.scaled(args.width or camera.width, args.height or camera.height)
+        width = camera.width if args.width is None else args.width  # 0 is an error, not the default
+        height = camera.height if args.height is None else args.height
+        camera = camera.scaled(width, height)
         values["camera"] = camera.model_dump()
     return GeneratorConfig.model_validate(values)
 

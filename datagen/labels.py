@@ -59,7 +59,7 @@ def compute_labels(
     visible = render_output.visible_mask
     # One pass over the label image instead of one comparison per object.
     px_count_visib = np.bincount(visible.reshape(-1) + 1, minlength=len(scene.objects) + 1)[1:]
-    px_count_all = render_output.amodal_masks.reshape(len(scene.objects), -1).sum(axis=1)
+    px_count_all = render_output.amodal_masks.sum(axis=(1, 2))  # (n,), also for a scene without objects
     rows: list[dict[str, np.ndarray]] = []
     mask_visib = np.zeros(visible.shape, np.uint16)
     for k, placed in enumerate(scene.objects):

@@ -207,6 +207,7 @@ def _bad_yaml(tmp_path: Path) -> Path:
         "malformed_shard_range",
         "bad_yaml",
         "unknown_yaml_field",
+        "zero_width",
     ],
 )
 def test_bad_generate_input_is_one_line_and_writes_nothing(case: str, tmp_path: Path):
@@ -228,6 +229,8 @@ def test_bad_generate_input_is_one_line_and_writes_nothing(case: str, tmp_path: 
         flags += ["--shard-range", "five"]
     elif case == "bad_yaml":
         flags += ["--config", str(_bad_yaml(tmp_path))]
+    elif case == "zero_width":  # was silently the default 640
+        flags += ["--width", "0"]
     elif case == "unknown_yaml_field":
         (tmp_path / "extra.yaml").write_text("num_sequences: 2\ncolour: blue\n")
         flags += ["--config", str(tmp_path / "extra.yaml")]

@@ -167,3 +167,14 @@ def test_real_ycbv_meshes(ycbv_models_dir: Path, tmp_path: Path):
     # BOP meshes are in millimetres; the object set must hold them in metres.
     assert np.all((reader.objects.diameters > 0.05) & (reader.objects.diameters < 0.5))
     assert sum(len(reader.labels(i)[3]) for i in range(len(reader))) > 0
+
+
+def test_scenes_without_objects_give_frames_without_labels(tmp_path: Path):
+    """objects_per_scene (0, k): an empty table is a valid negative frame, not a crash that every rerun repeats."""
+    from datagen.format.verify import verify_dataset
+    from datagen.scene import SceneConfig
+
+    generate_dataset(tiny_config(scene=SceneConfig(objects_per_scene=(0, 0))), tmp_path, progress=False)
+    reader = DatasetReader(tmp_path)
+    assert len(reader) > 0 and all(len(reader.labels(i)[3]) == 0 for i in range(len(reader)))
+    assert verify_dataset(tmp_path, progress=False) == []
