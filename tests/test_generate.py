@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetError
 from datagen.format.shards import INSTANCE_FIELDS, DatasetError, DatasetReader, completed_shards
+from datagen.format.shards.schema import LOCK_NAME, MANIFEST_NAME, WRITERS_LOCK_NAME
 from datagen.generate import GeneratorConfig, check_shard_range, generate_dataset
 
 SMALL_CAMERA = Camera().scaled(160, 120)
@@ -54,9 +55,9 @@ def assert_same_dataset(a: Path, b: Path) -> None:
 
 
 def leftovers(root: Path) -> list[str]:
-    """Files that are neither the manifest (and its lock) nor a committed shard."""
-    committed = {s["file"] for s in manifest_shards(root)}
-    return sorted(p.name for p in root.iterdir() if p.name not in committed and not p.name.startswith("manifest"))
+    """Files that are neither the manifest, the dataset's lock files nor a committed shard."""
+    kept = {s["file"] for s in manifest_shards(root)} | {MANIFEST_NAME, LOCK_NAME, WRITERS_LOCK_NAME}
+    return sorted(p.name for p in root.iterdir() if p.name not in kept)
 
 
 def test_shard_plan_holds_whole_sequences_and_a_shorter_last_shard():

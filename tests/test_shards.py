@@ -266,7 +266,7 @@ def test_exception_inside_writer_leaves_no_shard(tmp_path: Path, objects):
             raise RuntimeError("render failed")
     with ShardWriter(tmp_path, 1, objects=objects, source="generated", seed=0, config=CONFIG) as writer:
         writer.add(make_frames(0, 1)[0])  # leaving without commit() drops the shard too
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json", "manifest.lock"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json", "manifest.lock", "writers.lock"]
     assert completed_shards(tmp_path) == {}
 
 
@@ -416,3 +416,30 @@ def test_codec_errors_are_clear(tmp_path: Path, objects):
     with ShardWriter(tmp_path, 0, objects=objects, source="generated", seed=0, config=CONFIG) as writer:
         with pytest.raises(DatasetError, match=r"frame 0 .*depth must be finite and in \[0, 6.5535 m\]"):
             writer.add(far)
+
+
+def _hold_a_shard_open(root: Path, objects, ready, release) -> None:
+    with ShardWriter(root, 0, objects=objects, source="generated", seed=0, config=CONFIG) as writer:
+        writer.add(make_frames(1, 1)[0])
+        ready.set()
+        release.wait(60)
+        writer.commit()
+
+
+def test_a_second_writer_of_the_same_shard_stops_and_leaves_the_first_alone(tmp_path: Path, objects):
+    """The same command started twice: the second says who writes the shard instead of deleting its temp file."""
+    init_dataset(tmp_path, CONFIG)
+    context = multiprocessing.get_context("fork")
+    ready, release = context.Event(), context.Event()
+    first = context.Process(target=_hold_a_shard_open, args=(tmp_path, objects, ready, release))
+    first.start()
+    try:
+        assert ready.wait(60)
+        with pytest.raises(DatasetError, match=rf"another writer is writing .*shard_000000.h5 \(pid {first.pid}\)"):
+            ShardWriter(tmp_path, 0, objects=objects, source="generated", seed=0, config=CONFIG)
+        assert len(list(tmp_path.glob("shard_000000.h5.tmp-*"))) == 1  # the first writer's file is intact
+    finally:
+        release.set()
+        first.join(60)
+    assert first.exitcode == 0 and sorted(completed_shards(tmp_path)) == [0]
+    ShardWriter(tmp_path, 0, objects=objects, source="generated", seed=0, config=CONFIG).abort()  # free again

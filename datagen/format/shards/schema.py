@@ -21,6 +21,7 @@ DATASET_FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 TEMP_MARKER = ".tmp-"  # shard_XXXXXX.h5.tmp-<pid>: a shard being written
 LOCK_NAME = "manifest.lock"
+WRITERS_LOCK_NAME = "writers.lock"  # one locked byte range per shard being written (shards.writer.lock_shard)
 N_KEYPOINTS_2D = 32
 # Open shard files a reader keeps per process (the oldest is closed first): each DataLoader worker holds its own.
 MAX_OPEN_SHARDS = 64

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 from importlib.metadata import PackageNotFoundError, version
@@ -26,6 +27,7 @@ from datagen.format.shards.schema import (
     SHARD_FORMAT,
     SHARD_FORMAT_VERSION,
     TEMP_MARKER,
+    WRITERS_LOCK_NAME,
     DatasetError,
     Frame,
     FrameLabels,
@@ -43,6 +45,35 @@ def _package_version() -> str:
         return f"yolopose {version('yolopose')}"
     except PackageNotFoundError:
         return "yolopose (not installed)"
+
+
+PID_BYTES = 8
+
+
+def lock_shard(dataset_dir: Path, shard_index: int) -> int:
+    """An exclusive lock on writing one shard; returns the fd that holds it (closing it releases the lock).
+
+    One byte range per shard index in `writers.lock` (8 bytes: the writer's pid), so a second writer of the same
+    shard, e.g. the same command started twice, fails at once naming the first one's pid instead of deleting its temp
+    file, and no lock file per shard is left behind. POSIX (fcntl) locks work across machines on NFS and end with the
+    process; a process writes one shard at a time (closing any fd of the file drops all of its locks on it).
+    """
+    dataset_dir = Path(dataset_dir)
+    offset = PID_BYTES * shard_index
+    try:
+        fd = os.open(dataset_dir / WRITERS_LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise DatasetError(f"cannot write to dataset directory {dataset_dir}: {err.strerror}") from None
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, PID_BYTES, offset)
+    except OSError:
+        holder = os.pread(fd, PID_BYTES, offset).strip(b"\0 ").decode(errors="replace") or "unknown"
+        os.close(fd)
+        raise DatasetError(
+            f"another writer is writing {dataset_dir / shard_file_name(shard_index)} (pid {holder})"
+        ) from None
+    os.pwrite(fd, str(os.getpid()).encode().ljust(PID_BYTES, b" "), offset)
+    return fd
 
 
 def remove_orphaned_temp_files(dataset_dir: Path, shard_index: int) -> list[Path]:
@@ -89,6 +120,8 @@ class ShardWriter:
         self.image_encoding = image_encoding
         self.jpeg_quality = int(jpeg_quality)
         self.path = self.dataset_dir / shard_file_name(self.shard_index)
+        # Held until commit or abort: orphan clean-up below can then never delete a live writer's temp file.
+        self._lock_fd: int | None = lock_shard(self.dataset_dir, self.shard_index)
         remove_orphaned_temp_files(self.dataset_dir, self.shard_index)
         self.temp_path = self.dataset_dir / f"{self.path.name}{TEMP_MARKER}{os.getpid()}"
         self._frame_rows: dict[str, list] = {name: [] for name in FRAME_FIELDS}
@@ -101,6 +134,7 @@ class ShardWriter:
         try:
             self._file = h5py.File(self.temp_path, "w", track_order=False, libver="latest")
         except OSError as err:
+            self._release_lock()
             raise DatasetError(f"cannot create {self.temp_path}: {err}") from None
         try:
             attrs = self._file.attrs
@@ -190,6 +224,7 @@ class ShardWriter:
             self.abort()
             raise
         self._done = True
+        self._release_lock()
         return record
 
     def abort(self) -> None:
@@ -198,6 +233,12 @@ class ShardWriter:
         if self._file.id.valid:
             self._file.close()
         self.temp_path.unlink(missing_ok=True)
+        self._release_lock()
+
+    def _release_lock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing releases the lock
+            self._lock_fd = None
 
     def _check_frame(self, frame: Frame, where: str) -> tuple[int, int]:
         image = np.asarray(frame.image)
