@@ -77,20 +77,21 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "generalize")
     parser.add_argument("--models", type=Path, default=MODELS)
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[2, 3, 5, 10, 12])
-    parser.add_argument("--sequences", type=int, default=48, help="training sequences")
+    parser.add_argument("--sequences", type=int, default=40, help="training sequences")
     parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
     parser.add_argument("--frames", type=int, default=20, help="frames per sequence")
-    # Rendered at the model input size (cpu.yaml: 96 x 128): no pixels are rendered only to be resized away.
-    parser.add_argument("--width", type=int, default=128)
-    parser.add_argument("--height", type=int, default=96)
-    parser.add_argument("--objects-per-scene", type=int, nargs=2, default=[3, 5])
-    parser.add_argument("--camera-distance", type=float, nargs=2, default=[0.6, 1.25], help="metres")
-    parser.add_argument("--epochs", type=int, default=12)
+    # Rendered at the model input size (cpu.yaml: 72 x 96): no pixels are rendered only to be resized away.
+    parser.add_argument("--width", type=int, default=96)
+    parser.add_argument("--height", type=int, default=72)
+    parser.add_argument("--objects-per-scene", type=int, nargs=2, default=[2, 4])
+    parser.add_argument("--camera-distance", type=float, nargs=2, default=[0.45, 0.9], help="metres")
+    parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--eval-every", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2, help="generator processes")
-    # On this shared 2-core machine one thread measured 11 img/s alone and ~4 img/s beside other jobs (load ~9),
-    # two threads 18 img/s alone but 0.5-2.5 img/s beside them: a second thread stalls whenever the other waits.
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    # On this shared 2-core machine at 72 x 96, batch 8: two threads measured 23 img/s alone but 2 img/s beside
+    # another training process or a test suite (a second thread stalls whenever the other waits); one thread gave
+    # 8 to 12 img/s beside another one-thread training. 2 threads pays only on an idle machine.
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (2 on an idle machine)")
     parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides of the cpu config")
     args = parser.parse_args()
 

@@ -19,26 +19,26 @@ model:
 data:
   sources:
     - path: data/train
-  input_size: [96, 128]
+  input_size: [72, 96]
   augment:
     enabled: false
 val:
   data:
     sources:
       - path: data/test
-    input_size: [96, 128]
+    input_size: [72, 96]
   score_threshold: 0.5
 loader:
   batch_size: 8
   workers: 0
 optim:
-  lr: 3.0e-4
-  backbone_lr: 3.0e-4
+  lr: 1.0e-3
+  backbone_lr: 1.0e-3
   weight_decay: 1.0e-4
   grad_clip: 0.1
 schedule:
-  epochs: 12
-  lr_drop_epochs: [10]
+  epochs: 10
+  lr_drop_epochs: [8]
   eval_every: 2
 run:
   dir: runs/cpu
