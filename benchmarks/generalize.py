@@ -20,9 +20,7 @@ from pathlib import Path
 import torch
 
 from datagen.format.atomic import write_text_atomic
-from datagen.format.camera import Camera
-from datagen.generate import GeneratorConfig, generate_dataset
-from datagen.scene import SceneConfig
+from pipelines.recipe import HELD_OUT_SEED, TRAIN_SEED, RecipeData, generate_recipe_data
 from yolopose.config import builtin_config, load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
 from yolopose.train.logger import learning_curve, plot_learning_curve
@@ -32,33 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 CPU = builtin_config("cpu")
 SHARED = ROOT.parent / "shared"
 MODELS = SHARED / "ycbv" / "models_bop_textured"
-GENERATION_RECORD = "generation.json"
-
-
-def make_data(out: Path, args: argparse.Namespace, seed: int, sequences: int) -> float:
-    """Generate (or resume) one dataset; returns the seconds generation took, stored so a rerun can add them."""
-    record = out / GENERATION_RECORD
-    if record.is_file():
-        return json.loads(record.read_text())["seconds"]
-    start = time.monotonic()
-    config = GeneratorConfig(
-        objects=str(args.models),
-        obj_ids=args.obj_ids,
-        num_sequences=sequences,
-        frames_per_sequence=args.frames,
-        sequences_per_shard=max(1, sequences // args.workers),
-        seed=seed,
-        camera=Camera().scaled(args.width, args.height),
-        scene=SceneConfig(
-            objects_per_scene=tuple(args.objects_per_scene),
-            distractors_per_scene=(0, 2),
-            camera_distance=tuple(args.camera_distance),
-        ),
-    )
-    generate_dataset(config, out, workers=args.workers, progress=False)
-    seconds = time.monotonic() - start
-    record.write_text(json.dumps({"seconds": seconds}) + "\n")
-    return seconds
 
 
 def overrides(train_dir: Path, test_dir: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
@@ -79,12 +50,12 @@ def main() -> None:
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[2, 3, 5, 10, 12])
     parser.add_argument("--sequences", type=int, default=40, help="training sequences")
     parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
-    parser.add_argument("--frames", type=int, default=20, help="frames per sequence")
-    # Rendered at the model input size (cpu.yaml: 72 x 96): no pixels are rendered only to be resized away.
-    parser.add_argument("--width", type=int, default=96)
-    parser.add_argument("--height", type=int, default=72)
-    parser.add_argument("--objects-per-scene", type=int, nargs=2, default=[2, 4])
-    parser.add_argument("--camera-distance", type=float, nargs=2, default=[0.45, 0.9], help="metres")
+    recipe = RecipeData()
+    parser.add_argument("--frames", type=int, default=recipe.frames_per_sequence, help="frames per sequence")
+    parser.add_argument("--width", type=int, default=recipe.width, help="render width (the cpu config's input)")
+    parser.add_argument("--height", type=int, default=recipe.height)
+    parser.add_argument("--objects-per-scene", type=int, nargs=2, default=list(recipe.objects_per_scene))
+    parser.add_argument("--camera-distance", type=float, nargs=2, default=list(recipe.camera_distance), help="m")
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--eval-every", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2, help="generator processes")
@@ -99,8 +70,21 @@ def main() -> None:
         print(f"skipped: no YCB-V models at {args.models} (the shared directory is absent)")
         return
     torch.set_num_threads(args.threads)
-    data_seconds = make_data(args.out / "data" / "train", args, 0, args.sequences)
-    data_seconds += make_data(args.out / "data" / "test", args, 1, args.test_sequences)
+    recipe = RecipeData(
+        objects=str(args.models),
+        obj_ids=args.obj_ids,
+        frames_per_sequence=args.frames,
+        width=args.width,
+        height=args.height,
+        objects_per_scene=tuple(args.objects_per_scene),
+        camera_distance=tuple(args.camera_distance),
+    )
+    data_seconds = generate_recipe_data(
+        recipe, args.out / "data" / "train", args.sequences, TRAIN_SEED, workers=args.workers, progress=False
+    )
+    data_seconds += generate_recipe_data(
+        recipe, args.out / "data" / "test", args.test_sequences, HELD_OUT_SEED, workers=args.workers, progress=False
+    )
     print(f"data generated in {data_seconds / 60:.1f} min", flush=True)
 
     run_dir = args.out / "run"

@@ -33,7 +33,7 @@ def main() -> None:
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="built-in stand-in ids")
     parser.add_argument("--sequences", type=int, default=40, help="training sequences (x --scale)")
     parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
-    parser.add_argument("--epochs", type=int, default=8, help="training epochs (x --scale)")
+    parser.add_argument("--epochs", type=int, default=10, help="training epochs (x --scale)")
     parser.add_argument("--scale", type=int, default=1, help="multiply sequences and epochs: longer, better runs")
     parser.add_argument("--workers", type=int, default=2, help="generator processes")
     parser.add_argument("--score-threshold", type=float, default=0.5, help="cardinality error and overlays")

@@ -30,12 +30,13 @@ class RecipeData(BaseModel):
     objects: str = Field("builtin", description="'builtin' for the stand-ins, else a BOP models directory")
     obj_ids: list[int] | None = None
     frames_per_sequence: int = Field(20, gt=0)
-    # Rendered at the input size of yolopose/configs/cpu.yaml: no pixels are rendered only to be resized away.
-    width: int = Field(128, gt=0)
-    height: int = Field(96, gt=0)
-    objects_per_scene: tuple[int, int] = (3, 5)
+    # Rendered at the input size of yolopose/configs/cpu.yaml (72 x 96): no pixels are rendered to be resized away.
+    width: int = Field(96, gt=0)
+    height: int = Field(72, gt=0)
+    # Fewer, closer objects: larger in the image, so keypoints carry more pixels (docs/training.md, run rA).
+    objects_per_scene: tuple[int, int] = (2, 4)
     distractors_per_scene: tuple[int, int] = (0, 2)
-    camera_distance: tuple[float, float] = (0.6, 1.25)
+    camera_distance: tuple[float, float] = (0.45, 0.9)
 
     def generator_config(self, sequences: int, seed: int, workers: int = 1) -> GeneratorConfig:
         return GeneratorConfig(
