@@ -95,7 +95,10 @@ def main() -> None:
     train_start = time.time()  # the clock of the metrics.jsonl records
     result = train(config)
     if result.preempted:
-        print(f"preempted at epoch {result.progress.epoch}; rerun the same command to continue")
+        print(
+            f"preempted at epoch {result.progress.epoch}: a resumed run would not measure one run's wall time; "
+            f"remove {run_dir} and rerun"
+        )
         return
 
     curve = learning_curve(run_dir / "metrics.jsonl", start_time=train_start, offset_minutes=data_seconds / 60)
