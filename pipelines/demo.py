@@ -46,6 +46,7 @@ def main() -> None:
     recipe = RecipeData(obj_ids=args.obj_ids)
     train_dir, test_dir, run_dir = args.out / "data" / "train", args.out / "data" / "test", args.out / "run"
     sequences, epochs = args.sequences * args.scale, args.epochs * args.scale
+    eval_every = max(1, epochs // 4)
     _step(start, f"generating {sequences} training sequences x {recipe.frames_per_sequence} frames -> {train_dir}")
     generate_recipe_data(recipe, train_dir, sequences, TRAIN_SEED, workers=args.workers)
     _step(start, f"generating {args.test_sequences} held-out sequences (another seed) -> {test_dir}")
@@ -57,12 +58,12 @@ def main() -> None:
         f"val.score_threshold={args.score_threshold}",
         f"schedule.epochs={epochs}",
         f"schedule.lr_drop_epochs=[{max(1, epochs * 5 // 6)}]",
-        f"schedule.eval_every={max(1, epochs // 4)}",
+        f"schedule.eval_every={eval_every}",
         f"run.dir={run_dir}",
         "run.progress=true",
         *args.overrides,
     ]
-    _step(start, f"training the cpu config for {epochs} epochs, held-out evaluation every {max(1, epochs // 4)}")
+    _step(start, f"training the cpu config for {epochs} epochs, held-out evaluation every {eval_every}")
     result = train(load_train_config(CPU, overrides))
     if result.preempted:
         _step(start, "stopped; run the same command again to continue")
