@@ -4,7 +4,9 @@ Each ground-truth instance is paired with the top-scoring prediction of its obje
 does (docs/evaluation.md). Prints, for one data directory: the share of instances whose object is predicted at all
 and at score >= --score-threshold, then over the predicted ones the medians of the keypoint error (pixels of the
 model input), the translation error, the rotation error of RotEst and of OpenCV EPnP on the predicted keypoints,
-and ADD with either rotation source.
+and ADD with either rotation source. Last, how much the predictions depend on the image at all: per query, the
+standard deviation over the images of its predicted box centre, in pixels (median over the queries). A collapsed
+model, whose decoder ignores the image and predicts the same boxes for every frame, scores 0 there.
 
     python -m benchmarks.diagnose runs/generalize/run/last.pt runs/generalize/data/test
 """
@@ -69,18 +71,22 @@ def instance_row(
 
 
 @torch.no_grad()
-def diagnose(checkpoint: Path, data_dir: Path, max_frames: int | None, threshold: float) -> np.ndarray:
-    """One row of COLUMNS per ground-truth instance of data_dir (at the model input size)."""
+def diagnose(checkpoint: Path, data_dir: Path, max_frames: int | None, threshold: float) -> tuple[np.ndarray, float]:
+    """One row of COLUMNS per ground-truth instance of data_dir (at the model input size), and the image dependence:
+    the median over queries of the standard deviation over images of the predicted box centre, in pixels."""
     model, config, meta = load_trained_model(checkpoint, "cpu")
     keypoints_3d = meta.keypoints(config.model.keypoints).astype(np.float64)
-    rows = []
+    rows, centres = [], []
     for images, K, targets in evaluation_loader(config, data_dir, 8, 0, max_frames):
         sizes = torch.stack([t["image_size"] for t in targets])
-        detections = postprocess(model(images, K), K, sizes, meta, 0.0)
+        outputs = model(images, K)
+        centres.append(outputs["pred_boxes"][..., :2] * sizes.flip(-1)[:, None].float())
+        detections = postprocess(outputs, K, sizes, meta, 0.0)
         for target, det, camera in zip(targets, detections, K.numpy().astype(np.float64), strict=True):
             for j in range(len(target["obj_id"])):
                 rows.append(instance_row(target, j, det, camera, meta, keypoints_3d, threshold))
-    return np.array(rows, np.float64).reshape(-1, len(COLUMNS))
+    spread = torch.cat(centres).std(0).norm(dim=-1).median().item()
+    return np.array(rows, np.float64).reshape(-1, len(COLUMNS)), spread
 
 
 def main() -> None:
@@ -92,7 +98,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    rows = diagnose(args.checkpoint, args.data_dir, args.max_frames, args.score_threshold)
+    rows, spread = diagnose(args.checkpoint, args.data_dir, args.max_frames, args.score_threshold)
     median = dict(zip(COLUMNS, np.nanmedian(rows, axis=0), strict=True))
     share = dict(zip(COLUMNS[:2], 100.0 * np.mean(rows[:, :2], axis=0), strict=True))
     print(
@@ -100,7 +106,8 @@ def main() -> None:
         f"{args.score_threshold:g} {share['confident']:.1f} %; medians: keypoints {median['kp_px']:.1f} px, "
         f"translation {100 * median['t_m']:.1f} cm, rotation RotEst {median['rot_deg']:.1f} deg / EPnP "
         f"{median['epnp_rot_deg']:.1f} deg, ADD RotEst {100 * median['add_m']:.1f} cm / EPnP "
-        f"{100 * median['epnp_add_m']:.1f} cm"
+        f"{100 * median['epnp_add_m']:.1f} cm; image dependence (per-query spread of box centres over the images) "
+        f"{spread:.1f} px"
     )
 
 

@@ -185,3 +185,30 @@ def test_cross_ratio_term_stays_bounded_for_collapsed_keypoints(meta):
     losses["loss"].backward()
     assert torch.isfinite(outputs["pred_keypoints"].grad).all()
     assert outputs["pred_keypoints"].grad.abs().max() < 1e3
+
+
+def test_dense_class_term_targets_the_cell_of_each_box_centre(meta):
+    # One image, a 2 x 2 token grid, one object of class 1 centred at (x, y) = (0.75, 0.25): cell (row 0, column 1).
+    targets = make_targets(meta, [1])
+    targets[0]["labels"] = torch.tensor([1])
+    targets[0]["boxes"] = torch.tensor([[0.75, 0.25, 0.2, 0.2]])
+    outputs = perfect_outputs(meta, targets)
+    criterion = PoseCriterion(LossConfig(dense_class_weight=2.0), meta)
+    # Zero logits: p = 0.5 everywhere; focal loss (alpha 0.25, gamma 2) is 0.25 * 0.25 * ln 2 for the one positive
+    # and 0.75 * 0.25 * ln 2 for each of the 2 * 2 * 3 - 1 negatives, over one target object.
+    zero = dict(outputs, dense_logits=torch.zeros(1, 2, 2, meta.num_objects, requires_grad=True))
+    losses = criterion(zero, targets)
+    expected = 0.25 * 0.25 * np.log(2) + 11 * 0.75 * 0.25 * np.log(2)
+    assert losses["loss_dense"].item() == pytest.approx(expected, rel=1e-5)
+    assert losses["loss"].item() == pytest.approx(
+        2.0 * expected
+        + sum(criterion.weights[k] * v.item() for k, v in losses.items() if k not in ("loss", "loss_dense")),
+        rel=1e-5,
+    )
+    # Confident and right: near zero; confident at the wrong cell: larger than unsure.
+    right = torch.full((1, 2, 2, meta.num_objects), -8.0)
+    right[0, 0, 1, 1] = 8.0
+    wrong = torch.full((1, 2, 2, meta.num_objects), -8.0)
+    wrong[0, 1, 0, 1] = 8.0
+    assert criterion(dict(outputs, dense_logits=right), targets)["loss_dense"].item() < 1e-4
+    assert criterion(dict(outputs, dense_logits=wrong), targets)["loss_dense"].item() > expected

@@ -227,3 +227,49 @@ def test_backbone_from_scratch_trains_every_layer_with_batch_norm(meta):
     # Same state names (but batch norm's counter): a checkpoint of either kind loads into the other's weights.
     scratch_keys = {k for k in scratch.state_dict() if not k.endswith("num_batches_tracked")}
     assert set(pretrained_style.state_dict()) == scratch_keys
+
+
+@pytest.mark.parametrize("backbone", ["resnet18", "resnet50"])
+def test_stride_16_backbone_doubles_the_feature_resolution_with_the_same_parameters(backbone, meta):
+    small = dict(backbone=backbone, hidden_dim=64, nheads=4, enc_layers=1, dec_layers=1, dim_feedforward=64)
+    models = {s: build_model(ModelConfig(backbone_stride=s, **small), meta) for s in (32, 16)}
+    images = torch.rand(1, 3, 72, 96)
+    shapes = {s: tuple(m.backbone[0](images).shape[-2:]) for s, m in models.items()}
+    assert shapes == {32: (3, 3), 16: (5, 6)}
+    # Same parameter names and shapes: a pretrained (stride-32) checkpoint loads into either.
+    models[16].load_state_dict(models[32].state_dict())
+    with pytest.raises(ValidationError):
+        ModelConfig(backbone_stride=8)
+
+
+def test_dense_class_head_and_input_norm(meta):
+    config = ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=2, dense_class_head=True, input_norm=True)
+    model = build_model(config, meta)
+    assert isinstance(model.input_norm, nn.GroupNorm)
+    outputs = model(torch.rand(2, 3, 96, 128), K)
+    assert outputs["dense_logits"].shape == (2, 3, 4, 3)  # (B, h, w, objects) of the stride-32 features
+    model.eval()
+    assert "dense_logits" not in model(torch.rand(1, 3, 96, 128), K[:1])  # a training signal only
+    with pytest.raises(ValidationError, match="divisible by 32"):
+        ModelConfig(hidden_dim=48, nheads=4, input_norm=True)
+
+
+def test_query_selection_starts_the_decoder_from_the_top_scoring_encoder_tokens(meta):
+    config = ModelConfig(
+        backbone="resnet18", enc_layers=1, dec_layers=2, num_queries=5, dense_class_head=True, query_selection=True
+    )
+    model = build_model(config, meta)
+    seen = {}
+    model.dense_class_embed.register_forward_hook(lambda m, args, out: seen.update(scores=out.amax(-1)))
+    model.transformer.decoder.register_forward_pre_hook(lambda m, args: seen.update(decoder_inputs=args))
+    model(torch.rand(2, 3, 96, 128), K)
+    tgt, memory, pos, query_pos = seen["decoder_inputs"]
+    top = seen["scores"].topk(5, dim=1).indices  # 3 x 4 = 12 tokens per image
+    for b in range(2):
+        torch.testing.assert_close(tgt[b], memory[b, top[b]])
+        torch.testing.assert_close(query_pos[b], pos[b, top[b]] + model.query_embed.weight)
+    assert not torch.equal(tgt[0], tgt[1])  # the queries depend on the image from the start
+    with pytest.raises(ValueError, match="picks 20 queries from 12 feature tokens"):
+        build_model(config.model_copy(update={"num_queries": 20}), meta)(torch.rand(1, 3, 96, 128), K[:1])
+    with pytest.raises(ValidationError, match="query_selection needs dense_class_head"):
+        ModelConfig(query_selection=True)

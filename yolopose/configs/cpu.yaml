@@ -10,7 +10,14 @@ model:
   dec_layers: 2
   dim_feedforward: 128
   dropout: 0.0
-  num_queries: 20
+  # Two-stage queries (docs/model.md, docs/training.md "Third round"): with DETR's learned queries this model
+  # collapsed to image-independent predictions on the CPU budget; the dense class head on the encoder tokens gives
+  # the backbone a direct signal and selects the 9 tokens (all of a 72 x 96 input's 3 x 3 grid) that start the
+  # decoder, so every query starts on the image's content. Scenes hold at most 4 objects.
+  input_norm: true
+  dense_class_head: true
+  query_selection: true
+  num_queries: 9
   head_layers: 3
   variant: base
   rotest_hidden_dim: 128
@@ -31,6 +38,11 @@ val:
 loader:
   batch_size: 8
   workers: 0
+loss:
+  # Recognition first: class and dense class terms x5 (the keypoint term dominated the shared layers' gradient and
+  # the class loss stayed at the constant-prediction level).
+  class_weight: 5.0
+  dense_class_weight: 5.0
 optim:
   lr: 1.0e-3
   backbone_lr: 1.0e-3

@@ -40,6 +40,8 @@ class ModelConfig(BaseModel):
     train_backbone: bool = True
     # No pretrained weights (e.g. offline CPU runs): train every backbone layer with ordinary batch norm.
     backbone_from_scratch: bool = False
+    # 16: layer4 at stride 16 (DETR's DC5), 4x the encoder tokens; for small inputs (yolopose.model.backbone).
+    backbone_stride: Literal[16, 32] = 32
     hidden_dim: int = Field(256, gt=0)
     nheads: int = Field(8, gt=0)
     enc_layers: int = Field(6, ge=1)
@@ -57,11 +59,25 @@ class ModelConfig(BaseModel):
     rotest_dropout: float = Field(0.5, ge=0.0, lt=1.0)
     # Keypoints and centroids are predicted in (-margin, 1 + margin) of the image size (truncated objects).
     coordinate_margin: float = Field(0.5, ge=0.0)
+    # True: GroupNorm (32 groups) after the 1x1 input projection, as Deformable DETR: each image's features enter the
+    # encoder normalised, so a from-scratch backbone's large image-independent component cannot swamp them.
+    input_norm: bool = False
+    # True: a linear class head on every encoder output token, trained (loss_dense) to say which objects' box
+    # centres fall into its cell: a direct signal for a from-scratch backbone and encoder (Co-DETR's auxiliary
+    # dense supervision; docs/model.md).
+    dense_class_head: bool = False
+    # True: the decoder's N queries start from the N encoder tokens the dense class head scores highest, their
+    # content and position (two-stage DETR: Deformable DETR, DINO), so every query starts on the image's content.
+    query_selection: bool = False
 
     @model_validator(mode="after")
     def _check_dims(self) -> ModelConfig:
         if self.hidden_dim % self.nheads:
             raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by nheads {self.nheads}")
+        if self.query_selection and not self.dense_class_head:
+            raise ValueError("query_selection needs dense_class_head: its scores select the encoder tokens")
+        if self.input_norm and self.hidden_dim % 32:
+            raise ValueError(f"input_norm needs hidden_dim divisible by 32 (GroupNorm's groups), got {self.hidden_dim}")
         if self.hidden_dim % 4:
             raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by 4 (sine encoding of y and x)")
         return self
@@ -79,12 +95,18 @@ class YOLOPose(nn.Module):
         self.config = config
         self.meta = meta
         d, num_classes = config.hidden_dim, meta.num_objects
-        self.backbone = build_backbone(config.backbone, d, config.train_backbone, config.backbone_from_scratch)
+        self.backbone = build_backbone(
+            config.backbone, d, config.train_backbone, config.backbone_from_scratch, config.backbone_stride
+        )
         self.input_proj = nn.Conv2d(self.backbone.num_channels, d, kernel_size=1)
+        # A module of its own, not a Sequential with input_proj: DETR checkpoints keep mapping key for key.
+        self.input_norm = nn.GroupNorm(32, d) if config.input_norm else nn.Identity()
         self.transformer = Transformer(
             d, config.nheads, config.enc_layers, config.dec_layers, config.dim_feedforward, config.dropout
         )
         self.query_embed = nn.Embedding(config.num_queries, d)
+        if config.dense_class_head:
+            self.dense_class_embed = nn.Linear(d, num_classes)
         self.class_embed = nn.Linear(d, num_classes + 1)
         self.bbox_embed = MLP(d, d, 4, config.head_layers)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -119,12 +141,33 @@ class YOLOPose(nn.Module):
         if images.dtype == torch.uint8:  # the loader's images: converted here, on the device, not in its workers
             images = images.float().div_(255.0)
         features, pos = self.backbone((images - self.pixel_mean) / self.pixel_std)
-        hs = self.transformer(self.input_proj(features), self.query_embed.weight, pos)
+        memory, pos = self.transformer.encode(self.input_norm(self.input_proj(features)), pos)
+        dense_logits = self.dense_class_embed(memory) if self.config.dense_class_head else None
+        hs = self.transformer.decode(memory, pos, *self._queries(memory, pos, dense_logits))
         per_layer = self._heads(hs if with_aux else hs[-1:], K, images.shape[-2:])
         outputs = {name: value[-1] for name, value in per_layer.items()}
         if with_aux:
             outputs["aux_outputs"] = [{name: value[i] for name, value in per_layer.items()} for i in range(len(hs) - 1)]
+            if dense_logits is not None:
+                outputs["dense_logits"] = dense_logits.unflatten(1, features.shape[-2:])  # (B, h, w, O)
         return outputs
+
+    def _queries(self, memory: Tensor, pos: Tensor, dense_logits: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """The decoder's query positions (B, N, d) and starting content (None: zeros, DETR's learned queries)."""
+        learned = self.query_embed.weight.unsqueeze(0).expand(
+            memory.shape[0], -1, -1
+        )  # shape[0]: ONNX keeps it dynamic
+        if not self.config.query_selection:
+            return learned, None
+        num_queries, tokens = learned.shape[1], memory.shape[1]
+        if tokens < num_queries:
+            raise ValueError(
+                f"query_selection picks {num_queries} queries from {tokens} feature tokens: use fewer queries, "
+                f"a larger input or backbone_stride 16"
+            )
+        # Sorted by score, so query i is the i-th most confident token; its learned embedding tells the ranks apart.
+        top = dense_logits.detach().amax(-1).topk(num_queries, dim=1).indices
+        return gather_tokens(pos, top) + learned, gather_tokens(memory, top)
 
     def _heads(self, hs: Tensor, K: Tensor | None, image_hw: torch.Size) -> dict[str, Tensor]:
         """All heads on all decoder layers at once: hs (L, B, N, d) -> dict of (L, B, N, ...)."""
@@ -191,6 +234,11 @@ class YOLOPose(nn.Module):
         self.train(was_training)
         sizes = torch.tensor([tuple(images.shape[-2:])] * len(images), device=images.device)
         return postprocess(outputs, K, sizes, self.meta, score_threshold, scene_ids, im_ids, elapsed / len(images))
+
+
+def gather_tokens(tokens: Tensor, index: Tensor) -> Tensor:
+    """tokens (B, S, d), index (B, N) -> (B, N, d)."""
+    return tokens.gather(1, index.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
 
 
 def rotest_input_dim(config: ModelConfig, num_classes: int) -> int:

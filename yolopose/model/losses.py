@@ -15,7 +15,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
-from torchvision.ops import box_convert, generalized_box_iou_loss
+from torchvision.ops import box_convert, generalized_box_iou_loss, sigmoid_focal_loss
 
 from datagen.format.objects import (
     DEFAULT_KEYPOINTS,
@@ -45,6 +45,7 @@ class LossConfig(BaseModel):
     keypoint_l1_weight: float = Field(1.0, ge=0.0)  # gamma
     cross_ratio_weight: float = Field(10.0, ge=0.0)  # delta; applies to IBB-32 keypoints only
     pose_weight: float = Field(0.05, ge=0.0)  # lambda_pose, on rotation + translation
+    dense_class_weight: float = Field(1.0, ge=0.0)  # loss_dense, for models with ModelConfig.dense_class_head
     aux_loss: bool = True
     matcher: MatcherConfig = MatcherConfig()
 
@@ -149,6 +150,7 @@ class PoseCriterion(nn.Module):
             "loss_cr": LossTerm(self.loss_cr, kp * config.cross_ratio_weight, "pred_keypoints"),
             "loss_rot": LossTerm(self.loss_rot, pose, "pred_R"),
             "loss_trans": LossTerm(self.loss_trans, pose, "pred_t"),
+            "loss_dense": LossTerm(self.loss_dense, config.dense_class_weight, "dense_logits"),
         }
         if not keypoint_layout(keypoints).has_ibb_edges or config.cross_ratio_weight == 0:  # collinear quadruples
             del self.terms["loss_cr"]
@@ -237,6 +239,19 @@ class PoseCriterion(nn.Module):
     def loss_trans(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
         t = out["pred_t"][matches.image, matches.query].float()
         return F.l1_loss(t, matches.target("t").float(), reduction="sum") / num_boxes
+
+    def loss_dense(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        """Focal loss of the feature-token class head: token (y, x) targets object o iff the box centre of an
+        instance of o falls into its cell; summed and divided by the number of target objects (no matching)."""
+        logits = out["dense_logits"].float()
+        batch, h, w, _ = logits.shape
+        target = torch.zeros_like(logits)
+        for b, t in enumerate(matches.targets):
+            centres = t["boxes"][:, :2].to(logits.device).float()
+            x = (centres[:, 0] * w).long().clamp(0, w - 1)
+            y = (centres[:, 1] * h).long().clamp(0, h - 1)
+            target[b, y, x, t["labels"].to(logits.device)] = 1.0
+        return sigmoid_focal_loss(logits, target, reduction="sum") / num_boxes
 
     @staticmethod
     def _num_boxes(targets: list[dict], device: torch.device) -> float:

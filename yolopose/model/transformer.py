@@ -32,15 +32,24 @@ class Transformer(nn.Module):
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
 
-    def forward(self, src: Tensor, query_embed: Tensor, pos: Tensor) -> Tensor:
-        """Decoder outputs of every layer (L, B, N, d) for features src (B, d, h, w), queries (N, d), pos like src."""
-        batch = src.shape[0]
-        src = src.flatten(2).transpose(1, 2)
-        pos = pos.flatten(2).transpose(1, 2)
-        query_pos = query_embed.unsqueeze(0).expand(batch, -1, -1)
-        memory = self.encoder(src, pos)
-        # Object queries enter as positional embeddings only; the decoder's content starts at zero (as in DETR).
-        return self.decoder(query_pos.new_zeros(query_pos.shape), memory, pos, query_pos)
+    def encode(self, src: Tensor, pos: Tensor) -> tuple[Tensor, Tensor]:
+        """Features src (B, d, h, w) and their positions (same shape) -> memory and positions as tokens (B, h*w, d)."""
+        src, pos = flatten_tokens(src), flatten_tokens(pos)
+        return self.encoder(src, pos), pos
+
+    def decode(self, memory: Tensor, pos: Tensor, query_pos: Tensor, tgt: Tensor | None = None) -> Tensor:
+        """Decoder outputs of every layer (L, B, N, d) for queries query_pos (B, N, d) over memory (B, S, d).
+
+        Object queries enter as positional embeddings; the decoder's content `tgt` starts at zero as in DETR
+        unless given (queries selected from the encoder's tokens start from their content).
+        """
+        tgt = query_pos.new_zeros(query_pos.shape) if tgt is None else tgt
+        return self.decoder(tgt, memory, pos, query_pos)
+
+
+def flatten_tokens(features: Tensor) -> Tensor:
+    """(B, d, h, w) feature maps -> (B, h * w, d) tokens, row-major."""
+    return features.flatten(2).transpose(1, 2)
 
 
 class TransformerEncoder(nn.Module):
