@@ -1,6 +1,7 @@
 """HDF5 shards on real files: round trips, random access, fork safety, atomic commits, concurrency, determinism."""
 
 import filecmp
+import functools
 import json
 import multiprocessing
 import os
@@ -15,6 +16,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from datagen.format.codecs import CodecError, decode_image, decode_png16, encode_image
+from datagen.format.geometry import project_points
+from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import (
     INSTANCE_FIELDS,
     DatasetError,
@@ -48,19 +51,30 @@ def objects():
 
 
 def make_labels(rng: np.random.Generator, n: int, obj_ids=(1, 2, 5)) -> FrameLabels:
+    """Random poses and counts; keypoints_2d and bbox_obj follow from the pose (K, make_object_set_meta's boxes)."""
     px_all = rng.integers(50, 500, n)
     px_visib = (px_all * rng.uniform(0, 1, n)).astype(np.int64)
+    obj_id = rng.choice(obj_ids, n)
+    R = Rotation.random(n, random_state=rng.integers(1 << 31)).as_matrix() if n else np.zeros((0, 3, 3))
+    t = np.column_stack([rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.5, n)])
+    keypoints = project_points(_box_objects().keypoints_ibb[_box_objects().class_index(obj_id)], R, t, K)
+    low, high = keypoints.min(axis=1, initial=np.inf), keypoints.max(axis=1, initial=-np.inf)
     return FrameLabels(
-        obj_id=rng.choice(obj_ids, n),
-        R=Rotation.random(n, random_state=rng.integers(1 << 31)).as_matrix() if n else np.zeros((0, 3, 3)),
-        t=np.column_stack([rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.5, n)]),
-        bbox_obj=np.column_stack([rng.uniform(0, 40, (n, 2)), rng.uniform(1, 20, (n, 2))]),
+        obj_id=obj_id,
+        R=R,
+        t=t,
+        bbox_obj=np.column_stack([low + 1, high - low - 2]),  # the silhouette lies inside the projected box
         bbox_visib=np.column_stack([rng.uniform(0, 40, (n, 2)), rng.uniform(0, 20, (n, 2))]),
         px_count_all=px_all,
         px_count_visib=px_visib,
         visib_fract=px_visib / px_all,
-        keypoints_2d=rng.uniform(-10, 70, (n, 32, 2)),
+        keypoints_2d=keypoints,
     )
+
+
+@functools.cache
+def _box_objects() -> ObjectSetMeta:
+    return make_object_set_meta()
 
 
 def smooth_image(rng: np.random.Generator, height: int = HEIGHT, width: int = WIDTH) -> np.ndarray:

@@ -12,9 +12,19 @@ import numpy as np
 import pytest
 from test_shards import CONFIG, make_dataset, make_frames, make_object_set_meta, write_shard
 
-from datagen.format.shards import DatasetReader, ShardWriter, completed_shards, incomplete_files, init_dataset
+from datagen.format.atomic import file_sha256
+from datagen.format.label_rules import COVER_RULE, KEYPOINT_RULE
+from datagen.format.shards import (
+    DatasetError,
+    DatasetReader,
+    ShardWriter,
+    completed_shards,
+    incomplete_files,
+    init_dataset,
+)
 from datagen.format.summary import dataset_summary, format_summary
 from datagen.format.verify import verify_dataset
+from yolopose.data.dataset import DataConfig, PoseDataset, SourceConfig
 
 BAD = "shard_000001.h5"
 
@@ -191,3 +201,38 @@ def test_the_next_writer_of_a_killed_shard_removes_its_orphan(dataset: Path, obj
         writer.add(make_frames(5, 1)[0])
         writer.commit()
     assert verify(dataset) == []
+
+
+def _rehash(root: Path) -> None:
+    """Update the manifest's size and sha256 of the edited shard, as a careless tool would."""
+    manifest = json.loads((root / "manifest.json").read_text())
+    for entry in manifest["shards"]:
+        if entry["file"] == BAD:
+            entry["sha256"] = file_sha256(root / BAD)
+            entry["bytes"] = (root / BAD).stat().st_size
+    (root / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_shifted_keypoints_with_an_updated_checksum_are_found(dataset: Path):
+    edit(dataset, lambda shard: shard["keypoints_2d"].__setitem__(2, shard["keypoints_2d"][2] + 50.0))
+    _rehash(dataset)
+    assert verify(dataset) == [
+        f"{BAD}: {KEYPOINT_RULE}: 1 instances (first: instance 2, frame 2)"  # frames hold 0, 1, 2, 3 instances
+    ]
+
+
+def test_a_bbox_obj_outside_the_projected_box_is_found(dataset: Path):
+    edit(dataset, lambda shard: shard["bbox_obj"].__setitem__(3, shard["bbox_obj"][3] + [30.0, 0.0, 0.0, 0.0]))
+    _rehash(dataset)
+    assert verify(dataset) == [f"{BAD}: {COVER_RULE}: 1 instances (first: instance 3, frame 3)"]
+
+
+def test_the_reader_verifies_checksums_on_open_when_asked(dataset: Path, objects):
+    edit(dataset, lambda shard: shard["t"].__setitem__(0, shard["t"][0] * 1.01))
+    assert len(DatasetReader(dataset)) == 7  # off by default: opening reads only the small arrays
+    with pytest.raises(DatasetError, match=rf"{BAD} does not match its size / sha256 in .*manifest\.json"):
+        DatasetReader(dataset, verify_checksums=True)
+    # Training's startup check opens its sources this way.
+    config = DataConfig(sources=[SourceConfig(path=dataset)], input_size=(48, 64))
+    with pytest.raises(DatasetError, match="does not match its size / sha256"):
+        PoseDataset(config.sources[0], config, verify_checksums=True)

@@ -1,4 +1,5 @@
-"""Check a dataset directory against docs/shard-format.md: manifest, checksums, schema, shapes, value ranges, images.
+"""Check a dataset directory against docs/shard-format.md: manifest, checksums, schema, shapes, value ranges,
+geometry (keypoints and bbox_obj against the pose), images.
 
 `verify_dataset` returns a list of problems, each starting with the shard file it is about; an empty list means the
 dataset is complete and every shard can be read by DatasetReader with labels inside their valid ranges.
@@ -14,6 +15,8 @@ import numpy as np
 from tqdm import tqdm
 
 from datagen.format.codecs import IMAGE_ENCODINGS, CodecError, decode_image, decode_png16
+from datagen.format.label_rules import geometry_rules, value_rules
+from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import (
     INSTANCE_FIELDS,
     DatasetError,
@@ -24,8 +27,6 @@ from datagen.format.shards import (
 )
 from datagen.format.shards.schema import FRAME_FIELDS, SHARD_ATTRS, SHARD_FORMAT, SHARD_FORMAT_VERSION, TEMP_MARKER
 from datagen.format.shards.writer import file_sha256
-
-ROTATION_TOLERANCE = 1e-3
 
 
 def verify_dataset(root: Path, *, progress: bool = True) -> list[str]:
@@ -60,15 +61,15 @@ def _verify_shard(root: Path, record: ShardRecord) -> tuple[list[str], list[int]
         problems.append("sha256 checksum does not match the manifest (corrupted or replaced file)")
     try:
         with h5py.File(path, "r", locking=False) as shard:
-            obj_ids = _object_ids(shard, problems)
+            meta = _object_meta(shard, problems)
             problems += _check_attributes(shard, record)
-            if obj_ids is not None:
-                problems += _check_contents(shard, record, obj_ids)
+            if meta is not None:
+                problems += _check_contents(shard, record, meta)
     except (OSError, KeyError, RuntimeError, ValueError) as err:
         # Damaged HDF5 structures surface as any of these from h5py.
         problems.append(f"cannot be read as HDF5 ({type(err).__name__}: {err})")
         return problems, None
-    return problems, obj_ids
+    return problems, None if meta is None else meta.obj_ids.tolist()
 
 
 def _check_attributes(shard: h5py.File, record: ShardRecord) -> list[str]:
@@ -93,8 +94,8 @@ def _check_attributes(shard: h5py.File, record: ShardRecord) -> list[str]:
     return problems
 
 
-def _object_ids(shard: h5py.File, problems: list[str]) -> list[int] | None:
-    """The shard's object ids after checking its object set; None (and a problem) when it is unusable."""
+def _object_meta(shard: h5py.File, problems: list[str]) -> ObjectSetMeta | None:
+    """The shard's object set after checking it; None (and a problem) when it is unusable."""
     if "objects" not in shard:
         problems.append("group objects is missing")
         return None
@@ -107,10 +108,10 @@ def _object_ids(shard: h5py.File, problems: list[str]) -> list[int] | None:
     if bad:
         problems.append(f"object set of {meta.num_objects} objects has wrong shapes: {'; '.join(bad)}")
         return None
-    return meta.obj_ids.tolist()
+    return meta
 
 
-def _check_contents(shard: h5py.File, record: ShardRecord, obj_ids: list[int]) -> list[str]:
+def _check_contents(shard: h5py.File, record: ShardRecord, meta: ObjectSetMeta) -> list[str]:
     required = ["images", *FRAME_FIELDS, *INSTANCE_FIELDS]
     missing = [name for name in required if name not in shard]
     if missing:
@@ -128,7 +129,7 @@ def _check_contents(shard: h5py.File, record: ShardRecord, obj_ids: list[int]) -
     if np.any(counts < 0) or not np.array_equal(starts, expected_starts) or counts.sum() != instances:
         return [f"inst_start / inst_count do not cover the {instances} instances exactly, in frame order"]
     frame_of_instance = np.repeat(np.arange(frames), counts)
-    problems += _check_instance_values(shard, obj_ids, frame_of_instance)
+    problems += _check_instance_values(shard, meta, frame_of_instance, shard["K"][()])
     problems += _check_frame_values(shard)
     problems += _check_encoded(shard, counts)
     return problems
@@ -149,28 +150,28 @@ def _check_shapes(shard: h5py.File, frames: int, instances: int) -> list[str]:
     return problems
 
 
-def _check_instance_values(shard: h5py.File, obj_ids: list[int], frame_of_instance: np.ndarray) -> list[str]:
+def _check_instance_values(
+    shard: h5py.File, meta: ObjectSetMeta, frame_of_instance: np.ndarray, K: np.ndarray
+) -> list[str]:
     arrays = {name: shard[name][()] for name in INSTANCE_FIELDS}
-    R = arrays["R"].astype(np.float64)
-    orthonormality = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2), initial=0.0)
-    determinant = np.linalg.det(R)
-    boxes_ok = np.all(arrays["bbox_obj"][:, 2:] >= 0, axis=1) & np.all(arrays["bbox_visib"][:, 2:] >= 0, axis=1)
-    finite = np.ones(len(R), bool)
-    for name in ("R", "t", "bbox_obj", "bbox_visib", "visib_fract", "keypoints_2d"):
-        finite &= np.isfinite(arrays[name]).all(axis=tuple(range(1, arrays[name].ndim)))
-    rules = {
-        "values are not finite": finite,
-        f"R is not a rotation (orthonormal with det +1 within {ROTATION_TOLERANCE})": (
-            (orthonormality <= ROTATION_TOLERANCE) & (np.abs(determinant - 1.0) <= ROTATION_TOLERANCE)
-        ),
-        "t_z is not positive (object not in front of the camera)": arrays["t"][:, 2] > 0,
-        "visib_fract is outside [0, 1]": (arrays["visib_fract"] >= 0) & (arrays["visib_fract"] <= 1),
-        "px_count_visib exceeds px_count_all or a count is negative": (
-            (arrays["px_count_visib"] <= arrays["px_count_all"]) & (arrays["px_count_visib"] >= 0)
-        ),
-        "a box has negative width or height": boxes_ok,
-        f"obj_id is not in the shard's object set {obj_ids}": np.isin(arrays["obj_id"], obj_ids),
-    }
+    known = np.isin(arrays["obj_id"], meta.obj_ids)
+    rules = value_rules(arrays)
+    rules[f"obj_id is not in the shard's object set {meta.obj_ids.tolist()}"] = known
+    # Geometry: the stored keypoints and bbox_obj must follow from R, t, K and the object's 3D box.
+    checkable = np.flatnonzero(known & np.all([ok for ok in rules.values()], axis=0))
+    if len(checkable):
+        classes = meta.class_index(arrays["obj_id"][checkable])
+        geometry = geometry_rules(
+            meta.keypoints_ibb[classes],
+            arrays["R"][checkable],
+            arrays["t"][checkable],
+            K[frame_of_instance[checkable]],
+            arrays["bbox_obj"][checkable],
+            arrays["keypoints_2d"][checkable],
+        )
+        for rule, ok in geometry.items():
+            rules[rule] = np.ones(len(known), bool)
+            rules[rule][checkable] = ok
     return [_rule_problem(rule, ok, frame_of_instance) for rule, ok in rules.items() if not np.all(ok)]
 
 

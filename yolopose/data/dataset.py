@@ -118,15 +118,21 @@ class PoseDataset(Dataset):
     """The selected frames of one shard directory as (image (3, H, W) float in [0, 1], target dict).
 
     `dataset[i]` serves frame i without augmentation; `load(i, rng)` augments with `rng` when augmentation is on.
+    `verify_checksums`: check every shard against the manifest's SHA-256 first (training's startup check).
     """
 
     def __init__(
-        self, source: SourceConfig, config: DataConfig, keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS
+        self,
+        source: SourceConfig,
+        config: DataConfig,
+        keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
+        *,
+        verify_checksums: bool = False,
     ) -> None:
         self.source = source
         self.config = config
         self.keypoints = keypoints
-        self.reader = DatasetReader(source.path)
+        self.reader = DatasetReader(source.path, verify_checksums=verify_checksums)
         self.objects: ObjectSetMeta = self.reader.objects
         self.frames = select_frames(np.asarray(self.reader.scene_ids), source)
         self._keypoints_3d = self.objects.keypoints(keypoints).astype(np.float64)
@@ -363,9 +369,11 @@ def build_dataset(
     keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
     seed: int = 0,
     train: bool = True,
+    verify_checksums: bool = False,
 ) -> MixedDataset:
     """All sources of `config` as one MixedDataset with `keypoints` targets (augmenting only for training)."""
-    return MixedDataset([PoseDataset(s, config, keypoints) for s in config.sources], seed=seed, augment=train)
+    sources = [PoseDataset(s, config, keypoints, verify_checksums=verify_checksums) for s in config.sources]
+    return MixedDataset(sources, seed=seed, augment=train)
 
 
 def build_loader(
@@ -379,6 +387,7 @@ def build_loader(
     world_size: int = 1,
     train: bool = True,
     dataset: MixedDataset | None = None,
+    verify_checksums: bool = False,
 ) -> DataLoader:
     """A DataLoader of (images, K, targets) batches; call `loader.sampler.set_epoch(epoch)` before each epoch.
 
@@ -386,8 +395,10 @@ def build_loader(
     batch dropped. Evaluation (`train=False`): every selected frame once, in order, unaugmented.
     `keypoints` is the model's representation (TrainConfig.model.keypoints). `dataset` replaces
     `build_dataset(config, keypoints=keypoints, seed=seed, train=train)` (e.g. sources read by another reader).
+    `verify_checksums` checks every shard's SHA-256 against its manifest when the readers open (training does).
     """
-    dataset = build_dataset(config, keypoints=keypoints, seed=seed, train=train) if dataset is None else dataset
+    if dataset is None:
+        dataset = build_dataset(config, keypoints=keypoints, seed=seed, train=train, verify_checksums=verify_checksums)
     if train:
         length = config.epoch_length or len(dataset)
         weights = [s.weight for s in config.sources]

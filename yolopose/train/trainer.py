@@ -230,6 +230,7 @@ class Trainer:
             rank=self.env.rank,
             world_size=self.env.world_size,
             train=True,
+            verify_checksums=True,  # the startup check: a corrupted shard fails here, not mid-run
         )
         if len(loader) == 0:
             raise ValueError(
@@ -251,6 +252,7 @@ class Trainer:
             rank=self.env.rank,
             world_size=self.env.world_size,
             train=False,
+            verify_checksums=True,
         )
         check_object_set(loader.dataset.objects, self.meta, "val.data")
         return loader

@@ -12,6 +12,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from datagen.format.atomic import file_sha256
 from datagen.format.codecs import (
     CodecError,
     decode_depth,
@@ -53,13 +54,17 @@ class DatasetReader:
 
     Files are opened lazily and per process (handles are keyed by os.getpid()), so a reader built before a fork, as
     torch DataLoader workers do, opens its own handles in each worker. Pickling drops the handles too.
+    `verify_checksums`: check every shard's size and SHA-256 against the manifest on open (reads every byte once).
     """
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, *, verify_checksums: bool = False) -> None:
         self.root = Path(root)
         self.shards: list[ShardRecord] = manifest_records(self.root)
         if not self.shards:
             raise DatasetError(f"{self.root / MANIFEST_NAME} lists no shards")
+        if verify_checksums:
+            for position in range(len(self.shards)):
+                self._verify_checksum(position)
         self._handles: dict[int, dict[int, h5py.File]] = {}
         self._arrays: dict[int, _ShardArrays] = {}
         scene_ids, im_ids, image_sizes = [], [], []
@@ -166,6 +171,16 @@ class DatasetReader:
         i = int(i) % count
         position = int(np.searchsorted(self._offsets, i, side="right")) - 1
         return position, i - int(self._offsets[position])
+
+    def _verify_checksum(self, position: int) -> None:
+        path, record = self._path(position), self.shards[position]
+        if not path.is_file():
+            raise DatasetError(f"{path} is listed in {self.root / MANIFEST_NAME} but missing")
+        if path.stat().st_size != record.bytes or file_sha256(path) != record.sha256:
+            raise DatasetError(
+                f"{path} does not match its size / sha256 in {self.root / MANIFEST_NAME} "
+                "(corrupted or replaced file); check it with datagen verify"
+            )
 
     def _path(self, position: int) -> Path:
         return self.root / self.shards[position].file
