@@ -40,6 +40,11 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
         "--encoding", choices=get_args(ImportConfig.model_fields["image_encoding"].annotation), dest="image_encoding"
     )
     option("--jpeg-quality", type=int, dest="jpeg_quality")
+    option(
+        "--jpeg-subsampling",
+        choices=get_args(ImportConfig.model_fields["jpeg_subsampling"].annotation),
+        dest="jpeg_subsampling",
+    )
     option("--depth", action="store_true", dest="with_depth")
     option("--masks", action="store_true", dest="with_masks")
     p.add_argument("--workers", type=int, default=1, help="worker processes, one shard each (default 1)")

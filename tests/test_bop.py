@@ -10,6 +10,7 @@ import pytest
 
 from datagen.bop import BopFormatError, ImportConfig, export_bop, import_bop, load_scene_gt, read_keyframes
 from datagen.cli import main as datagen_main
+from datagen.format.codecs import CodecError, decode_image
 from datagen.format.geometry import project_points
 from datagen.format.shards import DatasetError, DatasetReader, completed_shards
 from datagen.generate import GeneratorConfig, generate_dataset
@@ -61,7 +62,9 @@ def test_real_frame_labels(real_import: DatasetReader, ycbv_dir: Path, ycbv_mode
     np.testing.assert_allclose(frame.K[0], [1066.778, 0.0, 312.9869])
     np.testing.assert_allclose(labels.t, [g["cam_t_m2c"] / 1000.0 for g in gt], rtol=1e-6)
     np.testing.assert_allclose(labels.R, [g["cam_R_m2c"] for g in gt], atol=1e-7)
-    np.testing.assert_array_equal(labels.bbox_obj, [i["bbox_obj"] for i in info])
+    # The shards' pixel convention (OpenCV: pixel i centred at i) is BOP's shifted by half a pixel.
+    np.testing.assert_array_equal(labels.bbox_obj, np.array([i["bbox_obj"] for i in info]) + [0.5, 0.5, 0, 0])
+    np.testing.assert_array_equal(labels.bbox_visib, np.array([i["bbox_visib"] for i in info]) + [0.5, 0.5, 0, 0])
     np.testing.assert_array_equal(labels.px_count_visib, [i["px_count_visib"] for i in info])
     objects = load_bop_models(ycbv_models_dir, FRAME_OBJ_IDS)
     for k, obj_id in enumerate(FRAME_OBJ_IDS):
@@ -373,3 +376,241 @@ def test_failure_in_a_worker_keeps_completed_shards_only(exported: Path, ycbv_mo
         import_bop(config, out, progress=False)
     assert sorted(completed_shards(out)) == [0, 1, 2]
     assert sorted(p.name for p in out.glob("shard_*")) == ["shard_000000.h5", "shard_000001.h5", "shard_000002.h5"]
+
+
+# --- import checks as strict as verify ---------------------------------------------------------------------------
+
+
+def _edit_json(path: Path, change) -> None:
+    content = json.loads(path.read_text())
+    change(content)
+    path.write_text(json.dumps(content))
+
+
+def _scale_R(gt: dict) -> None:
+    gt["1"][2]["cam_R_m2c"] = [2.0 * v for v in gt["1"][2]["cam_R_m2c"]]
+
+
+def _negative_t_z(gt: dict) -> None:
+    gt["1"][2]["cam_t_m2c"][2] *= -1.0
+
+
+def _t_in_metres(gt: dict) -> None:
+    gt["1"][2]["cam_t_m2c"] = [v / 1000.0 for v in gt["1"][2]["cam_t_m2c"]]
+
+
+def _visib_fract(info: dict) -> None:
+    info["1"][2]["visib_fract"] = 1.7
+
+
+def _px_count(info: dict) -> None:
+    info["1"][2]["px_count_visib"] = info["1"][2]["px_count_all"] + 1
+
+
+@pytest.mark.parametrize(
+    ("file", "change", "message"),
+    [
+        ("scene_gt.json", _scale_R, r"R is not a rotation \(orthonormal with det \+1 within 0\.001\)"),
+        ("scene_gt.json", _negative_t_z, r"t_z is not positive \(object not in front of the camera\)"),
+        ("scene_gt_info.json", _visib_fract, r"visib_fract is outside \[0, 1\]"),
+        ("scene_gt_info.json", _px_count, r"px_count_visib exceeds px_count_all or a count is negative"),
+        (
+            "scene_gt.json",
+            _t_in_metres,
+            r"the projected 3D box does not cover bbox_obj .*; t looks like metres, BOP uses mm",
+        ),
+    ],
+)
+def test_import_rejects_labels_verify_would_reject(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, file: str, change, message: str
+) -> None:
+    _edit_json(copied_root / "test" / "000048" / file, change)
+    _expect_error(copied_root, tmp_path / "out", rf"000048: image 1 instance 2: {message}$", ycbv_models_dir)
+
+
+def test_real_instances_pass_the_geometry_rule(real_import: DatasetReader) -> None:
+    """The projected 3D box covers BOP's bbox_obj on every real instance, with room to spare for the tolerance."""
+    frame, meta = real_import[0], real_import.objects
+    labels = frame.labels
+    keypoints = project_points(meta.keypoints_ibb[meta.class_index(labels.obj_id)], labels.R, labels.t, frame.K)
+    x, y, w, h = labels.bbox_obj.T
+    assert np.all(keypoints[..., 0].min(axis=1) <= x) and np.all(keypoints[..., 1].min(axis=1) <= y)
+    assert np.all(keypoints[..., 0].max(axis=1) >= x + w) and np.all(keypoints[..., 1].max(axis=1) >= y + h)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('{"01": [], "1": []}', r"has image 1 twice \(keys '01' and '1'\)"),
+        ('{"1": [], "1": []}', r"has the key '1' more than once in one object"),
+    ],
+)
+def test_duplicate_image_keys_are_an_error(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, text: str, message: str
+) -> None:
+    path = copied_root / "test" / "000048" / "scene_camera.json"
+    camera = json.loads(path.read_text())["1"]
+    path.write_text(text.replace("[]", json.dumps(camera)))
+    _expect_error(copied_root, tmp_path / "out", rf"000048/scene_camera\.json {message}", ycbv_models_dir)
+
+
+# --- pixel convention ----------------------------------------------------------------------------------------------
+
+
+def test_imported_boxes_follow_the_opencv_pixel_convention(
+    real_import: DatasetReader, ycbv_dir: Path, ycbv_models_dir: Path
+) -> None:
+    """BOP's masks (OpenGL) centre pixel i at i + 0.5, the shards at i: the imported boxes are BOP's + 0.5, and so
+    match the box of the pixel centres (OpenCV) that the projected model covers, where BOP's numbers sit 0.5 px
+    up-left of it (frame 48/1, 5 instances x 4 sides)."""
+    frame = real_import[0]
+    labels = frame.labels
+    objects = load_bop_models(ycbv_models_dir, FRAME_OBJ_IDS)
+    info = json.loads((ycbv_dir / "test_sample" / "000048" / "scene_gt_info.json").read_text())["1"]
+    ours, theirs, covered = [], [], []
+    for k, obj_id in enumerate(labels.obj_id):
+        points = project_points(objects.by_id(int(obj_id)).mesh.vertices, labels.R[k], labels.t[k], frame.K)
+        covered.append(np.r_[np.ceil(points.min(axis=0)), np.floor(points.max(axis=0))])  # extreme pixel centres
+        x, y, w, h = labels.bbox_obj[k]
+        ours.append([x, y, x + w, y + h])
+        bx, by, bw, bh = info[k]["bbox_obj"]
+        theirs.append([bx, by, bx + bw, by + bh])
+    ours_off, theirs_off = np.array(ours) - covered, np.array(theirs) - covered
+    assert np.all(np.abs(ours_off) <= 0.5)  # half-integers (BOP's raster) against integers (ours): 0.5 at most
+    assert abs(ours_off.mean()) < 0.15 and theirs_off.mean() < -0.35
+    # The visible boxes and masks: the mask raster stays BOP's (a half-pixel shift has no exact raster), and the
+    # stored box is that mask's box in the shards' convention.
+
+
+def test_export_of_an_import_gives_bop_numbers_back(real_import: DatasetReader, ycbv_dir: Path, tmp_path: Path) -> None:
+    export_bop(real_import.root, tmp_path, "test", progress=False)
+    source = ycbv_dir / "test_sample" / "000048" / "scene_gt_info.json"
+    original = json.loads(source.read_text())["1"]
+    exported = json.loads((tmp_path / "test" / "000048" / "scene_gt_info.json").read_text())["1"]
+    for key in ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib"):
+        assert [e[key] for e in exported] == [o[key] for o in original], key
+
+
+# --- JPEG import ---------------------------------------------------------------------------------------------------
+
+
+def test_jpeg_sources_are_stored_unchanged(
+    exported: Path, generated: Path, ycbv_models_dir: Path, copied_root: Path, tmp_path: Path
+) -> None:
+    config = ImportConfig(dataset_root=exported, split="train_synt", models_dir=ycbv_models_dir, obj_ids=GEN_OBJ_IDS)
+    import_bop(config, tmp_path / "synt", progress=False)
+    before, after = DatasetReader(generated), DatasetReader(tmp_path / "synt")
+    assert all(before.image_bytes(i) == after.image_bytes(i) for i in range(len(before)))  # shards -> BOP -> shards
+    # A real frame as JPEG: its bytes go into the shard, and an export writes them out again.
+    scene = copied_root / "test" / "000048"
+    png = scene / "rgb" / "000001.png"
+    assert cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 80])
+    png.unlink()
+    config = ImportConfig(dataset_root=copied_root, split="test", models_dir=ycbv_models_dir)
+    import_bop(config, tmp_path / "real", progress=False)
+    assert DatasetReader(tmp_path / "real").image_bytes(0) == (scene / "rgb" / "000001.jpg").read_bytes()
+    export_bop(tmp_path / "real", tmp_path / "bop", "test", progress=False)
+    assert (tmp_path / "bop" / "test" / "000048" / "rgb" / "000001.jpg").read_bytes() == (
+        scene / "rgb" / "000001.jpg"
+    ).read_bytes()
+
+
+def test_png_sources_get_full_colour_jpeg(real_import: DatasetReader, ycbv_dir: Path) -> None:
+    """The import default (quality 95, 4:4:4) on the real frame 48/1: 39 dB at 41 % of the PNG's size."""
+    data = real_import.image_bytes(0)
+    png = ycbv_dir / "test_sample" / "000048" / "rgb" / "000001.png"
+    source = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
+    error = real_import[0].image.astype(np.float64) - source
+    psnr = 10 * np.log10(255.0**2 / np.mean(error**2))
+    assert data[:2] == b"\xff\xd8" and 200_000 < len(data) < 250_000 and psnr > 38.5
+
+
+# --- import-bop's messages, through the real CLI -------------------------------------------------------------------
+
+
+def _cli_error(capfd: pytest.CaptureFixture[str], *args: str) -> str:
+    """Run `datagen import-bop ARGS`; the one line it writes to stderr (captured at the file descriptor, so output
+    of C libraries such as libpng counts too)."""
+    capfd.readouterr()
+    assert datagen_main(["import-bop", *args, "--no-progress"]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("datagen: error: "), err
+    return err.strip()
+
+
+def test_cli_names_the_models_flag(copied_root: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    err = _cli_error(capfd, str(copied_root), "test", str(tmp_path / "out"))
+    assert err.endswith(
+        "has no models/models_info.json or models_eval/models_info.json; give the models directory (--models DIR)"
+    )
+    assert "models_dir" not in err
+
+
+def test_cli_a_missing_root_is_not_missing_models(tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
+    err = _cli_error(capfd, str(tmp_path / "nowhere"), "test", str(tmp_path / "out"))
+    assert err == f"datagen: error: {tmp_path / 'nowhere'} is not a directory (expected a BOP dataset root)"
+
+
+def test_cli_a_truncated_png_is_one_line(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    rgb = copied_root / "test" / "000048" / "rgb" / "000001.png"
+    rgb.write_bytes(rgb.read_bytes()[:200_000])
+    err = _cli_error(capfd, str(copied_root), "test", str(tmp_path / "out"), "--models", str(ycbv_models_dir))
+    assert err == f"datagen: error: {rgb} is a truncated PNG (no IEND chunk at the end)"
+    assert not (tmp_path / "out").exists()
+    # The same file met while decoding (the shard reader, a mask in a worker) gives no libpng line either.
+    with pytest.raises(CodecError, match="truncated PNG"):
+        decode_image(rgb.read_bytes())
+    assert capfd.readouterr().err == ""
+
+
+def test_cli_names_the_scene_folder_once(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    scene = copied_root / "test" / "000048"
+    models = ("--models", str(ycbv_models_dir))
+    err = _cli_error(capfd, str(copied_root), "test", str(tmp_path / "out"), *models, "--masks")
+    assert err == (
+        f"datagen: error: {scene / 'mask_visib' / '000001_000000.png'} is missing "
+        "(instance of image 1 in scene_gt.json)"
+    )
+    _edit_json(scene / "scene_gt_info.json", lambda info: info["1"].pop())
+    err = _cli_error(capfd, str(copied_root), "test", str(tmp_path / "out"), *models)
+    assert err.count(str(scene)) == 1
+    assert err.endswith("scene_gt_info.json: image 1 has 4 instances but scene_gt.json lists 5")
+
+
+def test_cli_a_wrong_split_lists_the_splits(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    (copied_root / "models").mkdir()  # not a split: it holds no scene folders
+    err = _cli_error(capfd, str(copied_root), "tset", str(tmp_path / "out"), "--models", str(ycbv_models_dir))
+    assert (
+        err == f"datagen: error: {copied_root / 'tset'} is missing: {copied_root} has the splits ['test'] "
+        "(folders of scene folders)"
+    )
+
+
+def test_cli_an_empty_scene_is_an_error(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    scene = copied_root / "test" / "000048"
+    for name in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"):
+        (scene / name).write_text("{}")
+    err = _cli_error(capfd, str(copied_root), "test", str(tmp_path / "out"), "--models", str(ycbv_models_dir))
+    assert err == (
+        f"datagen: error: {scene / 'scene_gt.json'} lists no images: an empty scene (leave it out with --scene-ids)"
+    )
+
+
+def test_cli_summary_mentions_obj_ids_only_when_given(
+    real_root: Path, ycbv_models_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["import-bop", str(real_root), "test", str(tmp_path / "all"), "--models", str(ycbv_models_dir)]
+    assert datagen_main([*args, "--no-progress"]) == 0
+    out = capsys.readouterr().out.strip()
+    assert out.endswith("5 instances (0 with visib_fract 0, kept); 1 shards (1 written, 0 already complete)"), out
+    args[3] = str(tmp_path / "some")
+    assert datagen_main([*args, "--obj-ids", "6,20", "--no-progress"]) == 0
+    assert "2 instances (0 with visib_fract 0, kept; 3 of objects outside --obj-ids dropped)" in capsys.readouterr().out

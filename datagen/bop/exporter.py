@@ -17,6 +17,7 @@ from datagen.bop.io import (
     BopFormatError,
     DatasetPaths,
     ScenePaths,
+    boxes_to_bop,
     camera_info,
     load_json,
     models_info_json,
@@ -28,7 +29,7 @@ from datagen.bop.io import (
     save_scene_gt_info,
 )
 from datagen.bop.selection import check_split
-from datagen.format.codecs import encode_depth, write_image
+from datagen.format.codecs import encode_depth, image_encoding_of, write_image
 from datagen.format.shards import DatasetReader, Frame
 
 # The depth unit this project writes (0.1 mm, as BOP ycbv); import reads whatever scene_camera.json says.
@@ -160,10 +161,11 @@ def _export_scene(
             {"cam_R_m2c": R, "cam_t_m2c": t.astype(np.float64) * 1000.0, "obj_id": int(o)}
             for R, t, o in zip(labels.R, labels.t, labels.obj_id, strict=True)
         ]
+        bbox_obj, bbox_visib = boxes_to_bop(labels.bbox_obj), boxes_to_bop(labels.bbox_visib)
         gt_info[im_id] = [
             {
-                "bbox_obj": labels.bbox_obj[k],
-                "bbox_visib": labels.bbox_visib[k],
+                "bbox_obj": bbox_obj[k],
+                "bbox_visib": bbox_visib[k],
                 "px_count_all": labels.px_count_all[k],
                 "px_count_visib": labels.px_count_visib[k],
                 "visib_fract": labels.visib_fract[k],
@@ -178,11 +180,10 @@ def _export_scene(
 
 
 def _image_suffix(data: bytes) -> str:
-    if data[:2] == b"\xff\xd8":
-        return ".jpg"
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return ".png"
-    raise BopFormatError(f"stored image bytes are neither JPEG nor PNG (starts with {data[:8]!r})")
+    encoding = image_encoding_of(data)
+    if encoding is None:
+        raise BopFormatError(f"stored image bytes are neither JPEG nor PNG (starts with {data[:8]!r})")
+    return {"jpeg": ".jpg", "png": ".png"}[encoding]
 
 
 def _write_depth_and_masks(frame: Frame, scene: ScenePaths, im_id: int, with_depth: bool, with_masks: bool) -> None:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing
+from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
@@ -20,6 +20,7 @@ from datagen.bop.io import (
     BopFormatError,
     DatasetPaths,
     ScenePaths,
+    boxes_from_bop,
     load_camera,
     load_scene_camera,
     load_scene_gt,
@@ -28,8 +29,9 @@ from datagen.bop.io import (
     scene_folders,
 )
 from datagen.bop.selection import check_split, listed_frames
-from datagen.format.codecs import decode_image
+from datagen.format.codecs import PNG_END, decode_image, decode_single_channel, image_encoding_of
 from datagen.format.geometry import project_points
+from datagen.format.label_rules import first_failure, geometry_rules, value_rules
 from datagen.format.objects import ObjectSetMeta, read_models_info
 from datagen.format.shards import (
     Frame,
@@ -60,7 +62,8 @@ class ImportConfig(BaseModel):
     targets_file: Path | None = Field(None, description="BOP targets JSON, e.g. test_targets_bop19.json")
     frames_per_shard: int = Field(500, gt=0, le=10_000, description="frames per shard file")
     image_encoding: Literal["jpeg", "png"] = Field("jpeg", description="image encoding in the shards")
-    jpeg_quality: int = Field(90, ge=1, le=100, description="JPEG quality 1..100")
+    jpeg_quality: int = Field(95, ge=1, le=100, description="JPEG quality 1..100 (JPEG sources are stored unchanged)")
+    jpeg_subsampling: Literal["420", "444"] = Field("444", description="JPEG chroma subsampling (444: full colour)")
     with_depth: bool = Field(False, description="import depth/ (needs it in every scene)")
     with_masks: bool = Field(False, description="import mask_visib/ as one label image")
 
@@ -85,6 +88,8 @@ class ImportConfig(BaseModel):
 
     def with_models_dir(self) -> ImportConfig:
         """This config with models_dir filled in: BOP ships `models/` and `models_eval/`, the first with models_info."""
+        if not self.dataset_root.is_dir():
+            raise BopFormatError(f"{self.dataset_root} is not a directory (expected a BOP dataset root)")
         if self.models_dir is not None:
             return self
         for name in MODELS_DIRS:
@@ -92,7 +97,8 @@ class ImportConfig(BaseModel):
             if models_info_path(models_dir).is_file():
                 return self.model_copy(update={"models_dir": models_dir})
         raise BopFormatError(
-            f"{self.dataset_root} has no models/models_info.json or models_eval/models_info.json; pass models_dir"
+            f"{self.dataset_root} has no models/models_info.json or models_eval/models_info.json; "
+            "give the models directory (--models DIR)"
         )
 
 
@@ -110,12 +116,13 @@ class ImportSummary:
     shards: int
     shards_written: int
     shards_skipped: int  # already in the manifest (resume)
+    obj_ids_restricted: bool = False  # whether obj_ids selected objects (only then can instances be dropped)
 
     def format(self) -> str:
+        dropped = f"; {self.dropped_instances} of objects outside --obj-ids dropped" if self.obj_ids_restricted else ""
         return (
             f"{self.out_dir}: {self.frames} frames from {self.scenes} scenes of {self.source}, "
-            f"{self.instances} instances ({self.invisible_instances} with visib_fract 0, kept; "
-            f"{self.dropped_instances} of objects outside --obj-ids dropped); "
+            f"{self.instances} instances ({self.invisible_instances} with visib_fract 0, kept{dropped}); "
             f"{self.shards} shards ({self.shards_written} written, {self.shards_skipped} already complete)"
         )
 
@@ -141,6 +148,12 @@ class _FrameSource:
     px_count_visib: np.ndarray
     visib_fract: np.ndarray
     dropped: int  # instances of objects outside a restricted obj_ids
+    where: tuple[str, ...]  # each kept instance named for errors: "<scene dir>: image 1 instance 2"
+
+    def label_fields(self) -> dict[str, np.ndarray]:
+        """The instance labels known before decoding (shard units), by FrameLabels name."""
+        names = ("R", "t", "bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract")
+        return {name: getattr(self, name) for name in names}
 
 
 @dataclass(frozen=True)
@@ -176,6 +189,10 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
         )
     frames = _collect_frames(_Checks(config, all_ids, _camera_size(config.dataset_root)))
     meta = load_bop_models(config.models_dir, config.obj_ids).meta()
+    for frame in frames:
+        classes = meta.class_index(frame.obj_id)
+        K = np.broadcast_to(frame.K, (len(classes), 3, 3))
+        check_instance_labels(frame.where, frame.label_fields(), K=K, object_keypoints=meta.keypoints_ibb[classes])
     source = f"bop:{config.dataset_root.absolute().name}/{config.split}"
     stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
     k = config.frames_per_shard
@@ -206,7 +223,43 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
         shards=len(chunks),
         shards_written=len(todo),
         shards_skipped=len(chunks) - len(todo),
+        obj_ids_restricted=config.obj_ids is not None,
     )
+
+
+def check_instance_labels(
+    where: Sequence[str],
+    labels: Mapping[str, np.ndarray],
+    *,
+    K: np.ndarray | None = None,
+    object_keypoints: np.ndarray | None = None,
+) -> None:
+    """Raise BopFormatError for the first instance that breaks a shard label rule (the rules `datagen verify`
+    applies, datagen.format.label_rules): one line, `where[k]` (the instance's name) and the rule.
+
+    `labels`: FrameLabels fields in shard units (t in metres), any subset. With K (n, 3, 3) and object_keypoints
+    (n, 32, 3), also the geometry rule: the projected 3D box must cover bbox_obj (it does on every real instance).
+    """
+    if not len(where):
+        return
+    rules = value_rules(labels)
+    failure = first_failure(rules)
+    if failure is None and K is not None and object_keypoints is not None:
+        rules = geometry_rules(object_keypoints, labels["R"], labels["t"], K, labels["bbox_obj"])
+        failure = first_failure(rules)
+        if failure is not None:
+            k = failure[0]
+            in_mm = geometry_rules(
+                object_keypoints[k : k + 1],
+                labels["R"][k : k + 1],
+                labels["t"][k : k + 1] * 1000.0,
+                K[k : k + 1],
+                labels["bbox_obj"][k : k + 1],
+            )
+            if first_failure(in_mm) is None:
+                raise BopFormatError(f"{where[k]}: {failure[1]}; t looks like metres, BOP uses mm")
+    if failure is not None:
+        raise BopFormatError(f"{where[failure[0]]}: {failure[1]}")
 
 
 def _selection_digest(frames: list[_FrameSource]) -> str:
@@ -254,6 +307,8 @@ def _scene_frames(checks: _Checks, scene: ScenePaths, scene_id: int, wanted: lis
         _check_inside(path, scene.dir) for path in (scene.scene_gt, scene.scene_gt_info, scene.scene_camera)
     )
     scene_gt, gt_info, cameras = load_scene_gt(gt_path), load_scene_gt_info(info_path), load_scene_camera(cam_path)
+    if not scene_gt:
+        raise BopFormatError(f"{gt_path} lists no images: an empty scene (leave it out with --scene-ids)")
     im_ids = sorted(scene_gt) if wanted is None else wanted
     keep = None if checks.config.obj_ids is None else set(checks.config.obj_ids)
     frames = []
@@ -264,7 +319,7 @@ def _scene_frames(checks: _Checks, scene: ScenePaths, scene_id: int, wanted: lis
         info = gt_info.get(im_id)
         if info is None or len(info) != len(gt):
             count = "no entry" if info is None else f"{len(info)} instances"
-            raise BopFormatError(f"{info_path}: image {im_id} has {count} but {gt_path} lists {len(gt)}")
+            raise BopFormatError(f"{info_path}: image {im_id} has {count} but {gt_path.name} lists {len(gt)}")
         if im_id not in cameras:
             raise BopFormatError(f"{cam_path} has no camera for image {im_id}")
         for k, inst in enumerate(gt):
@@ -291,7 +346,7 @@ def _frame_source(
     scene_dir = scene.dir
     rgb = scene.find_rgb(im_id)
     if rgb is None:
-        raise BopFormatError(f"{scene.rgb(im_id)} (or .jpg) is missing: image {im_id} of {scene.scene_gt}")
+        raise BopFormatError(f"{scene.rgb(im_id)} (or .jpg) is missing (image {im_id} of {scene.scene_gt.name})")
     size = _image_size(rgb, scene_dir)
     camera_size = checks.camera_size
     if camera_size is not None and size != camera_size:
@@ -302,7 +357,7 @@ def _frame_source(
     if not (0.0 < K[0, 2] < size[1] and 0.0 < K[1, 2] < size[0]):
         raise BopFormatError(
             f"{scene.scene_camera}: image {im_id} has its principal point "
-            f"({K[0, 2]}, {K[1, 2]}) outside the {size[1]}x{size[0]} image {rgb}"
+            f"({K[0, 2]}, {K[1, 2]}) outside the {size[1]}x{size[0]} image {_in_scene(rgb, scene_dir)}"
         )
     depth = None
     if checks.config.with_depth:
@@ -316,9 +371,9 @@ def _frame_source(
         # Existence only: train_pbr has ~20 masks per image, too many to open twice; sizes are checked on decode.
         for mask in masks:
             if not mask.is_file():
-                raise BopFormatError(f"{mask} is missing (instance of image {im_id} in {scene.scene_gt})")
+                raise BopFormatError(f"{mask} is missing (instance of image {im_id} in {scene.scene_gt.name})")
             _check_inside(mask, scene_dir)
-    return _FrameSource(
+    source = _FrameSource(
         scene_id=scene_id,
         im_id=im_id,
         rgb=rgb,
@@ -330,38 +385,52 @@ def _frame_source(
         obj_id=np.array([gt[k]["obj_id"] for k in kept], np.int32),
         R=np.array([gt[k]["cam_R_m2c"] for k in kept], np.float32).reshape(-1, 3, 3),
         t=(np.array([gt[k]["cam_t_m2c"] for k in kept], np.float64).reshape(-1, 3) / 1000.0).astype(np.float32),
-        bbox_obj=np.array([info[k]["bbox_obj"] for k in kept], np.float32).reshape(-1, 4),
-        bbox_visib=np.array([info[k]["bbox_visib"] for k in kept], np.float32).reshape(-1, 4),
+        bbox_obj=boxes_from_bop(np.array([info[k]["bbox_obj"] for k in kept])),
+        bbox_visib=boxes_from_bop(np.array([info[k]["bbox_visib"] for k in kept])),
         px_count_all=np.array([info[k]["px_count_all"] for k in kept], np.int32),
         px_count_visib=np.array([info[k]["px_count_visib"] for k in kept], np.int32),
         visib_fract=np.array([info[k]["visib_fract"] for k in kept], np.float32),
         dropped=len(gt) - len(kept),
+        where=tuple(f"{scene_dir}: image {im_id} instance {k}" for k in kept),
     )
+    check_instance_labels(source.where, source.label_fields())
+    return source
 
 
 def _check_inside(path: Path, scene_dir: Path) -> Path:
     """A scene folder may itself be a symlink (e.g. onto shared storage), but its files must not lead out of it."""
     if path.is_symlink() and not path.resolve().is_relative_to(scene_dir.resolve()):
-        raise BopFormatError(f"{path} is a symlink to {path.resolve()}, outside its scene folder {scene_dir}")
+        raise BopFormatError(f"{path} is a symlink to {path.resolve()}, outside its scene folder")
     return path
 
 
+def _in_scene(path: Path, scene_dir: Path) -> str:
+    """A file of a scene named within it (rgb/000001.png), for messages that already name the scene's folder."""
+    return str(path.relative_to(scene_dir)) if path.is_relative_to(scene_dir) else str(path)
+
+
 def _image_size(path: Path, scene_dir: Path) -> tuple[int, int]:
-    """(height, width) from the file header only."""
+    """(height, width) from the file header only; a PNG cut short (no IEND chunk at the end) is an error too."""
     if not path.is_file():
         raise BopFormatError(f"{path} is missing")
     _check_inside(path, scene_dir)
     try:
         with Image.open(path) as image:
-            return image.height, image.width
+            size, is_png = (image.height, image.width), image.format == "PNG"
+        with path.open("rb") as file:
+            file.seek(max(path.stat().st_size - len(PNG_END), 0))
+            ending = file.read()
     except (OSError, ValueError) as err:
         raise BopFormatError(f"{path} is not a readable image: {err}") from None
+    if is_png and ending != PNG_END:
+        raise BopFormatError(f"{path} is a truncated PNG (no IEND chunk at the end)")
+    return size
 
 
 def _check_same_size(path: Path, size: tuple[int, int], rgb: Path, scene_dir: Path) -> None:
     other = _image_size(path, scene_dir)
     if other != size:
-        raise BopFormatError(f"{path} is {other[1]}x{other[0]} but {rgb} is {size[1]}x{size[0]}")
+        raise BopFormatError(f"{path} is {other[1]}x{other[0]} but {_in_scene(rgb, scene_dir)} is {size[1]}x{size[0]}")
 
 
 def _run_import_tasks(tasks: list[tuple], workers: int, bar: tqdm) -> None:
@@ -396,15 +465,20 @@ def _write_import_shard(
         config=config,
         image_encoding=config["image_encoding"],
         jpeg_quality=config["jpeg_quality"],
+        jpeg_subsampling=config["jpeg_subsampling"],
     ) as writer:
         for frame in frames:
-            writer.add(_read_frame(frame, meta))
+            data = _read_bytes(frame.rgb)
+            # A JPEG source into JPEG shards is stored byte for byte: re-encoding would only lose quality.
+            passthrough = data if config["image_encoding"] == "jpeg" == image_encoding_of(data) else None
+            writer.add(_read_frame(frame, meta, data), image_bytes=passthrough)
         return writer.commit()
 
 
-def _read_frame(src: _FrameSource, meta: ObjectSetMeta) -> Frame:
-    """Decode one validated BOP frame and label it: IBB-32 keypoints are projected from the pose and the 3D box."""
-    image = _decode(src.rgb, decode_image)
+def _read_frame(src: _FrameSource, meta: ObjectSetMeta, rgb_bytes: bytes) -> Frame:
+    """Decode one validated BOP frame (its rgb file's bytes given) and label it: IBB-32 keypoints are projected from
+    the pose and the 3D box."""
+    image = _decode(src.rgb, decode_image, rgb_bytes)
     if image.shape[:2] != src.size:
         raise BopFormatError(f"{src.rgb} decodes to {image.shape[1]}x{image.shape[0]}, its header says otherwise")
     classes = meta.class_index(src.obj_id)
@@ -425,31 +499,33 @@ def _read_frame(src: _FrameSource, meta: ObjectSetMeta) -> Frame:
     )
     depth = None
     if src.depth is not None:
-        raw = _decode(src.depth, _decode_single_channel)
+        raw = _decode(src.depth, decode_single_channel)
         depth = (raw.astype(np.float64) * (src.depth_scale / 1000.0)).astype(np.float32)
     mask = None
     if src.masks is not None:
         mask = np.zeros(src.size, np.uint16)
         # BOP's visible masks do not overlap; if a dataset's do, the later instance wins the pixel.
         for k, path in enumerate(src.masks):
-            instance = _decode(path, _decode_single_channel)
+            instance = _decode(path, decode_single_channel)
             if instance.shape != src.size:
-                raise BopFormatError(f"{path} is {instance.shape[1]}x{instance.shape[0]}, its image {src.rgb} is not")
+                raise BopFormatError(
+                    f"{path} is {instance.shape[1]}x{instance.shape[0]}, its image {src.rgb.name} is not"
+                )
             mask[instance > 0] = k + 1
     return Frame(
         image=image, K=src.K, scene_id=src.scene_id, im_id=src.im_id, labels=labels, depth=depth, mask_visib=mask
     )
 
 
-def _decode_single_channel(data: bytes) -> np.ndarray:
-    array = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if array is None or array.ndim != 2:
-        raise ValueError("not a single-channel PNG")
-    return array
-
-
-def _decode(path: Path, decoder: Any) -> np.ndarray:
+def _read_bytes(path: Path) -> bytes:
     try:
-        return decoder(path.read_bytes())
-    except (OSError, ValueError) as err:
+        return path.read_bytes()
+    except OSError as err:
+        raise BopFormatError(f"{path} cannot be read: {err.strerror}") from None
+
+
+def _decode(path: Path, decoder: Any, data: bytes | None = None) -> np.ndarray:
+    try:
+        return decoder(_read_bytes(path) if data is None else data)
+    except ValueError as err:  # CodecError
         raise BopFormatError(f"{path} cannot be decoded: {err}") from None

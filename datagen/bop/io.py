@@ -27,6 +27,13 @@ MODELS_INFO = "models_info.json"
 MODELS_DIRS = ("models", "models_eval")
 
 
+# BOP's renderer (OpenGL) puts pixel i on [i, i + 1) of the coordinates K projects to, so the centre of BOP's pixel i
+# is at i + 0.5; the shards use OpenCV's convention (pixel i centred at i, docs/shard-format.md). BOP boxes are pixel
+# indices of BOP's masks: at the boundary their x, y move by this offset (widths and heights are the same).
+BOP_PIXEL_OFFSET = 0.5
+NO_BOX = (-1, -1, -1, -1)  # BOP's box of an instance without visible pixels
+
+
 class BopFormatError(ValueError):
     """A BOP dataset, list file or export target that cannot be used; the message names the file and the problem."""
 
@@ -111,10 +118,16 @@ def models_info_path(models_dir: Path) -> Path:
     return Path(models_dir) / MODELS_INFO
 
 
+def _holds_scenes(folder: Path) -> bool:
+    return folder.is_dir() and any(d.name.isdecimal() and d.is_dir() for d in folder.iterdir())
+
+
 def scene_folders(split_dir: Path) -> dict[int, ScenePaths]:
     """The scene folders of a split (six-digit names), by scene id."""
     if not split_dir.is_dir():
-        raise BopFormatError(f"{split_dir} is missing: expected a split folder of scene folders")
+        root = split_dir.parent
+        splits = [d.name for d in sorted(root.iterdir()) if _holds_scenes(d)] if root.is_dir() else []
+        raise BopFormatError(f"{split_dir} is missing: {root} has the splits {splits} (folders of scene folders)")
     scenes = {int(d.name): ScenePaths(d) for d in split_dir.iterdir() if d.name.isdecimal() and d.is_dir()}
     if not scenes:
         raise BopFormatError(f"{split_dir} holds no scene folders (six-digit names)")
@@ -131,8 +144,22 @@ def load_json(path: Path) -> Any:
     if not path.is_file():
         raise BopFormatError(f"{path} is missing")
     try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise BopFormatError(f"{path} cannot be read as text: {err}") from None
+
+    def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        # json.loads would keep the last of repeated keys silently (a merged or damaged file).
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise BopFormatError(f"{path} has the key {key!r} more than once in one object")
+            seen.add(key)
+        return dict(pairs)
+
+    try:
+        return json.loads(text, object_pairs_hook=unique_keys)
+    except json.JSONDecodeError as err:
         raise BopFormatError(f"{path} is not valid JSON: {err}") from None
 
 
@@ -145,10 +172,17 @@ def save_json(path: Path, content: dict) -> None:
 def _image_keyed(raw: Any, path: Path) -> dict[int, Any]:
     if not isinstance(raw, dict):
         raise BopFormatError(f"{path} must be a JSON object keyed by image id")
-    try:
-        return {int(k): v for k, v in raw.items()}
-    except ValueError:
-        raise BopFormatError(f"{path} has a key that is not an integer image id") from None
+    keyed: dict[int, Any] = {}
+    spelled: dict[int, str] = {}
+    for key, value in raw.items():
+        try:
+            im_id = int(key)
+        except ValueError:
+            raise BopFormatError(f"{path} has the key {key!r}, which is not an integer image id") from None
+        if im_id in keyed:
+            raise BopFormatError(f"{path} has image {im_id} twice (keys {spelled[im_id]!r} and {key!r})")
+        keyed[im_id], spelled[im_id] = value, key
+    return keyed
 
 
 def _array(values: Any, size: int, path: Path, what: str) -> np.ndarray:
@@ -240,6 +274,25 @@ def save_scene_gt_info(path: Path, gt_info: dict[int, list[dict]]) -> None:
 
 def _int_box(box: Sequence[float]) -> list[int]:
     return [int(round(float(v))) for v in box]
+
+
+def boxes_from_bop(boxes: np.ndarray) -> np.ndarray:
+    """BOP boxes (n, 4) x, y, w, h -> the shards' pixel convention (float32): x, y + 0.5; NO_BOX is kept."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    out = boxes + [BOP_PIXEL_OFFSET, BOP_PIXEL_OFFSET, 0.0, 0.0]
+    out[np.all(boxes == NO_BOX, axis=1)] = NO_BOX
+    return out.astype(np.float32)
+
+
+def boxes_to_bop(boxes: np.ndarray) -> np.ndarray:
+    """Shard boxes (n, 4) -> BOP's integer boxes (int64): x, y - 0.5, all rounded half up; NO_BOX is kept.
+
+    The inverse of boxes_from_bop on BOP's integer boxes (an import then an export gives BOP's numbers back).
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    out = np.floor(boxes - [BOP_PIXEL_OFFSET, BOP_PIXEL_OFFSET, 0.0, 0.0] + 0.5).astype(np.int64)
+    out[np.all(boxes == NO_BOX, axis=1)] = NO_BOX
+    return out
 
 
 def load_scene_camera(path: Path) -> dict[int, dict]:

@@ -15,6 +15,12 @@ import numpy as np
 from datagen.format.atomic import write_bytes_atomic
 
 IMAGE_ENCODINGS: tuple[str, ...] = ("jpeg", "png")
+# JPEG chroma subsampling: "420" halves the colour resolution (OpenCV's default), "444" keeps it.
+JPEG_SUBSAMPLINGS = {"420": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, "444": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444}
+JPEG_MAGIC = b"\xff\xd8"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# Every complete PNG ends with this IEND chunk (length 0, type, CRC).
+PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 # An image file's suffix decides its encoding.
 IMAGE_SUFFIXES = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}
 # BOP ycbv depth_scale: one stored unit is 0.1 mm, so uint16 covers depths up to 6.5535 m.
@@ -26,27 +32,51 @@ class CodecError(ValueError):
     """An array that cannot be encoded, or bytes that cannot be decoded; the message says which and why."""
 
 
-def encode_image(rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> bytes:
-    """Encode an (H, W, 3) uint8 RGB image as 'jpeg' (quality 1..100) or lossless 'png'."""
+def encode_image(rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90, subsampling: str = "420") -> bytes:
+    """Encode an (H, W, 3) uint8 RGB image as 'jpeg' (quality 1..100, chroma subsampling '420' or '444') or
+    lossless 'png'."""
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise CodecError(f"an image must be (H, W, 3) uint8 RGB, got shape {rgb.shape} dtype {rgb.dtype}")
     if encoding == "jpeg":
         if not 1 <= int(quality) <= 100:
             raise CodecError(f"JPEG quality must be in 1..100, got {quality}")
+        if subsampling not in JPEG_SUBSAMPLINGS:
+            raise CodecError(f"JPEG subsampling must be one of {list(JPEG_SUBSAMPLINGS)}, got {subsampling!r}")
         params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+        params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, JPEG_SUBSAMPLINGS[subsampling]]
         return _imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
     if encoding == "png":
         return _imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
     raise CodecError(f"unknown image encoding {encoding!r}; choose one of {list(IMAGE_ENCODINGS)}")
 
 
+def image_encoding_of(data: bytes | np.ndarray) -> str | None:
+    """'jpeg' or 'png' from the leading bytes of an encoded image; None for anything else."""
+    head = _as_buffer(data)[:8].tobytes()
+    if head.startswith(JPEG_MAGIC):
+        return "jpeg"
+    if head == PNG_MAGIC:
+        return "png"
+    return None
+
+
 def decode_image(data: bytes | np.ndarray) -> np.ndarray:
     """Decode JPEG / PNG bytes into an (H, W, 3) uint8 RGB image."""
-    bgr = cv2.imdecode(_as_buffer(data), cv2.IMREAD_COLOR)
+    buffer = _complete(_as_buffer(data))
+    bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR)
     if bgr is None:
-        raise CodecError(f"{len(_as_buffer(data))} bytes are not a decodable JPEG / PNG image")
+        raise CodecError(f"{len(buffer)} bytes are not a decodable JPEG / PNG image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def decode_single_channel(data: bytes | np.ndarray) -> np.ndarray:
+    """Decode a single-channel PNG (8 or 16 bit, e.g. BOP's depth and masks) into an (H, W) array as stored."""
+    buffer = _complete(_as_buffer(data))
+    array = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
+    if array is None or array.ndim != 2:
+        raise CodecError(f"{len(buffer)} bytes are not a single-channel PNG")
+    return array
 
 
 def encode_png16(array: np.ndarray) -> bytes:
@@ -59,7 +89,7 @@ def encode_png16(array: np.ndarray) -> bytes:
 
 def decode_png16(data: bytes | np.ndarray) -> np.ndarray:
     """Decode a 16-bit single-channel PNG into an (H, W) uint16 array."""
-    array = cv2.imdecode(_as_buffer(data), cv2.IMREAD_UNCHANGED)
+    array = cv2.imdecode(_complete(_as_buffer(data)), cv2.IMREAD_UNCHANGED)
     if array is None or array.dtype != np.uint16 or array.ndim != 2:
         raise CodecError(f"{len(_as_buffer(data))} bytes are not a single-channel 16-bit PNG")
     return array
@@ -109,6 +139,14 @@ def _imencode(extension: str, array: np.ndarray, params: list[int]) -> bytes:
     if not ok:
         raise CodecError(f"OpenCV could not encode a {array.shape} {array.dtype} array as {extension}")
     return buffer.tobytes()
+
+
+def _complete(buffer: np.ndarray) -> np.ndarray:
+    """The buffer, after checking that a PNG is not cut short: libpng would print a stray `libpng error` line to
+    stderr (outside Python, so it cannot be captured) before OpenCV returns None."""
+    if buffer[:8].tobytes() == PNG_MAGIC and buffer[-len(PNG_END) :].tobytes() != PNG_END:
+        raise CodecError(f"{len(buffer)} bytes are a truncated PNG (no IEND chunk at the end)")
+    return buffer
 
 
 def _as_buffer(data: bytes | np.ndarray) -> np.ndarray:

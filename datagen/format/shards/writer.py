@@ -14,10 +14,12 @@ import numpy as np
 from datagen.format.atomic import file_sha256, fsync_directory
 from datagen.format.codecs import (
     IMAGE_ENCODINGS,
+    JPEG_SUBSAMPLINGS,
     CodecError,
     encode_depth,
     encode_image,
     encode_png16,
+    image_encoding_of,
 )
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards.manifest import add_to_manifest, manifest_lock, read_manifest
@@ -106,11 +108,14 @@ class ShardWriter:
         config: dict,
         image_encoding: str = "jpeg",
         jpeg_quality: int = 90,
+        jpeg_subsampling: str = "420",
     ) -> None:
         if image_encoding not in IMAGE_ENCODINGS:
             raise DatasetError(f"unknown image encoding {image_encoding!r}; choose one of {list(IMAGE_ENCODINGS)}")
         if not 1 <= int(jpeg_quality) <= 100:
             raise DatasetError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
+        if jpeg_subsampling not in JPEG_SUBSAMPLINGS:
+            raise DatasetError(f"jpeg_subsampling must be one of {list(JPEG_SUBSAMPLINGS)}, got {jpeg_subsampling!r}")
         if int(shard_index) < 0:
             raise DatasetError(f"shard_index must be >= 0, got {shard_index}")
         self.dataset_dir = Path(dataset_dir)
@@ -119,6 +124,7 @@ class ShardWriter:
         self.objects = objects
         self.image_encoding = image_encoding
         self.jpeg_quality = int(jpeg_quality)
+        self.jpeg_subsampling = jpeg_subsampling
         self.path = self.dataset_dir / shard_file_name(self.shard_index)
         # Held until commit or abort: orphan clean-up below can then never delete a live writer's temp file.
         self._lock_fd: int | None = lock_shard(self.dataset_dir, self.shard_index)
@@ -163,14 +169,22 @@ class ShardWriter:
     def frames(self) -> int:
         return len(self._frame_rows["scene_id"])
 
-    def add(self, frame: Frame) -> None:
-        """Append one frame; a frame that fails validation raises DatasetError and leaves the shard unchanged."""
+    def add(self, frame: Frame, *, image_bytes: bytes | None = None) -> None:
+        """Append one frame; a frame that fails validation raises DatasetError and leaves the shard unchanged.
+
+        `image_bytes`: frame.image already encoded in the shard's encoding (e.g. a source JPEG), stored unchanged
+        instead of encoding frame.image again (which the caller decoded from these bytes).
+        """
         if self._done:
             raise DatasetError(f"{self.path}: add() after commit() or abort()")
         where = f"{self.path} frame {self.frames} (scene {frame.scene_id}, image {frame.im_id})"
         height, width = self._check_frame(frame, where)
+        if image_bytes is not None and image_encoding_of(image_bytes) != self.image_encoding:
+            found = image_encoding_of(image_bytes) or "neither JPEG nor PNG"
+            raise DatasetError(f"{where}: image_bytes are {found}, the shard stores {self.image_encoding}")
         try:
-            image_bytes = encode_image(frame.image, self.image_encoding, self.jpeg_quality)
+            if image_bytes is None:
+                image_bytes = encode_image(frame.image, self.image_encoding, self.jpeg_quality, self.jpeg_subsampling)
             depth_bytes = None if frame.depth is None else encode_depth(frame.depth)
             mask_bytes = None if frame.mask_visib is None else encode_png16(np.asarray(frame.mask_visib))
         except CodecError as err:
