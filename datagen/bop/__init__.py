@@ -3,7 +3,8 @@
 - `datagen.bop.io`: the BOP layout (every path template once: `ScenePaths`, `DatasetPaths`) and the JSON files
   (scene_gt, scene_gt_info, scene_camera, camera.json, models_info.json), in the spirit of bop_toolkit's inout.py.
 - `datagen.bop.selection`: split names, YCB-V keyframe lists, BOP test targets.
-- `datagen.bop.importer`: `ImportConfig` (the one spelling of the import options) and `import_bop` (BOP -> shards).
+- `datagen.bop.importer`: `ImportConfig` (the one spelling of the import options), `import_bop` (BOP -> shards) and
+  `check_instance_labels` (the label rules of `datagen verify`, applied before writing; other importers reuse it).
 - `datagen.bop.exporter`: `export_bop` (shards -> a BOP split).
 
 Millimetres exist only in this package: everything it returns to the rest of the project is in metres
