@@ -2,7 +2,8 @@
 
 `Camera` is what the generator's `camera` config section holds, what BOP's camera files describe and what `yolopose
 predict --camera` builds for plain images. Pixel conventions are OpenCV's (docs/shard-format.md; integer
-coordinates are pixel centres); K has no skew. Per-frame intrinsics inside shards and batches stay plain (3, 3) arrays (`Frame.K`).
+coordinates are pixel centres); K has no skew. Per-frame intrinsics inside shards and batches stay plain (3, 3)
+arrays (`Frame.K`).
 """
 
 from __future__ import annotations
