@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from datagen.format import label_rules
 from datagen.format.geometry import all_in_front, project_points
 from datagen.format.shards import FrameLabels
 from datagen.objects import ObjectSet
 from datagen.render import RenderOutput
 from datagen.scene import Scene
 
-NO_BOX = np.array([-1.0, -1.0, -1.0, -1.0], np.float32)
+NO_BOX = np.array(label_rules.NO_BOX, np.float32)
 
 
 def pose_in_camera(world_from_obj: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

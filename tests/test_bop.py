@@ -614,3 +614,13 @@ def test_cli_summary_mentions_obj_ids_only_when_given(
     args[3] = str(tmp_path / "some")
     assert datagen_main([*args, "--obj-ids", "6,20", "--no-progress"]) == 0
     assert "2 instances (0 with visib_fract 0, kept; 3 of objects outside --obj-ids dropped)" in capsys.readouterr().out
+
+
+def test_an_invisible_instance_is_imported(copied_root: Path, tmp_path: Path, ycbv_models_dir: Path) -> None:
+    def hide(info: dict) -> None:
+        info["1"][2].update(bbox_visib=[-1, -1, -1, -1], px_count_visib=0, visib_fract=0.0)
+
+    _edit_json(copied_root / "test" / "000048" / "scene_gt_info.json", hide)
+    config = ImportConfig(dataset_root=copied_root, split="test", models_dir=ycbv_models_dir)
+    assert import_bop(config, tmp_path / "out", progress=False).invisible_instances == 1
+    assert DatasetReader(tmp_path / "out").labels(0)[3].bbox_visib[2].tolist() == [-1, -1, -1, -1]

@@ -236,3 +236,14 @@ def test_the_reader_verifies_checksums_on_open_when_asked(dataset: Path, objects
     config = DataConfig(sources=[SourceConfig(path=dataset)], input_size=(48, 64))
     with pytest.raises(DatasetError, match="does not match its size / sha256"):
         PoseDataset(config.sources[0], config, verify_checksums=True)
+
+
+def test_an_invisible_instance_with_the_no_box_passes(tmp_path: Path, objects):
+    """BOP keeps instances without visible pixels, with bbox_visib [-1, -1, -1, -1]: valid, not a negative box."""
+    frames = make_frames(0, 3)
+    labels = frames[2].labels
+    labels.bbox_visib[0] = -1.0
+    labels.px_count_visib[0], labels.visib_fract[0] = 0, 0.0
+    init_dataset(tmp_path, CONFIG)
+    write_shard(tmp_path, 0, frames, objects)
+    assert verify(tmp_path) == []

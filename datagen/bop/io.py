@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from datagen.format.atomic import write_text_atomic
+from datagen.format.label_rules import NO_BOX
 
 RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
 GT_KEYS = ("cam_R_m2c", "cam_t_m2c", "obj_id")
@@ -31,7 +32,6 @@ MODELS_DIRS = ("models", "models_eval")
 # is at i + 0.5; the shards use OpenCV's convention (pixel i centred at i, docs/shard-format.md). BOP boxes are pixel
 # indices of BOP's masks: at the boundary their x, y move by this offset (widths and heights are the same).
 BOP_PIXEL_OFFSET = 0.5
-NO_BOX = (-1, -1, -1, -1)  # BOP's box of an instance without visible pixels
 
 
 class BopFormatError(ValueError):

@@ -15,6 +15,8 @@ import numpy as np
 from datagen.format.geometry import MIN_DEPTH, project_points, transform_points
 
 ROTATION_TOLERANCE = 1e-3
+# The box of an instance without visible pixels (BOP's convention): allowed, not a box of negative size.
+NO_BOX = (-1.0, -1.0, -1.0, -1.0)
 # Stored keypoints are float32 projections of the float32 pose: a recomputation agrees to ~1e-4 px.
 KEYPOINT_ATOL_PX = 0.01
 KEYPOINT_RTOL = 1e-5
@@ -26,7 +28,7 @@ ROTATION_RULE = f"R is not a rotation (orthonormal with det +1 within {ROTATION_
 DEPTH_RULE = "t_z is not positive (object not in front of the camera)"
 VISIB_FRACT_RULE = "visib_fract is outside [0, 1]"
 PX_COUNT_RULE = "px_count_visib exceeds px_count_all or a count is negative"
-BOX_SIZE_RULE = "a box has negative width or height"
+BOX_SIZE_RULE = "a box has negative width or height (and is not the no-box [-1, -1, -1, -1])"
 FINITE_RULE = "values are not finite"
 KEYPOINT_RULE = f"keypoints_2d are not the IBB-32 keypoints projected with R, t, K (off by > {KEYPOINT_ATOL_PX} px)"
 COVER_RULE = f"the projected 3D box does not cover bbox_obj (within {BOX_COVER_TOLERANCE_PX} px, all corners in front)"
@@ -59,7 +61,8 @@ def value_rules(fields: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         rules[PX_COUNT_RULE] = (visib <= total) & (visib >= 0)
     boxes = [np.asarray(fields[name]).reshape(n, 4) for name in ("bbox_obj", "bbox_visib") if name in fields]
     if boxes:
-        rules[BOX_SIZE_RULE] = np.all([np.all(box[:, 2:] >= 0, axis=1) for box in boxes], axis=0)
+        sized = [np.all(box[:, 2:] >= 0, axis=1) | np.all(box == NO_BOX, axis=1) for box in boxes]
+        rules[BOX_SIZE_RULE] = np.all(sized, axis=0)
     return rules
 
 
@@ -84,7 +87,7 @@ def geometry_rules(
         box_low, box_high = bbox_obj[:, :2], bbox_obj[:, :2] + bbox_obj[:, 2:]
         tol = BOX_COVER_TOLERANCE_PX
         covers = np.all(low <= box_low + tol, axis=1) & np.all(high >= box_high - tol, axis=1)
-    rules = {COVER_RULE: in_front & covers}
+    rules = {COVER_RULE: (in_front & covers) | np.all(bbox_obj == NO_BOX, axis=1)}
     if keypoints_2d is not None:
         with np.errstate(all="ignore"):
             stored = np.asarray(keypoints_2d, np.float64)
