@@ -12,8 +12,9 @@ training and another seed for the test sequences. `synthetic` names shards of th
 the generator renders single-frame arrangements (like PoseCNN's synthetic images) with a third seed. The order in
 which sequences join the subsets is a seeded permutation, fixed in data/sequences.json, so the subsets are nested.
 
-Parts: one per subset (`seqNNN`): train `base_config` (a built-in name or a path: switch to the CPU recipe in one
-line) with `train_overrides`, then evaluate last.pt on the test shards.
+Generated scenes are the CPU recipe's (pipelines.recipe.RecipeData: size, objects per scene, camera distance).
+Parts: one per subset (`seqNNN`): train `base_config` (a built-in name or a path; the smoke config trains the CPU
+recipe `cpu`) with `train_overrides`, then evaluate last.pt on the test shards.
 """
 
 from __future__ import annotations
@@ -25,10 +26,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from datagen.format.atomic import write_text_atomic
 from datagen.format.shards import DatasetReader
+from pipelines.recipe import RecipeData, generate_recipe_data
 from pipelines.study import (
     Study,
     StudyConfig,
@@ -38,7 +40,9 @@ from pipelines.study import (
     read_json,
     run_step,
     save_figure,
+    set_torch_threads,
     study_main,
+    train_model,
     write_table,
 )
 
@@ -52,18 +56,10 @@ PAPER = {
 }
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class GeneratedData(RecipeData):
+    """How the generator makes the data that is not given as shards: the CPU recipe's scenes (pipelines.recipe),
+    with the study's counts and seeds."""
 
-
-class GeneratedData(_Strict):
-    """How the generator makes the data that is not given as shards."""
-
-    objects: str = Field("builtin", description="'builtin' stand-ins or a BOP models directory")
-    obj_ids: list[int] | None = None
-    width: int = Field(160, gt=0)
-    height: int = Field(120, gt=0)
-    frames_per_sequence: int = Field(8, gt=0)
     train_sequences: int | None = Field(None, gt=0, description="the sequence pool; default: the largest subset")
     test_sequences: int = Field(12, gt=0)
     synthetic_images: int = Field(80, gt=0, description="single-frame arrangements")
@@ -119,25 +115,15 @@ def data_dirs(config: DatasizeConfig, out: Path) -> dict[str, Path]:
 
 
 def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
-    from datagen.format.camera import Camera
-    from datagen.generate import GeneratorConfig, generate_dataset
-
     gen = config.generated
     sequences, frames, seed = {
         "train": (gen.train_sequences or max(config.subsets), gen.frames_per_sequence, gen.seed),
         "test": (gen.test_sequences, gen.frames_per_sequence, gen.seed + 1),
         "synthetic": (gen.synthetic_images, 1, gen.seed + 2),
     }[name]
-    generator = GeneratorConfig(
-        objects=gen.objects,
-        obj_ids=gen.obj_ids,
-        num_sequences=sequences,
-        frames_per_sequence=frames,
-        sequences_per_shard=max(1, min(sequences, 1000 // frames)),
-        seed=seed,
-        camera=Camera().scaled(gen.width, gen.height),
-    )
-    generate_dataset(generator, out_dir, workers=gen.workers, progress=False)  # resumes unfinished shards
+    recipe = RecipeData(**gen.model_dump(include=set(RecipeData.model_fields)) | {"frames_per_sequence": frames})
+    # Resumes unfinished shards.
+    generate_recipe_data(recipe, out_dir, sequences, seed, workers=gen.workers, progress=False)
     return {"path": str(out_dir), "sequences": sequences, "frames": sequences * frames, "seed": seed}
 
 
@@ -180,30 +166,15 @@ def training_overrides(config: DatasizeConfig, out: Path, sequences: int) -> lis
     return [*config.train_overrides, f"data.sources={json.dumps(sources)}", "val=null", f"run.dir={run_dir}"]
 
 
-def _set_threads(config: DatasizeConfig) -> None:
-    if config.torch_threads is not None:
-        import torch
-
-        torch.set_num_threads(config.torch_threads)
-
-
 def _train(config: DatasizeConfig, out: Path, sequences: int) -> dict:
-    from yolopose.config import load_train_config
-    from yolopose.train import LAST, train
-
-    _set_threads(config)
-    overrides = training_overrides(config, out, sequences)
-    train_config = load_train_config(config.base_config, overrides)
-    result = train(train_config)
-    if result.preempted:
-        raise StudyError(f"the training of {part_name(sequences)} was preempted; rerun to resume it")
-    return {"checkpoint": str(Path(train_config.run.dir) / LAST), "overrides": overrides}
+    set_torch_threads(config.torch_threads)
+    return train_model(config.base_config, training_overrides(config, out, sequences), part_name(sequences))
 
 
 def _evaluate(config: DatasizeConfig, out: Path, checkpoint: Path, name: str) -> dict:
     from yolopose.evaluate import evaluate_checkpoint
 
-    _set_threads(config)
+    set_torch_threads(config.torch_threads)
     result = evaluate_checkpoint(
         checkpoint,
         data_dirs(config, out)["test"],

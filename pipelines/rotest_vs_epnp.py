@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import io
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -48,7 +48,10 @@ from pipelines.study import (
     study_main,
     write_table,
 )
+from yolopose.detections import ImageDetections
+from yolopose.evaluate.evaluator import GroundTruth
 from yolopose.evaluate.metrics import add_errors, adds_errors, auc
+from yolopose.model.detector import YOLOPose
 from yolopose.model.losses import point_matching_loss
 from yolopose.model.rotest import RotEst
 
@@ -378,9 +381,25 @@ def run_controlled(config: RotEstVsEpnpConfig, out: Path) -> dict:
 # ---- the model part ----
 
 
+def predicted_frames(
+    model: YOLOPose, loader: Iterable, device: torch.device, score_threshold: float
+) -> Iterator[tuple[dict, GroundTruth, ImageDetections]]:
+    """Per test frame: the loader's target, its ground truth as evaluation reads it, and the model's detections.
+
+    predict() keeps the detections at or above the threshold, in pixels of the model input (target["K"] is its
+    camera).
+    """
+    for images, K, targets in loader:
+        scene_ids = [int(t["scene_id"]) for t in targets]
+        im_ids = [int(t["im_id"]) for t in targets]
+        detections = model.predict(images.to(device), K.to(device), score_threshold, scene_ids, im_ids)
+        for target, det in zip(targets, detections, strict=True):
+            yield target, GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy()), det
+
+
 def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
     from yolopose.checkpoint import load_trained_model
-    from yolopose.evaluate.evaluator import GroundTruth, check_object_set, evaluation_loader
+    from yolopose.evaluate.evaluator import check_object_set, evaluation_loader
     from yolopose.evaluate.pose_eval import match_image
     from yolopose.runtime import select_device
 
@@ -395,28 +414,22 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
         raise PartSkipped(f"{source.checkpoint} predicts {train_config.model.keypoints} keypoints, not ibb32")
     kp3d_table = meta.keypoints_ibb.astype(np.float64)
     rows: dict[str, list] = {k: [] for k in ("classes", "R_gt", "t_gt", "kp_error", "kp", "K", "R", "t")}
-    for images, K, targets in loader:
-        scene_ids = [int(t["scene_id"]) for t in targets]
-        im_ids = [int(t["im_id"]) for t in targets]
-        # predict() keeps the detections at or above the threshold, in pixels of the model input (K is its camera).
-        detections = model.predict(images.to(device), K.to(device), source.score_threshold, scene_ids, im_ids)
-        for target, det in zip(targets, detections, strict=True):
-            labels = GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy())
-            h, w = target["image_size"].tolist()
-            gt_keypoints = target["keypoints"].numpy().astype(np.float64) * (w, h)
-            classes = meta.class_index(labels.obj_id)
-            for k, d in enumerate(match_image(labels, det)):
-                if d < 0 or meta.symmetric[classes[k]]:
-                    continue  # missed instances have no keypoints to bin; symmetric objects are excluded
-                keypoints = det.keypoints_2d[d].astype(np.float64)
-                rows["classes"].append(classes[k])
-                rows["R_gt"].append(labels.R[k])
-                rows["t_gt"].append(labels.t[k])
-                rows["kp_error"].append(np.linalg.norm(keypoints - gt_keypoints[k], axis=-1).mean())
-                rows["kp"].append(keypoints)
-                rows["K"].append(target["K"].numpy())
-                rows["R"].append(det.R[d])
-                rows["t"].append(det.t[d])
+    for target, labels, det in predicted_frames(model, loader, device, source.score_threshold):
+        h, w = target["image_size"].tolist()
+        gt_keypoints = target["keypoints"].numpy().astype(np.float64) * (w, h)
+        classes = meta.class_index(labels.obj_id)
+        for k, d in enumerate(match_image(labels, det)):
+            if d < 0 or meta.symmetric[classes[k]]:
+                continue  # missed instances have no keypoints to bin; symmetric objects are excluded
+            keypoints = det.keypoints_2d[d].astype(np.float64)
+            rows["classes"].append(classes[k])
+            rows["R_gt"].append(labels.R[k])
+            rows["t_gt"].append(labels.t[k])
+            rows["kp_error"].append(np.linalg.norm(keypoints - gt_keypoints[k], axis=-1).mean())
+            rows["kp"].append(keypoints)
+            rows["K"].append(target["K"].numpy())
+            rows["R"].append(det.R[d])
+            rows["t"].append(det.t[d])
     if not rows["classes"]:
         raise PartSkipped(f"no non-symmetric instance of {source.data_dir} was detected at the score threshold")
     data = {k: np.asarray(v, np.float64) for k, v in rows.items()}

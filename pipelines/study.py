@@ -118,6 +118,29 @@ def run_step(record: Path, compute: Callable[[], dict], what: str) -> dict:
     return result
 
 
+def set_torch_threads(threads: int | None) -> None:
+    """torch's CPU threads for a study's training and evaluation (None: torch's default)."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def train_model(base_config: str, overrides: Sequence[str], what: str) -> dict:
+    """Train `base_config` with `overrides` (they set run.dir) in this process; a resumed run continues its last.pt.
+
+    Returns the step record: the checkpoint (last.pt) and the overrides. A preempted training raises StudyError.
+    """
+    from yolopose.config import load_train_config
+    from yolopose.train import LAST, train
+
+    train_config = load_train_config(base_config, list(overrides))
+    result = train(train_config)
+    if result.preempted:
+        raise StudyError(f"the training of {what} was preempted; rerun to resume it")
+    return {"checkpoint": str(Path(train_config.run.dir) / LAST), "overrides": list(overrides)}
+
+
 def write_table(out_dir: Path, stem: str, rows: list[dict], columns: Sequence[tuple[str, str, str]]) -> list[Path]:
     """`stem.md` (cells formatted by their spec) and `stem.csv` (full precision); columns are (key, title, spec)."""
 

@@ -1,8 +1,7 @@
 # CPU smoke run (about 20 minutes on 2 cores): the paper's nesting (each subset = the previous + the same number of
 # new sequences, all + the same synthetic set) at a fifth of its scale in sequences and far fewer frames.
 out: runs/datasize_smoke
-# The training recipe: switch to the CPU recipe (`cpu`) in this one line once it lands.
-base_config: small
+base_config: cpu  # the CPU recipe (yolopose/configs/cpu.yaml); its validation is switched off per subset
 train_overrides:
   - data.epoch_length=64  # equal compute per subset: 8 steps per epoch whatever the subset size
   - schedule.epochs=16
@@ -10,11 +9,9 @@ train_overrides:
   - schedule.eval_every=0
   - run.progress=false
 subsets: [2, 4, 6, 8, 10]
-generated:
+generated:  # pipelines.recipe.RecipeData (the recipe's 96 x 72 scenes, closer objects) + the study's counts
   objects: builtin
   obj_ids: [1, 2, 3, 4, 5]
-  width: 160
-  height: 120
   frames_per_sequence: 4
   test_sequences: 4
   synthetic_images: 20

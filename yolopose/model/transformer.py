@@ -7,6 +7,8 @@ checkpoint loads key for key. Tensors are batch-first: (B, S, d).
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
@@ -115,3 +117,38 @@ class TransformerDecoderLayer(nn.Module):
 
 def _clones(module: nn.Module, n: int) -> nn.ModuleList:
     return nn.ModuleList(copy.deepcopy(module) for _ in range(n))
+
+
+@contextmanager
+def recorded_cross_attention(transformer: Transformer) -> Iterator[list[Tensor]]:
+    """Within the block, every forward of `transformer` appends to the yielded list the last decoder layer's
+    cross-attention weights (B, N, h, w): per object query, its attention over the feature map, averaged over heads.
+
+    Opt-in through hooks, so training never pays for it: the layers call their attention with need_weights=False
+    (no weights are computed); inside the block a pre-hook asks the last layer's cross-attention for its weights.
+    """
+    attention = transformer.decoder.layers[-1].multihead_attn
+    recorded: list[Tensor] = []
+    feature_hw: list[tuple[int, int]] = []
+
+    def remember_feature_size(_module: nn.Module, args: tuple) -> None:
+        feature_hw.append(tuple(args[0].shape[-2:]))
+
+    def ask_for_weights(_module: nn.Module, args: tuple, kwargs: dict) -> tuple[tuple, dict]:
+        return args, {**kwargs, "need_weights": True, "average_attn_weights": True}
+
+    def keep_weights(_module: nn.Module, _args: tuple, output: tuple[Tensor, Tensor]) -> None:
+        h, w = feature_hw.pop()
+        weights = output[1].detach()
+        recorded.append(weights.reshape(*weights.shape[:2], h, w))
+
+    handles = [
+        transformer.register_forward_pre_hook(remember_feature_size),
+        attention.register_forward_pre_hook(ask_for_weights, with_kwargs=True),
+        attention.register_forward_hook(keep_weights),
+    ]
+    try:
+        yield recorded
+    finally:
+        for handle in handles:
+            handle.remove()
