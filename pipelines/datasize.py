@@ -35,8 +35,10 @@ from pipelines.study import (
     Study,
     StudyConfig,
     StudyError,
+    dataset_dirs,
     new_figure,
     part_dir,
+    prepare_datasets,
     read_json,
     run_step,
     save_figure,
@@ -108,10 +110,13 @@ def parts(config: DatasizeConfig) -> list[str]:
     return [part_name(n) for n in config.subsets]
 
 
+def given_data(config: DatasizeConfig) -> dict[str, Path | None]:
+    return {"train": config.real_train, "test": config.real_test, "synthetic": config.synthetic}
+
+
 def data_dirs(config: DatasizeConfig, out: Path) -> dict[str, Path]:
     """Where each dataset is: the given shards, or the generated ones under out/data."""
-    given = {"train": config.real_train, "test": config.real_test, "synthetic": config.synthetic}
-    return {name: path if path is not None else out / "data" / name for name, path in given.items()}
+    return dataset_dirs(out, given_data(config))
 
 
 def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
@@ -129,12 +134,7 @@ def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
 
 def prepare(config: DatasizeConfig, out: Path) -> None:
     """Generate what is not given, then fix the order in which the training sequences join the subsets."""
-    dirs = data_dirs(config, out)
-    for name, path in dirs.items():
-        if path.is_relative_to(out / "data"):
-            run_step(out / "data" / f"{name}.json", lambda n=name, p=path: _generate(config, p, n), f"data {name}")
-        elif not path.is_dir():
-            raise StudyError(f"{name} shards {path} do not exist")
+    dirs = prepare_datasets(out, given_data(config), lambda name, path: _generate(config, path, name))
     run_step(out / "data" / "sequences.json", lambda: _sequence_order(config, dirs["train"]), "sequence order")
 
 

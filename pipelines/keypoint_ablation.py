@@ -37,9 +37,10 @@ from pipelines.rotest_vs_epnp import RansacConfig, epnp_rotations, predicted_fra
 from pipelines.study import (
     Study,
     StudyConfig,
-    StudyError,
+    dataset_dirs,
     new_figure,
     part_dir,
+    prepare_datasets,
     run_step,
     save_figure,
     set_torch_threads,
@@ -100,9 +101,12 @@ def parts(config: KeypointAblationConfig) -> list[str]:
     return list(config.representations)
 
 
+def given_data(config: KeypointAblationConfig) -> dict[str, Path | None]:
+    return {"train": config.train_data, "test": config.test_data}
+
+
 def data_dirs(config: KeypointAblationConfig, out: Path) -> dict[str, Path]:
-    given = {"train": config.train_data, "test": config.test_data}
-    return {name: path if path is not None else out / "data" / name for name, path in given.items()}
+    return dataset_dirs(out, given_data(config))
 
 
 def prepare(config: KeypointAblationConfig, out: Path) -> None:
@@ -110,18 +114,13 @@ def prepare(config: KeypointAblationConfig, out: Path) -> None:
     gen = config.generated
     recipe = RecipeData(**gen.model_dump(include=set(RecipeData.model_fields)))
     counts = {"train": (gen.train_sequences, gen.seed), "test": (gen.test_sequences, gen.seed + 1)}
-    for name, path in data_dirs(config, out).items():
-        if not path.is_relative_to(out / "data"):
-            if not path.is_dir():
-                raise StudyError(f"{name} shards {path} do not exist")
-            continue
+
+    def generate(name: str, path: Path) -> dict:
         sequences, seed = counts[name]
+        generate_recipe_data(recipe, path, sequences, seed, workers=gen.workers, progress=False)
+        return {"path": str(path), "sequences": sequences, "frames": sequences * recipe.frames_per_sequence}
 
-        def generate(p: Path = path, n: int = sequences, s: int = seed) -> dict:
-            generate_recipe_data(recipe, p, n, s, workers=gen.workers, progress=False)
-            return {"path": str(p), "sequences": n, "frames": n * recipe.frames_per_sequence, "seed": s}
-
-        run_step(out / "data" / f"{name}.json", generate, f"data {name}")
+    prepare_datasets(out, given_data(config), generate)
 
 
 def training_overrides(config: KeypointAblationConfig, out: Path, representation: str) -> list[str]:

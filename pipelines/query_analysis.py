@@ -18,7 +18,6 @@ representation (run, or reused when it has finished: the study machinery skips f
 
 from __future__ import annotations
 
-import io
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from datagen.format.atomic import write_bytes_atomic, write_text_atomic
+from datagen.format.atomic import write_text_atomic
 from datagen.format.objects import KeypointRepresentation
 from pipelines import keypoint_ablation
 from pipelines.study import (
@@ -45,6 +44,7 @@ from pipelines.study import (
     set_torch_threads,
     study_main,
     write_json,
+    write_npz,
 )
 
 NAME = "query_analysis"
@@ -179,17 +179,10 @@ def query_distribution(rows: np.ndarray, queries: np.ndarray, num_rows: int, num
     return np.divide(counts, totals, out=np.zeros_like(counts), where=totals > 0)
 
 
-def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, buffer.getvalue())
-
-
 def run_part(config: QueryAnalysisConfig, out: Path, name: str) -> dict:
     source = read_json(out / SOURCE_RECORD)
     data = collect(config, Path(source["checkpoint"]), Path(source["data_dir"]))
-    write_arrays(part_dir(out, name) / "detections.npz", data)
+    write_npz(part_dir(out, name) / "detections.npz", data)
     n = int(data["num_queries"])
     classes = query_distribution(data["det_class"], data["det_query"], len(data["obj_ids"]), n)
     cells = query_distribution(cell_index(data["det_centre"], config.grid), data["det_query"], config.grid**2, n)

@@ -46,6 +46,7 @@ from pipelines.study import (
     run_step,
     save_figure,
     study_main,
+    write_npz,
     write_table,
 )
 from yolopose.detections import ImageDetections
@@ -227,13 +228,6 @@ def binned_auc(
     return rows
 
 
-def write_instances(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, buffer.getvalue())
-
-
 def method_errors(
     classes: np.ndarray,
     R_gt: np.ndarray,
@@ -367,7 +361,7 @@ def run_controlled(config: RotEstVsEpnpConfig, out: Path) -> dict:
     }
     errors = method_errors(test["classes"], test["R"], test["t"], poses, meta.model_points)
     kp_error = np.linalg.norm(test["noisy"] - test["keypoints"], axis=-1).mean(-1)
-    write_instances(directory / "instances.npz", {"kp_error_px": kp_error, "classes": test["classes"], **errors})
+    write_npz(directory / "instances.npz", {"kp_error_px": kp_error, "classes": test["classes"], **errors})
     return {
         "part": "controlled",
         "objects": meta.obj_ids.tolist(),
@@ -438,7 +432,7 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
     poses = {"rotest": (data["R"], data["t"]), "epnp": (R_epnp, t_epnp), "epnp_r_head_t": (R_epnp, data["t"])}
     errors = method_errors(classes, data["R_gt"], data["t_gt"], poses, meta.model_points)
     directory = part_dir(out, "model")
-    write_instances(directory / "instances.npz", {"kp_error_px": data["kp_error"], "classes": classes, **errors})
+    write_npz(directory / "instances.npz", {"kp_error_px": data["kp_error"], "classes": classes, **errors})
     return {
         "part": "model",
         "checkpoint": str(source.checkpoint),

@@ -1,8 +1,9 @@
 """The machinery every study shares: typed YAML configs, parts, resumable steps, tables, figures and the CLI.
 
-A study (pipelines/datasize.py, pipelines/rotest_vs_epnp.py) is a `Study`: a config class, a `prepare` step (data
-every part needs), a list of independent parts (one training per subset or variant) and an `aggregate` step that
-turns the parts' metrics into the paper's figure, a table and report.md. The command line is the same for all:
+A study (pipelines/datasize.py, rotest_vs_epnp.py, keypoint_ablation.py, query_analysis.py) is a `Study`: a
+config class, a `prepare` step (data every part needs), a list of independent parts (one training per subset or
+variant) and an `aggregate` step that turns the parts' metrics into the paper's figure, a table and report.md.
+The command line is the same for all:
 
     yolopose-study-NAME run CONFIG [--out DIR] [--part I] [dotted.key=value ...]
     yolopose-study-NAME aggregate CONFIG [--out DIR]
@@ -116,6 +117,35 @@ def run_step(record: Path, compute: Callable[[], dict], what: str) -> dict:
     write_json(record, result)
     log(f"done {what} in {result['seconds']:.0f} s")
     return result
+
+
+def write_npz(path: Path, arrays: dict[str, Any]) -> None:
+    """Arrays as a compressed .npz, atomically (raw per-instance data beside a part's metrics)."""
+    import numpy as np
+
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def dataset_dirs(out: Path, given: dict[str, Path | None]) -> dict[str, Path]:
+    """Where each dataset is: the given shards, or the generated ones under out/data/NAME."""
+    return {name: path if path is not None else out / "data" / name for name, path in given.items()}
+
+
+def prepare_datasets(
+    out: Path, given: dict[str, Path | None], generate: Callable[[str, Path], dict]
+) -> dict[str, Path]:
+    """Generate the datasets that are not given (`generate(name, dir)`, one record each, skipped when done); the
+    given ones must exist. Returns dataset_dirs."""
+    dirs = dataset_dirs(out, given)
+    for name, path in dirs.items():
+        if given[name] is None:
+            run_step(out / "data" / f"{name}.json", lambda n=name, p=path: generate(n, p), f"data {name}")
+        elif not path.is_dir():
+            raise StudyError(f"{name} shards {path} do not exist")
+    return dirs
 
 
 def set_torch_threads(threads: int | None) -> None:

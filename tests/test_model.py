@@ -14,6 +14,7 @@ from yolopose.model.detector import ModelConfig, build_model
 from yolopose.model.geometry import project_points, rot6d_to_matrix
 from yolopose.model.losses import LossConfig, PoseCriterion
 from yolopose.model.position_encoding import PositionEmbeddingSine
+from yolopose.model.transformer import recorded_cross_attention
 
 K = torch.tensor([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
 POSE_KEYS = {"pred_keypoints", "pred_centroid", "pred_depth", "pred_rot6d", "pred_R", "pred_t"}
@@ -227,3 +228,26 @@ def test_backbone_from_scratch_trains_every_layer_with_batch_norm(meta):
     # Same state names (but batch norm's counter): a checkpoint of either kind loads into the other's weights.
     scratch_keys = {k for k in scratch.state_dict() if not k.endswith("num_batches_tracked")}
     assert set(pretrained_style.state_dict()) == scratch_keys
+
+
+def test_recorded_cross_attention_is_opt_in_and_changes_nothing(meta):
+    model = build_model(ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=2, hidden_dim=32, nheads=2), meta)
+    model.eval()
+    images = torch.rand(2, 3, 64, 96)  # a 2 x 3 feature map at stride 32
+    with torch.no_grad():
+        plain = model(images, K)
+        with recorded_cross_attention(model.transformer) as attention:
+            recorded = model(images, K)
+        after = model(images, K)
+    assert len(attention) == 1, "one record per forward inside the block, none after it"
+    weights = attention[0]
+    assert weights.shape == (2, model.config.num_queries, 2, 3)
+    torch.testing.assert_close(weights.sum((-2, -1)), torch.ones(2, model.config.num_queries))
+    for name, value in plain.items():
+        torch.testing.assert_close(recorded[name], value)
+        torch.testing.assert_close(after[name], value)
+    # The layers themselves ask for no weights: outside the block nothing computes them.
+    assert (
+        not model.transformer._forward_pre_hooks
+        and not model.transformer.decoder.layers[-1].multihead_attn._forward_hooks
+    )

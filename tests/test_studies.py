@@ -2,7 +2,8 @@
 
 Datasize: 1- and 2-sequence subsets of one-frame generated sequences at 64 x 48, one training step each. RotEst vs
 EPnP: the controlled part on two real YCB-V meshes with a 5-step RotEst, and the model part on the datasize
-study's checkpoint and test shards.
+study's checkpoint and test shards. Keypoint ablation: BB-8 and IBB-32 models of one training step on one
+two-frame sequence; the query analysis on its IBB-32 model.
 """
 
 import json
@@ -13,7 +14,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from pipelines import datasize, rotest_vs_epnp
+from pipelines import datasize, keypoint_ablation, query_analysis, rotest_vs_epnp
 from pipelines.study import PARTS_DIR
 from tests.test_train import TINY
 
@@ -158,3 +159,88 @@ def test_rotest_vs_epnp_skips_the_controlled_part_without_meshes(tmp_path, capsy
     config = write_config(tmp_path / "c.yaml", tree)
     assert rotest_vs_epnp.main(["run", str(config), "--out", str(tmp_path / "out"), "--part", "0"]) == 0
     assert f"skip part controlled: no BOP models at {tmp_path / 'absent'}" in capsys.readouterr().out
+
+
+TINY_TRAINING = [*TINY, "schedule.epochs=1", "schedule.lr_drop_epochs=[5]", "schedule.eval_every=0"]
+
+
+@pytest.fixture(scope="module")
+def ablation_run(tmp_path_factory) -> dict:
+    """The IBB-32 part alone (a job-array task), then the query analysis on it, then the whole ablation."""
+    root = tmp_path_factory.mktemp("ablation")
+    tree = {
+        "base_config": "small",
+        "train_overrides": TINY_TRAINING,
+        "representations": ["bb8", "ibb32"],
+        "generated": {"obj_ids": [1, 2, 3], "width": 64, "height": 48, "frames_per_sequence": 2,
+                      "train_sequences": 1, "test_sequences": 1},
+        "eval_device": "cpu",
+        "torch_threads": 1,
+    }  # fmt: skip
+    config = write_config(root / "ablation.yaml", tree)
+    out = root / "out"
+    assert keypoint_ablation.main(["run", str(config), "--out", str(out), "--part", "1"]) == 0
+    part_only = sorted(p.name for p in (out / PARTS_DIR).iterdir())
+    query_tree = {"keypoint_ablation": {"config": str(config), "out": str(out)}, "score_threshold": 0.0,
+                  "attention_examples": 2, "device": "cpu", "torch_threads": 1}  # fmt: skip
+    query_config = write_config(root / "queries.yaml", query_tree)
+    return {"config": config, "out": out, "part_only": part_only, "query_config": query_config, "root": root}
+
+
+def test_keypoint_ablation_trains_one_model_per_representation_and_writes_the_papers_table(ablation_run, capsys):
+    config, out = ablation_run["config"], ablation_run["out"]
+    assert ablation_run["part_only"] == ["ibb32"]
+    assert keypoint_ablation.main(["run", str(config), "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert "skip part ibb32: done" in log and "run training bb8" in log
+    for name in ("table.md", "table.csv", "figure.png", "report.md", "parts_metrics.json"):
+        assert (out / name).stat().st_size > 0, name
+    metrics = json.loads((out / "parts_metrics.json").read_text())
+    assert sorted(metrics) == ["bb8", "ibb32"]
+    assert [metrics[r]["keypoints"] for r in ("bb8", "ibb32")] == [8, 32]
+    for part in metrics.values():
+        assert set(part["methods"]) == {"epnp", "epnp_r_head_t", "heads"}
+        assert part["test_images"] == 2 and part["epnp_candidates"] == 2 * 20  # every query of every image
+        for method in part["methods"].values():
+            assert 0 <= method["acc_add_s_01d"] <= 100 and 0 <= method["auc_add_s"] <= 100
+    train_config = json.loads((out / PARTS_DIR / "bb8" / "trained.json").read_text())["overrides"]
+    assert "model.keypoints=bb8" in train_config
+    rows = (out / "table.csv").read_text().splitlines()
+    assert rows[0].split(",")[:3] == ["method", "acc_add_s_01d", "auc_add_s"] and len(rows) == 6
+    assert rows[1].startswith("FPS-8 + EPnP,,,")  # not a part of this config: no numbers
+    assert rows[2].startswith("BB-8 + EPnP,") and rows[2].endswith(",31.5,55.7")
+    assert rows[5].startswith("IBB-32 + heads for R and t,") and rows[5].endswith(",65.0,82.6")
+    report = (out / "report.md").read_text()
+    assert "![figure](figure.png)" in report and "| IBB-32 + EPnP for R; head for t |" in report
+
+
+def test_query_analysis_reuses_the_ablations_model_and_draws_the_papers_figures(ablation_run, capsys):
+    out = ablation_run["root"] / "queries"
+    assert query_analysis.main(["run", str(ablation_run["query_config"]), "--out", str(out)]) == 0
+    assert "skip part ibb32: done" in capsys.readouterr().out
+    for name in ("class_vs_query.png", "patch_vs_query.png", "query_centres.png", "attention.png", "report.md"):
+        assert (out / name).stat().st_size > 1000, name
+    record = json.loads((out / "parts_metrics.json").read_text())["queries"]
+    assert record["checkpoint"] == str(ablation_run["out"] / PARTS_DIR / "ibb32" / "run" / "last.pt")
+    assert record["images"] == 2 and record["detections"] == 2 * 20  # threshold 0: every query detects
+    classes, cells = np.array(record["class_vs_query"]), np.array(record["cell_vs_query"])
+    assert classes.shape == (3, 20) and cells.shape == (16, 20)
+    np.testing.assert_allclose(classes.sum(0), 1.0, atol=1e-3)
+    np.testing.assert_allclose(cells.sum(0), 1.0, atol=1e-3)
+    assert record["detections_per_query"] == [2] * 20 and record["ground_truth_instances"] > 0
+
+
+def test_query_statistics_are_per_query_distributions():
+    centres = np.array([[0.1, 0.1], [0.99, 0.0], [0.5, 0.74], [1.0, 1.0]])
+    assert query_analysis.cell_index(centres, 4).tolist() == [0, 3, 10, 15]
+    shares = query_analysis.query_distribution(np.array([0, 1, 1, 2]), np.array([0, 0, 0, 2]), 3, 4)
+    assert shares[:, 0].tolist() == pytest.approx([1 / 3, 2 / 3, 0]) and shares[:, 1].tolist() == [0, 0, 0]
+    assert shares[:, 2].tolist() == [0, 0, 1]
+
+
+def test_query_analysis_needs_exactly_one_model_source(tmp_path, capsys):
+    config = write_config(tmp_path / "q.yaml", {"checkpoint": "x.pt"})
+    assert query_analysis.main(["run", str(config), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "either checkpoint and data_dir, or keypoint_ablation" in err
+    assert not (tmp_path / "out").exists()
