@@ -260,7 +260,7 @@ def plot(rows: list[dict], path: Path) -> Path:
         for offset, values, label in ((-0.2, ours, "this run"), (0.2, paper, "paper (YCB-V)")):
             bars = ax.bar(x + offset, values, width=0.4, label=label)
             ax.bar_label(bars, fmt="%.1f", fontsize=7, padding=1)
-        ax.set_xticks(x, [r["method"].replace(" + ", "\n+ ") for r in rows], fontsize=7)
+        ax.set_xticks(x, [r["method"].replace(" + ", "\n+ ").replace("; ", ";\n") for r in rows], fontsize=7)
         ax.set(title=title, ylim=(0, 100))
         ax.grid(True, axis="y", alpha=0.3)
         ax.legend(fontsize="small", loc="upper left")

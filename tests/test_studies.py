@@ -162,6 +162,7 @@ def test_rotest_vs_epnp_skips_the_controlled_part_without_meshes(tmp_path, capsy
 
 
 TINY_TRAINING = [*TINY, "schedule.epochs=1", "schedule.lr_drop_epochs=[5]", "schedule.eval_every=0"]
+QUERIES = 6  # fewer panels and EPnP calls than the default 20
 
 
 @pytest.fixture(scope="module")
@@ -170,7 +171,7 @@ def ablation_run(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("ablation")
     tree = {
         "base_config": "small",
-        "train_overrides": TINY_TRAINING,
+        "train_overrides": [*TINY_TRAINING, f"model.num_queries={QUERIES}"],
         "representations": ["bb8", "ibb32"],
         "generated": {"obj_ids": [1, 2, 3], "width": 64, "height": 48, "frames_per_sequence": 2,
                       "train_sequences": 1, "test_sequences": 1},
@@ -200,7 +201,7 @@ def test_keypoint_ablation_trains_one_model_per_representation_and_writes_the_pa
     assert [metrics[r]["keypoints"] for r in ("bb8", "ibb32")] == [8, 32]
     for part in metrics.values():
         assert set(part["methods"]) == {"epnp", "epnp_r_head_t", "heads"}
-        assert part["test_images"] == 2 and part["epnp_candidates"] == 2 * 20  # every query of every image
+        assert part["test_images"] == 2 and part["epnp_candidates"] == 2 * QUERIES  # every query of every image
         for method in part["methods"].values():
             assert 0 <= method["acc_add_s_01d"] <= 100 and 0 <= method["auc_add_s"] <= 100
     train_config = json.loads((out / PARTS_DIR / "bb8" / "trained.json").read_text())["overrides"]
@@ -222,12 +223,12 @@ def test_query_analysis_reuses_the_ablations_model_and_draws_the_papers_figures(
         assert (out / name).stat().st_size > 1000, name
     record = json.loads((out / "parts_metrics.json").read_text())["queries"]
     assert record["checkpoint"] == str(ablation_run["out"] / PARTS_DIR / "ibb32" / "run" / "last.pt")
-    assert record["images"] == 2 and record["detections"] == 2 * 20  # threshold 0: every query detects
+    assert record["images"] == 2 and record["detections"] == 2 * QUERIES  # threshold 0: every query detects
     classes, cells = np.array(record["class_vs_query"]), np.array(record["cell_vs_query"])
-    assert classes.shape == (3, 20) and cells.shape == (16, 20)
+    assert classes.shape == (3, QUERIES) and cells.shape == (16, QUERIES)
     np.testing.assert_allclose(classes.sum(0), 1.0, atol=1e-3)
     np.testing.assert_allclose(cells.sum(0), 1.0, atol=1e-3)
-    assert record["detections_per_query"] == [2] * 20 and record["ground_truth_instances"] > 0
+    assert record["detections_per_query"] == [2] * QUERIES and record["ground_truth_instances"] > 0
 
 
 def test_query_statistics_are_per_query_distributions():
