@@ -9,8 +9,9 @@ From a checkpoint and test shards, over every test image's detections (score >= 
   paper's heatmap: column q is the distribution of query q's detections over the classes (the cells), so a column
   sums to 1 and a query without detections is a column of zeros;
 - per query, its predicted box centres (red) over all ground-truth box centres of the test set (black);
-- the last decoder layer's cross-attention (averaged over heads) of the top-scoring query of the first images over
-  the image, beside the image with that query's box (yolopose.model.transformer.recorded_cross_attention).
+- the last decoder layer's cross-attention (averaged over heads) of the top-scoring query of `attention_examples`
+  images spread evenly over the test set, over the image, beside the image with that query's box
+  (yolopose.model.transformer.recorded_cross_attention).
 
 The model comes from `checkpoint` + `data_dir`, or from `keypoint_ablation`: that study's training of one
 representation (run, or reused when it has finished: the study machinery skips finished steps) and its test set.
@@ -113,7 +114,7 @@ def prepare(config: QueryAnalysisConfig, out: Path) -> None:
 
 def collect(config: QueryAnalysisConfig, checkpoint: Path, data_dir: Path) -> dict[str, np.ndarray]:
     """Every detection (query, class, box centre, score, image), all ground-truth box centres, and the
-    cross-attention of the top query of the first `attention_examples` images."""
+    cross-attention of the top query of `attention_examples` images spread over the test set."""
     from yolopose.checkpoint import check_object_set, load_trained_model
     from yolopose.evaluate.evaluator import evaluation_loader
     from yolopose.model.transformer import recorded_cross_attention
@@ -129,6 +130,9 @@ def collect(config: QueryAnalysisConfig, checkpoint: Path, data_dir: Path) -> di
     model.eval()
     rows: list[tuple[int, int, float, float, float, int]] = []  # query, class, cx, cy, score, image
     gt_centres, examples = [], {"image": [], "attention": [], "box": [], "query": [], "class": [], "score": []}
+    # Examples spread over the test set: consecutive frames of one sequence look alike.
+    frames = len(loader.dataset)
+    example_frames = set(np.linspace(0, frames - 1, min(config.attention_examples, frames)).round().astype(int))
     image_index = 0
     with torch.no_grad(), recorded_cross_attention(model.transformer) as attention:
         for images, K, targets in loader:
@@ -141,7 +145,7 @@ def collect(config: QueryAnalysisConfig, checkpoint: Path, data_dir: Path) -> di
                 for q in torch.nonzero(scores[b] >= config.score_threshold).flatten().tolist():
                     cx, cy = boxes[b, q, :2].tolist()
                     rows.append((q, int(labels[b, q]), cx, cy, float(scores[b, q]), image_index))
-                if len(examples["image"]) < config.attention_examples:
+                if image_index in example_frames:
                     q = int(scores[b].argmax())
                     examples["image"].append(images[b].permute(1, 2, 0).numpy())
                     examples["attention"].append(maps[b, q].float().cpu().numpy())
