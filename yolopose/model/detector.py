@@ -141,7 +141,7 @@ class YOLOPose(nn.Module):
         if images.dtype == torch.uint8:  # the loader's images: converted here, on the device, not in its workers
             images = images.float().div_(255.0)
         features, pos = self.backbone((images - self.pixel_mean) / self.pixel_std)
-        memory, pos = self.transformer.encode(self.input_norm(self.input_proj(features)), pos)
+        memory, pos = self.transformer(self.input_norm(self.input_proj(features)), pos)
         dense_logits = self.dense_class_embed(memory) if self.config.dense_class_head else None
         hs = self.transformer.decode(memory, pos, *self._queries(memory, pos, dense_logits))
         per_layer = self._heads(hs if with_aux else hs[-1:], K, images.shape[-2:])
