@@ -22,11 +22,22 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from tqdm import tqdm
 
+from datagen.format.atomic import file_sha256
 from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetError
-from datagen.format.shards import Frame, ShardRecord, ShardWriter, completed_shards, init_dataset
-from datagen.objects import ObjectSet, load_object_set
-from datagen.render import Renderer
+from datagen.format.shards import (
+    MANIFEST_NAME,
+    DatasetError,
+    Frame,
+    ShardRecord,
+    ShardWriter,
+    check_output_dir,
+    completed_shards,
+    dataset_config,
+    init_dataset,
+)
+from datagen.objects import ObjectSet, load_object_set, model_files
+from datagen.render import RenderConfig, Renderer
 from datagen.scene import SceneConfig
 from datagen.sequence import render_sequence
 
@@ -61,6 +72,7 @@ class GeneratorConfig(BaseModel):
     with_depth: bool = False
     with_masks: bool = False
     backend: Literal["egl", "osmesa"] = "egl"
+    render: RenderConfig = Field(default_factory=RenderConfig)
 
     @field_validator("objects", mode="before")
     @classmethod
@@ -121,7 +133,30 @@ def check_shard_range(config: GeneratorConfig, shard_range: range | None) -> ran
 
 
 def open_renderer(config: GeneratorConfig) -> Renderer:
-    return Renderer(config.camera.width, config.camera.height, backend=config.backend)
+    return Renderer(config.camera.width, config.camera.height, backend=config.backend, config=config.render)
+
+
+def model_checksums(config: GeneratorConfig, objects: ObjectSet) -> dict[str, str]:
+    """sha256 of every file the object meshes come from (PLYs and their textures), by file name; {} for builtin."""
+    if config.objects == "builtin":
+        return {}
+    return {path.name: file_sha256(path) for path in model_files(config.objects, objects.ids)}
+
+
+def check_model_files(out_dir: Path, models_dir: str, checksums: dict[str, str]) -> None:
+    """A resume must read the very model files the dataset was started with; the first one that changed is named."""
+    if not (out_dir / MANIFEST_NAME).is_file():
+        return
+    stored = dataset_config(out_dir).get("model_files")
+    if not isinstance(stored, dict):
+        return  # a dataset of another config: init_dataset names the differing keys
+    for name in sorted(set(stored) | set(checksums)):
+        if stored.get(name) != checksums.get(name):
+            state = "is new" if name not in stored else "is no longer used" if name not in checksums else "changed"
+            raise DatasetError(
+                f"model file {Path(models_dir) / name} {state} since dataset {out_dir} was started; "
+                "a resume needs the same files"
+            )
 
 
 def write_shard(
@@ -186,8 +221,11 @@ def generate_dataset(
     unknown = sorted(set(config.scene.obj_ids or ()) - set(objects.ids))
     if unknown:  # otherwise only the first scene to draw one would notice, after the dataset was created
         raise ObjectSetError(f"scene.obj_ids {unknown} are not in the object set {objects.ids}")
+    checksums = model_checksums(config, objects)
+    check_output_dir(out_dir)
+    check_model_files(out_dir, config.objects, checksums)
     with open_renderer(config) as renderer:
-        init_dataset(out_dir, config.model_dump(mode="json"))
+        init_dataset(out_dir, {**config.model_dump(mode="json"), "model_files": checksums})
         done = completed_shards(out_dir)
         todo = [s for s in shards if s not in done]
         bar = tqdm(

@@ -6,11 +6,14 @@ after the shards reads.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import logging
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import PIL.Image
 import trimesh
 
 from datagen.format.objects import (
@@ -20,13 +23,16 @@ from datagen.format.objects import (
     YCBV_NAMES,
     ObjectSetError,
     ObjectSetMeta,
-    bbox_from_models_info,
     farthest_point_sampling,
+    geometry_from_models_info,
     ibb_keypoints,
     read_models_info,
     symmetries_from_models_info,
     transform_to_bop,
 )
+
+_MAX_PLY_HEADER_LINES = 200  # a PLY header is a few dozen lines; a file without end_header is not read to its end
+_MAX_PLY_HEADER_LINE = 1024
 
 
 def sample_surface_points(mesh: trimesh.Trimesh, count: int, seed: int) -> np.ndarray:
@@ -186,28 +192,104 @@ def load_bop_models(
         ply = models_dir / f"obj_{obj_id:06d}.ply"
         if not ply.is_file():
             raise ObjectSetError(f"{ply} is missing (listed in models_info.json)")
-        try:
-            mesh = trimesh.load(ply, force="mesh", process=False)
-        except Exception as err:  # trimesh raises many types for corrupt files
-            raise ObjectSetError(f"{ply} cannot be read as a mesh: {err}") from None
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise ObjectSetError(f"{ply} holds no triangles")
+        where = f"{models_dir / 'models_info.json'} object {obj_id}"
+        diameter, bbox_min, bbox_size = geometry_from_models_info(info[obj_id], where)
+        mesh = _read_mesh(ply)
         mesh.apply_scale(0.001)
-        entry = info[obj_id]
-        discrete, continuous = symmetries_from_models_info(entry, f"{models_dir / 'models_info.json'} object {obj_id}")
+        discrete, continuous = symmetries_from_models_info(info[obj_id], where)
         objects.append(
             make_object_model(
                 obj_id,
                 names.get(obj_id, f"obj_{obj_id:06d}"),
                 mesh,
                 symmetric=obj_id in symmetric_ids,
-                diameter=float(entry["diameter"]) / 1000.0 if "diameter" in entry else None,
-                bbox=bbox_from_models_info(entry),
+                diameter=diameter,
+                bbox=(bbox_min, bbox_size),
                 symmetries_discrete=discrete,
                 symmetries_continuous=continuous,
             )
         )
     return ObjectSet(tuple(objects))
+
+
+def texture_file(ply: Path) -> Path | None:
+    """The texture image a PLY names in its header (`comment TextureFile NAME`, as BOP writes it), or None."""
+    with Path(ply).open("rb") as stream:
+        for _ in range(_MAX_PLY_HEADER_LINES):
+            line = stream.readline(_MAX_PLY_HEADER_LINE).decode("ascii", "replace").strip()
+            if line == "end_header" or not line:
+                break
+            words = line.split(maxsplit=2)
+            if words[:2] == ["comment", "TextureFile"] and len(words) == 3:
+                return Path(ply).parent / words[2]
+    return None
+
+
+def model_files(models_dir: str | Path, obj_ids: Iterable[int]) -> list[Path]:
+    """The files the meshes of `obj_ids` are read from: each PLY and the texture it names."""
+    files = []
+    for obj_id in sorted(set(int(i) for i in obj_ids)):
+        ply = Path(models_dir) / f"obj_{obj_id:06d}.ply"
+        texture = texture_file(ply)
+        files += [ply] if texture is None else [ply, texture]
+    return files
+
+
+def _read_mesh(ply: Path) -> trimesh.Trimesh:
+    """A PLY as one mesh, with its texture decoded: a missing or unreadable texture is an error naming the file."""
+    texture = texture_file(ply)
+    texture_size = None if texture is None else _image_size(texture, ply)
+    try:
+        with _quiet_trimesh():  # trimesh logs a traceback for a bad texture and goes on without it: checked here
+            mesh = trimesh.load(ply, force="mesh", process=False)
+    except Exception as err:  # trimesh raises many types for corrupt files, a truncated texture among them
+        if texture is not None and not _decodes(texture):
+            raise ObjectSetError(f"{texture} cannot be read as an image (the texture named by {ply.name})") from None
+        raise ObjectSetError(f"{ply} cannot be read as a mesh: {err}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ObjectSetError(f"{ply} holds no triangles")
+    if texture is not None:
+        image = getattr(getattr(mesh.visual, "material", None), "image", None)
+        try:
+            # trimesh puts a 2 x 2 placeholder where it could not decode the file; PIL decodes lazily, so a
+            # truncated file would otherwise fail only inside the renderer.
+            if image is None or image.size != texture_size:
+                raise ValueError("not decoded")
+            image.load()
+        except Exception:
+            raise ObjectSetError(f"{texture} cannot be read as an image (the texture named by {ply.name})") from None
+    return mesh
+
+
+def _decodes(image_file: Path) -> bool:
+    try:
+        with PIL.Image.open(image_file) as image:
+            image.load()
+        return True
+    except Exception:  # PIL raises several types for broken files
+        return False
+
+
+def _image_size(texture: Path, ply: Path) -> tuple[int, int]:
+    """The (width, height) in an image file's header (nothing is decoded); a missing or foreign file is an error."""
+    if not texture.is_file():
+        raise ObjectSetError(f"{texture} is missing (the texture named by {ply.name})")
+    try:
+        with PIL.Image.open(texture) as image:
+            return image.size
+    except Exception:  # PIL raises several types for files that are not images
+        raise ObjectSetError(f"{texture} cannot be read as an image (the texture named by {ply.name})") from None
+
+
+@contextmanager
+def _quiet_trimesh() -> Iterator[None]:
+    logger = logging.getLogger("trimesh")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def load_object_set(

@@ -3,31 +3,93 @@
 One frame = one lit color + depth pass of the whole scene, then one cheap depth-only pass per labeled object alone
 (its amodal silhouette), skipped for objects whose bounding sphere lies outside the view frustum. A pixel is visible
 for object k when k's own depth is the nearest of all objects there and matches the scene depth (nothing else, e.g. a
-distractor, is in front). pyrender's 4x MSAA is switched off (see `_SingleSampleRenderer`): it doubles the CPU cost
-under llvmpipe, and anti-aliased edges would blur mask boundaries.
+distractor, is in front). pyrender's 4x MSAA is switched off (see `_LabelRenderer`): it doubles the CPU cost under
+llvmpipe, and its resolved depth would not be the pixel-centre depth the labels compare.
+
+Image formation (`RenderConfig`) touches only the color image, never a label: spot lights cast shadows from shadow
+maps that are rendered once per scene (lights and objects are static in a sequence), the shader tone-maps linear
+radiance with a filmic curve instead of clipping it at 1, and silhouette edges are smoothed by a depth-edge filter
+(or by 2x supersampling).
 
 The OpenCV -> OpenGL camera conversion lives only in `_opengl_camera` (pose) and `_set_intrinsics` (intrinsics).
 """
 
 from __future__ import annotations
 
+import ctypes.util
 import functools
 import os
+import shutil
+import signal
+import subprocess
 import sys
+import tempfile
+import weakref
 from dataclasses import dataclass
+from pathlib import Path
 from types import MethodType, ModuleType
+from typing import Literal
 
+import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from datagen.objects import ObjectSet
-from datagen.scene import Scene, Surface
+from datagen.scene import Light, Scene, Surface
 
-BACKENDS: dict[str, str] = {"egl": "libegl1 libegl-mesa0", "osmesa": "libosmesa6"}  # backend -> Debian packages
+# backend -> (shared library name for ctypes.util.find_library, the Debian package that installs it)
+BACKENDS: dict[str, tuple[tuple[str, str], ...]] = {
+    "egl": (("EGL", "libegl1"), ("EGL_mesa", "libegl-mesa0")),
+    "osmesa": (("OSMesa", "libosmesa6"),),
+}
+PROBE_TIMEOUT_S = 120.0  # a child process that starts the backend once; a broken driver may crash it
+# Starts the backend in a child process and draws one empty frame: a driver that segfaults kills only the child.
+_PROBE_SCRIPT = """
+import os, sys
+os.environ["PYOPENGL_PLATFORM"] = sys.argv[1]
+import numpy as np, pyrender
+renderer = pyrender.OffscreenRenderer(8, 8)
+scene = pyrender.Scene()
+scene.add(pyrender.PerspectiveCamera(yfov=1.0))
+renderer.render(scene)
+renderer.delete()
+"""
 ZNEAR, ZFAR = 0.05, 20.0  # metres; the room is at most a few metres across
 VISIBLE_DEPTH_TOLERANCE = 1e-4  # metres; the per-object pass rasterizes the very same depth as the scene pass
 OSMESA_RECREATE_EVERY = 8  # frames; OSMesa leaks ~30-50 MB per color frame until its context is destroyed
 # OpenCV camera axes (x right, y down, z forward) -> OpenGL camera axes (x right, y up, looking down -z).
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+# Narkowicz's fit of the ACES filmic curve on linear radiance: a toe, a linear middle and a soft shoulder that reaches
+# white at about 7x the radiance that plain clipping maps to white. pyrender's own gamma (1/2.2) follows it.
+_FILMIC_SHADER_LINE = (
+    "    color.xyz = clamp((color.xyz * (2.51 * color.xyz + 0.03)) / "
+    "(color.xyz * (2.43 * color.xyz + 0.59) + 0.14), 0.0, 1.0);\n"
+)
+_PYRENDER_OUTPUT_LINE = "    frag_color = clamp(vec4(pow(color.xyz, vec3(1.0/2.2)), color.a * base_color.a), 0.0, 1.0);"
+# pyrender filters each shadow lookup with 3 x 3 bilinear lookups (36 depth fetches per light per pixel): 3x the cost
+# of the whole lit pass under llvmpipe. One bilinear lookup (4 fetches) keeps the edge soft at a fraction of it.
+_PYRENDER_SHADOW_LOOKUP = "float shadow = PCF(shadow_map, textureSize(shadow_map, 0), light_coords.xy, compare);"
+_CHEAP_SHADOW_LOOKUP = (
+    "float shadow = texture2DShadowLerp(shadow_map, textureSize(shadow_map, 0), light_coords.xy, compare);"
+)
+SHADOW_MAP_SIZE = 1024  # texels per side (pyrender's 2048 costs 4x the pass for ~2 mm texels on the table instead of 4)
+EDGE_DEPTH_STEP = 0.02  # relative depth jump between neighbouring pixels that marks a silhouette edge
+
+
+class RenderConfig(BaseModel):
+    """How the color image is formed (labels never depend on it)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    shadows: bool = Field(True, description="spot lights cast shadows (shadow maps, rendered once per scene)")
+    tone_mapping: Literal["filmic", "clip"] = Field(
+        "filmic", description="filmic: ACES curve on linear radiance; clip: pyrender's plain clipping at 1"
+    )
+    antialias: Literal["edge", "ssaa2", "none"] = Field(
+        "edge", description="edge: blur across depth edges; ssaa2: render 2x and area-downsample; none"
+    )
 
 
 class RenderBackendError(RuntimeError):
@@ -61,8 +123,36 @@ def _import_pyrender(backend: str) -> ModuleType:
     return pyrender
 
 
-def _backend_hint(backend: str, err: BaseException) -> str:
-    return f"cannot start the {backend} render backend ({type(err).__name__}: {err}); install {BACKENDS[backend]}"
+def _backend_hint(backend: str, err: BaseException | str) -> str:
+    """What failed, and the Debian packages of the backend's libraries that are not installed (if any)."""
+    what = err if isinstance(err, str) else f"{type(err).__name__}: {err}"
+    missing = [package for library, package in BACKENDS[backend] if ctypes.util.find_library(library) is None]
+    if missing:
+        return f"cannot start the {backend} render backend ({what}); install {' '.join(missing)}"
+    libraries = ", ".join(f"lib{library}" for library, _ in BACKENDS[backend])
+    return (
+        f"cannot start the {backend} render backend ({what}); its libraries ({libraries}) are installed, so the "
+        f"driver itself fails: try the other backend (--backend {'osmesa' if backend == 'egl' else 'egl'})"
+    )
+
+
+@functools.cache
+def probe_backend(backend: str) -> None:
+    """Start `backend` once in a child process (once per process): a driver that crashes is one clear error here."""
+    try:
+        result = subprocess.run(
+            [sys.executable, "-c", _PROBE_SCRIPT, backend], capture_output=True, text=True, timeout=PROBE_TIMEOUT_S
+        )
+    except subprocess.TimeoutExpired:
+        raise RenderBackendError(_backend_hint(backend, f"a probe did not finish in {PROBE_TIMEOUT_S:.0f} s")) from None
+    if result.returncode < 0:
+        name = signal.Signals(-result.returncode).name
+        raise RenderBackendError(
+            _backend_hint(backend, f"a probe process crashed with signal {-result.returncode}, {name}")
+        )
+    if result.returncode != 0:
+        lines = result.stderr.strip().splitlines() or [f"exit code {result.returncode}"]
+        raise RenderBackendError(_backend_hint(backend, f"a probe failed: {lines[-1]}"))
 
 
 def _destroy_egl_context(platform: object) -> None:
@@ -92,11 +182,15 @@ def _ordered_scene_class(pyrender: ModuleType) -> type:
 
 
 @functools.cache
-def _single_sample_renderer_class(pyrender: ModuleType) -> type:
-    """pyrender's Renderer with its 4x multisampled framebuffer made single-sampled."""
+def _label_renderer_class(pyrender: ModuleType) -> type:
+    """pyrender's Renderer, single-sampled and rendering each scene's shadow maps once."""
     from OpenGL.GL import GL_DEPTH_COMPONENT24, GL_RENDERBUFFER, GL_RGBA, glBindRenderbuffer, glRenderbufferStorage
 
-    class _SingleSampleRenderer(pyrender.renderer.Renderer):
+    flags_enum = pyrender.RenderFlags
+
+    class _LabelRenderer(pyrender.renderer.Renderer):
+        _shadowed_scene = None  # the pyrender scene whose shadow maps the lights' textures hold
+
         # pyrender draws into `_main_fb_ms` (4x MSAA renderbuffers) and blits it into `_main_fb`. Re-allocating the
         # multisampled renderbuffers as ordinary ones right after pyrender creates them keeps its whole code path
         # (draw, blit, read-back) but makes the draw single-sampled, and the blit a plain copy.
@@ -109,17 +203,76 @@ def _single_sample_renderer_class(pyrender: ModuleType) -> type:
                     glBindRenderbuffer(GL_RENDERBUFFER, buffer)
                     glRenderbufferStorage(GL_RENDERBUFFER, storage, *size)
 
-    return _SingleSampleRenderer
+        # pyrender renders every light's shadow map on every call. The lights and meshes of a sequence never move
+        # (`Renderer.set_scene` builds a new pyrender scene for the next one), so one pass per light and scene does.
+        def render(self, scene: object, flags: int, seg_node_map: dict | None = None) -> object:
+            self._update_context(scene, flags)
+            lit = not flags & (flags_enum.DEPTH_ONLY | flags_enum.SEG)
+            if lit and flags & flags_enum.SHADOWS_SPOT and self._shadowed_scene is not scene:
+                for node in scene.light_nodes:
+                    if isinstance(node.light, pyrender.SpotLight):
+                        self._shadow_mapping_pass(scene, node, flags)
+                self._shadowed_scene = scene
+            result = self._forward_pass(scene, flags, seg_node_map=seg_node_map)
+            self._latest_znear = scene.main_camera_node.camera.znear
+            self._latest_zfar = scene.main_camera_node.camera.zfar
+            return result
+
+    return _LabelRenderer
+
+
+def _shader_dir(pyrender: ModuleType, config: RenderConfig) -> Path:
+    """pyrender's shaders copied with a cheaper shadow lookup and, for 'filmic', the tone curve; caller deletes it."""
+    source = Path(pyrender.__file__).parent / "shaders"
+    text = (source / "mesh.frag").read_text()
+    replacements = [(_PYRENDER_SHADOW_LOOKUP, _CHEAP_SHADOW_LOOKUP)]
+    if config.tone_mapping == "filmic":
+        replacements.append((_PYRENDER_OUTPUT_LINE, _FILMIC_SHADER_LINE + _PYRENDER_OUTPUT_LINE))
+    for old, new in replacements:
+        if text.count(old) != 1:
+            raise RenderBackendError(
+                f"{source / 'mesh.frag'} is not the shader this renderer patches (pyrender changed)"
+            )
+        text = text.replace(old, new)
+    target = Path(tempfile.mkdtemp(prefix="datagen-shaders-"))
+    shutil.copytree(source, target, dirs_exist_ok=True)
+    (target / "mesh.frag").write_text(text)
+    return target
+
+
+def edge_antialias(color: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Blend a 3 x 3 blur into the pixels next to a depth edge (a silhouette), leaving every other pixel as it was."""
+    step = EDGE_DEPTH_STEP * np.maximum(depth, 1e-6)
+    edge = np.zeros(depth.shape, bool)
+    jump_x = np.abs(np.diff(depth, axis=1)) > step[:, 1:]
+    jump_y = np.abs(np.diff(depth, axis=0)) > step[1:, :]
+    edge[:, 1:] |= jump_x
+    edge[:, :-1] |= jump_x
+    edge[1:, :] |= jump_y
+    edge[:-1, :] |= jump_y
+    blurred = cv2.GaussianBlur(color, (3, 3), 0.8)
+    return np.where(edge[..., None], blurred, color)
 
 
 class Renderer:
     """Renders the frames of one sequence at a time: `set_scene(scene)` once, then `render(pose, K)` per frame."""
 
-    def __init__(self, width: int, height: int, backend: str = "egl") -> None:
+    def __init__(self, width: int, height: int, backend: str = "egl", config: RenderConfig | None = None) -> None:
         if width <= 0 or height <= 0:
             raise ValueError(f"image size must be positive, got {width}x{height}")
         self.width, self.height, self.backend = int(width), int(height), backend
+        self.config = RenderConfig() if config is None else config
+        if self.config.antialias == "ssaa2" and backend != "egl":
+            raise RenderBackendError(
+                "antialias 'ssaa2' needs the egl backend (OSMesa renders into a fixed-size window)"
+            )
         self._pyrender = _import_pyrender(backend)
+        if backend == "osmesa":
+            probe_backend(backend)  # a broken OSMesa driver segfaults (exit 139, no message) in the first render
+        self._shader_dir = _shader_dir(self._pyrender, self.config)
+        self._remove_shader_dir = weakref.finalize(self, shutil.rmtree, self._shader_dir, True)
+        flags = self._pyrender.RenderFlags
+        self._color_flags = flags.SHADOWS_SPOT if self.config.shadows else flags.NONE
         self._offscreen = None
         self._frames_since_create = 0
         self._pr_scene = None
@@ -138,12 +291,14 @@ class Renderer:
             self._offscreen = self._pyrender.OffscreenRenderer(self.width, self.height)
         except Exception as err:  # EGL/OSMesa failures surface as many exception types
             raise RenderBackendError(_backend_hint(self.backend, err)) from None
+        platform = self._offscreen._platform
+        # Swap in our renderer before anything is drawn (pyrender allocates GL objects lazily).
+        platform.make_current()
+        renderer = _label_renderer_class(self._pyrender)(self.width, self.height)
+        renderer._program_cache = self._pyrender.shader_program.ShaderProgramCache(shader_dir=str(self._shader_dir))
+        self._offscreen._renderer = renderer
+        platform.make_uncurrent()
         if self.backend == "egl":
-            platform = self._offscreen._platform
-            # Swap in the single-sample renderer before anything is drawn (pyrender allocates GL objects lazily).
-            platform.make_current()
-            self._offscreen._renderer = _single_sample_renderer_class(self._pyrender)(self.width, self.height)
-            platform.make_uncurrent()
             # pyrender's EGL delete_context also calls eglTerminate on the display, which is shared by every context
             # of the process: closing one Renderer would break all others. Destroy only this renderer's context.
             platform.delete_context = MethodType(_destroy_egl_context, platform)
@@ -159,6 +314,7 @@ class Renderer:
         self._delete_context()
         self._pr_scene = None
         self._mesh_cache.clear()
+        self._remove_shader_dir()
 
     def __enter__(self) -> Renderer:
         return self
@@ -171,7 +327,7 @@ class Renderer:
     def set_scene(self, scene: Scene) -> None:
         """Build the pyrender scene for one sequence (meshes come from `scene.object_set`)."""
         pr = self._pyrender
-        ambient = np.full(3, scene.ambient)
+        ambient = np.full(3, scene.ambient * scene.exposure)
         pr_scene = _ordered_scene_class(pr)(bg_color=np.zeros(4), ambient_light=ambient)
         hulls = [scene.object_set.by_id(p.obj_id).mesh.convex_hull.vertices for p in scene.objects]
         # Bounding spheres about each object's origin (its box centre), for the per-frame frustum test.
@@ -194,12 +350,20 @@ class Renderer:
             mesh = self._surface_mesh(surface, textures[id(surface.texture)])
             pr_scene.add(mesh, name=f"c{k:03d}", pose=surface.world_from_surface)
         for k, light in enumerate(scene.lights):
-            pose = np.eye(4)
-            pose[:3, 3] = light.position
-            pr_scene.add(pr.PointLight(color=light.color, intensity=light.intensity), name=f"d{k:03d}", pose=pose)
+            pr_scene.add(self._light(light, scene.exposure), name=f"d{k:03d}", pose=_light_pose(light))
         self._camera_node = pr_scene.add(pr.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=ZNEAR, zfar=ZFAR))
         pr_scene.main_camera_node = self._camera_node
         self._pr_scene = pr_scene
+
+    def _light(self, light: Light, exposure: float) -> object:
+        pr, intensity = self._pyrender, light.intensity * exposure
+        if light.cone_deg <= 0:
+            return pr.PointLight(color=light.color, intensity=intensity)
+        outer = np.radians(light.cone_deg)
+        spot = pr.SpotLight(color=light.color, intensity=intensity, innerConeAngle=0.6 * outer, outerConeAngle=outer)
+        if self.config.shadows:
+            spot._generate_shadow_texture(size=SHADOW_MAP_SIZE)  # pyrender would allocate its default size
+        return spot
 
     def _object_mesh(self, objects: ObjectSet, obj_id: int) -> object:
         mesh = objects.by_id(obj_id).mesh
@@ -240,11 +404,34 @@ class Renderer:
         if self.backend == "osmesa" and self._frames_since_create >= OSMESA_RECREATE_EVERY:
             self._delete_context()
             self._create_context()
-        _set_intrinsics(self._camera_node.camera, K)
         self._pr_scene.set_pose(self._camera_node, _opengl_camera(world_from_cam))
-        color, depth = self._offscreen.render(self._pr_scene)
+        if self.config.antialias == "ssaa2":
+            color, depth = self._supersampled(K)
+        else:
+            _set_intrinsics(self._camera_node.camera, K)
+            color, depth = self._offscreen.render(self._pr_scene, flags=self._color_flags)
+            color, depth = np.ascontiguousarray(color[..., :3]), np.asarray(depth, np.float32)
+            if self.config.antialias == "edge":
+                color = edge_antialias(color, depth)
         self._frames_since_create += 1
-        return np.ascontiguousarray(color[..., :3]), np.asarray(depth, np.float32)
+        return color, depth
+
+    def _supersampled(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+        """Color rendered at 2x and area-averaged; depth from a 1x depth pass (the pixel-centre depth labels need)."""
+        offscreen = self._offscreen
+        # Pixel i (centre i, OpenCV) covers [i - 0.5, i + 0.5]: the 2x pixels 2i and 2i + 1, centred on 2i + 0.5.
+        K2 = np.asarray(K, np.float64) * [[2.0], [2.0], [1.0]]  # noqa: N806
+        K2[:2, 2] += 0.5
+        _set_intrinsics(self._camera_node.camera, K2)
+        offscreen.viewport_width, offscreen.viewport_height = 2 * self.width, 2 * self.height
+        try:
+            color, _ = offscreen.render(self._pr_scene, flags=self._color_flags)
+        finally:
+            offscreen.viewport_width, offscreen.viewport_height = self.width, self.height
+        color = cv2.resize(color[..., :3], (self.width, self.height), interpolation=cv2.INTER_AREA)
+        _set_intrinsics(self._camera_node.camera, K)
+        depth = offscreen.render(self._pr_scene, flags=self._pyrender.RenderFlags.DEPTH_ONLY)
+        return np.ascontiguousarray(color), np.asarray(depth, np.float32)
 
     def _objects_in_view(self, world_from_cam: np.ndarray, K: np.ndarray) -> list[int]:  # noqa: N803
         """Indices of the objects whose bounding sphere meets the view frustum (the others cover no pixel)."""
@@ -298,6 +485,20 @@ def _frustum_normals(K: np.ndarray, width: int, height: int) -> np.ndarray:  # n
     )
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     return np.vstack([normals, [0.0, 0.0, 1.0]])
+
+
+def _light_pose(light: Light) -> np.ndarray:
+    """A light's world pose; a spot light shines along its local -z, so -z points at its target."""
+    pose = np.eye(4)
+    pose[:3, 3] = light.position
+    if light.target is not None:
+        z = np.asarray(light.position, np.float64) - light.target
+        z /= np.linalg.norm(z)
+        helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
+        x = np.cross(helper, z)
+        x /= np.linalg.norm(x)
+        pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return pose
 
 
 def _opengl_camera(world_from_cam: np.ndarray) -> np.ndarray:

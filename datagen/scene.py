@@ -8,9 +8,12 @@ Everything here is plain data (numpy arrays) so that `datagen.render` and `datag
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import cv2
 import numpy as np
 import trimesh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -32,6 +35,65 @@ class SceneConfigError(ValueError):
 
 Range = tuple[float, float]
 IntRange = tuple[int, int]
+TEXTURE_SUFFIXES = (".png", ".jpg", ".jpeg")
+MAX_IMAGE_TEXTURE_SIDE = 512  # pixels; a user's image is shrunk to this before mirror-tiling (GPU memory, upload time)
+
+
+class AppearanceConfig(BaseModel):
+    """How a scene looks beyond its geometry: shadow-casting lights, exposure, table / room textures."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    spot_lights: IntRange = Field((1, 2), description="how many of the scene's lights are shadow-casting spot lights")
+    spot_cone_deg: Range = Field((45.0, 65.0), description="outer half-angle of a spot light's cone (degrees)")
+    exposure: Range = Field((1.2, 4.0), description="multiplier of all light (log-uniform): the camera's exposure")
+    texture_saturation: Range = Field((0.0, 0.3), description="HSV saturation of the procedural textures' colours")
+    texture_dir: str | None = Field(
+        None, description="folder of images (png/jpg) for the table, floor and wall textures; None: procedural"
+    )
+
+    @field_validator("spot_lights", "spot_cone_deg", "exposure", "texture_saturation")
+    @classmethod
+    def _ordered(cls, value: tuple, info) -> tuple:  # noqa: ANN001
+        low, high = value
+        if low < 0 or low > high:
+            raise ValueError(f"{info.field_name} must be (low, high) with 0 <= low <= high, got {value}")
+        return value
+
+    @field_validator("spot_cone_deg")
+    @classmethod
+    def _cone_below_90(cls, value: Range) -> Range:
+        if value[0] <= 0 or value[1] >= 90.0:
+            raise ValueError(f"spot_cone_deg must lie in (0, 90) degrees, got {value}")
+        return value
+
+    @field_validator("exposure")
+    @classmethod
+    def _positive_exposure(cls, value: Range) -> Range:
+        if value[0] <= 0:
+            raise ValueError(f"exposure must be positive, got {value}")
+        return value
+
+    @field_validator("texture_dir", mode="before")
+    @classmethod
+    def _existing_texture_dir(cls, value: str | Path | None) -> str | None:
+        if value is None:
+            return None
+        path = Path(value).expanduser().resolve()
+        texture_files(str(path))  # fails now, with the folder named, rather than at the first scene
+        return str(path)
+
+
+@functools.cache
+def texture_files(texture_dir: str) -> tuple[Path, ...]:
+    """The image files of a texture folder, sorted by name (so every process draws the same file for a seed)."""
+    folder = Path(texture_dir)
+    if not folder.is_dir():
+        raise SceneConfigError(f"texture folder {folder} does not exist")
+    files = tuple(sorted(p for p in folder.iterdir() if p.suffix.lower() in TEXTURE_SUFFIXES and p.is_file()))
+    if not files:
+        raise SceneConfigError(f"texture folder {folder} holds no {'/'.join(TEXTURE_SUFFIXES)} images")
+    return files
 
 
 class SceneConfig(BaseModel):
@@ -56,6 +118,7 @@ class SceneConfig(BaseModel):
     light_distance: Range = (0.8, 1.6)  # metres from the look-at point
     light_color_jitter: float = Field(0.25, ge=0.0, le=1.0)  # each channel is 1 - U(0, jitter)
     ambient: Range = (0.15, 0.45)  # ambient light, grey level
+    appearance: AppearanceConfig = Field(default_factory=AppearanceConfig)
 
     @field_validator(
         "objects_per_scene",
@@ -136,15 +199,19 @@ class Surface:
     name: str
     size: np.ndarray  # (2,) metres along local x and y
     world_from_surface: np.ndarray  # (4, 4)
-    texture: np.ndarray  # (TEXTURE_SIZE, TEXTURE_SIZE, 3) uint8, tiled
+    texture: np.ndarray  # (h, w, 3) uint8, tileable, repeated every texture_tile metres
     texture_tile: float = 0.5  # metres covered by one copy of the texture
 
 
 @dataclass(frozen=True)
-class PointLight:
+class Light:
+    """A point light, or a spot light aimed at `target` (cone_deg > 0) whose shadow the renderer can cast."""
+
     position: np.ndarray  # (3,) world, metres
     color: np.ndarray  # (3,) in [0, 1]
-    intensity: float
+    intensity: float  # candela, before the scene's exposure
+    cone_deg: float = 0.0  # outer half-angle of a spot light's cone; 0 for a point light
+    target: np.ndarray | None = None  # (3,) world point a spot light is aimed at
 
 
 @dataclass(frozen=True)
@@ -154,11 +221,12 @@ class Scene:
     objects: tuple[PlacedObject, ...]
     distractors: tuple[Distractor, ...]
     surfaces: tuple[Surface, ...]
-    lights: tuple[PointLight, ...]
+    lights: tuple[Light, ...]
     ambient: float
     table_size: np.ndarray  # (2,) metres
     look_at: np.ndarray  # (3,) world point the camera aims at: the centre of the objects' bounding box
     object_set: ObjectSet = field(repr=False)  # the set the objects were drawn from: their meshes and keypoints
+    exposure: float = 1.0  # multiplies every light's intensity and the ambient term (the camera's exposure)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -336,15 +404,17 @@ def sample_scene(objects: ObjectSet, config: SceneConfig, rng: np.random.Generat
     table_size = rng.uniform(config.table_size[0], config.table_size[1], size=2)
     room_half = float(rng.uniform(*config.room_half_size))
     look_at = _objects_centre(objects, placed_objects)
+    appearance = config.appearance
     return Scene(
         objects=tuple(placed_objects),
         distractors=distractors,
-        surfaces=_table_surfaces(table_size, rng) + _room_surfaces(room_half, rng),
+        surfaces=_table_surfaces(table_size, appearance, rng) + _room_surfaces(room_half, appearance, rng),
         lights=_sample_lights(config, look_at, rng),
         ambient=float(rng.uniform(*config.ambient)),
         table_size=table_size,
         look_at=look_at,
         object_set=objects,
+        exposure=float(np.exp(rng.uniform(*np.log(appearance.exposure)))),
     )
 
 
@@ -388,13 +458,22 @@ def _objects_centre(objects: ObjectSet, placed: list[PlacedObject]) -> np.ndarra
     return (points.min(axis=0) + points.max(axis=0)) / 2
 
 
-def _sample_lights(config: SceneConfig, look_at: np.ndarray, rng: np.random.Generator) -> tuple[PointLight, ...]:
+def _sample_lights(config: SceneConfig, look_at: np.ndarray, rng: np.random.Generator) -> tuple[Light, ...]:
+    """The scene's lights; the first `appearance.spot_lights` of them are spot lights aimed at the look-at point."""
+    count = int(rng.integers(config.lights_per_scene[0], config.lights_per_scene[1] + 1))
+    spots = config.appearance.spot_lights
+    n_spots = int(rng.integers(min(spots[0], count), min(spots[1], count) + 1))
     lights = []
-    for _ in range(int(rng.integers(config.lights_per_scene[0], config.lights_per_scene[1] + 1))):
+    for k in range(count):
         direction = _spherical(rng.uniform(0.0, 2.0 * math.pi), rng.uniform(math.radians(25), math.radians(75)))
         position = look_at + rng.uniform(*config.light_distance) * direction
         color = 1.0 - rng.uniform(0.0, config.light_color_jitter, size=3)
-        lights.append(PointLight(position, color, float(rng.uniform(*config.light_intensity))))
+        intensity = float(rng.uniform(*config.light_intensity))
+        if k < n_spots:
+            cone = float(rng.uniform(*config.appearance.spot_cone_deg))
+            lights.append(Light(position, color, intensity, cone_deg=cone, target=np.array(look_at, np.float64)))
+        else:
+            lights.append(Light(position, color, intensity))
     return tuple(lights)
 
 
@@ -423,8 +502,8 @@ def _facing(normal: tuple[float, float, float]) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 
-def _table_surfaces(size: np.ndarray, rng: np.random.Generator) -> tuple[Surface, ...]:
-    texture, tile = random_texture(rng), float(rng.uniform(0.2, 0.8))
+def _table_surfaces(size: np.ndarray, appearance: AppearanceConfig, rng: np.random.Generator) -> tuple[Surface, ...]:
+    texture, tile = surface_texture(appearance, rng), float(rng.uniform(0.2, 0.8))
     sx, sy, h = float(size[0]), float(size[1]), FLOOR_BELOW_TABLE
     sides = [
         ("table_side_+x", (1, 0, 0), (sx / 2, 0, -h / 2), (sy, h)),
@@ -438,15 +517,15 @@ def _table_surfaces(size: np.ndarray, rng: np.random.Generator) -> tuple[Surface
     )
 
 
-def _room_surfaces(half: float, rng: np.random.Generator) -> tuple[Surface, ...]:
+def _room_surfaces(half: float, appearance: AppearanceConfig, rng: np.random.Generator) -> tuple[Surface, ...]:
     floor_z, ceiling_z = -FLOOR_BELOW_TABLE, ROOM_HEIGHT - FLOOR_BELOW_TABLE
     mid_z, height, side = (floor_z + ceiling_z) / 2, ROOM_HEIGHT, 2 * half
-    wall_texture, wall_tile = random_texture(rng), float(rng.uniform(0.3, 1.5))
+    wall_texture, wall_tile = surface_texture(appearance, rng), float(rng.uniform(0.3, 1.5))
     floor = Surface(
         "floor",
         np.array([side, side]),
         _surface_pose(np.eye(3), (0, 0, floor_z)),
-        random_texture(rng),
+        surface_texture(appearance, rng),
         float(rng.uniform(0.3, 1.2)),
     )
     ceiling = Surface(
@@ -468,22 +547,62 @@ def _room_surfaces(half: float, rng: np.random.Generator) -> tuple[Surface, ...]
     return (floor, ceiling) + walls
 
 
-def random_texture(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """A tileable procedural texture (size, size, 3) uint8: smooth noise, checker or stripes over a random palette."""
-    base, accent = rng.uniform(0.1, 0.9, size=3), rng.uniform(0.1, 0.9, size=3)
+def surface_texture(appearance: AppearanceConfig, rng: np.random.Generator) -> np.ndarray:
+    """A table / room texture: an image of `appearance.texture_dir` (mirror-tiled), else a procedural one."""
+    if appearance.texture_dir is None:
+        return random_texture(rng, saturation=appearance.texture_saturation)
+    files = texture_files(appearance.texture_dir)
+    return image_texture(files[int(rng.integers(len(files)))])
+
+
+def image_texture(path: Path) -> np.ndarray:
+    """An image file as a seamless tileable texture (h, w, 3) uint8 RGB: shrunk, then mirrored into a 2 x 2 block."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise SceneConfigError(f"texture image {path} cannot be read as an image")
+    scale = MAX_IMAGE_TEXTURE_SIDE / 2 / max(image.shape[:2])
+    if scale < 1.0:
+        size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    top = np.concatenate([image, image[:, ::-1]], axis=1)
+    return np.ascontiguousarray(np.concatenate([top, top[::-1]], axis=0))
+
+
+def random_texture(rng: np.random.Generator, size: int = TEXTURE_SIZE, saturation: Range = (0.0, 0.3)) -> np.ndarray:
+    """A tileable procedural texture (size, size, 3) uint8 in muted colours, like painted walls, wood or stone.
+
+    Two colours of one hue family (saturation in `saturation`, value 0.25-0.85, the second a little darker) are
+    mixed by smooth noise (plaster, stone), warped stripes (wood grain) or a low-contrast checker (tiles), plus grain.
+    """
+    hue = rng.uniform(0.0, 1.0)
+    sat = rng.uniform(*saturation)
+    value = rng.uniform(0.25, 0.85)
+    base = _hsv_to_rgb(hue, sat, value)
+    accent = _hsv_to_rgb(
+        (hue + rng.uniform(-0.05, 0.05)) % 1.0, sat * rng.uniform(0.6, 1.2), value * rng.uniform(0.55, 0.9)
+    )
     kind = int(rng.integers(3))
     u, v = np.meshgrid(np.arange(size) / size, np.arange(size) / size, indexing="xy")
     if kind == 0:
         pattern = _smooth_noise(rng, size)
     elif kind == 1:
-        cells = int(rng.choice([2, 4, 8]))
-        pattern = ((np.floor(u * cells) + np.floor(v * cells)) % 2).astype(np.float64)
+        periods = int(rng.choice([3, 5, 8, 12]))
+        warp = 0.15 * _smooth_noise(rng, size)  # periodic, so the grain still tiles
+        along = u if rng.random() < 0.5 else v
+        pattern = (0.5 + 0.5 * np.sin(2 * math.pi * (periods * along + warp))) ** 2
     else:
-        periods = int(rng.choice([2, 4, 8, 16]))
-        pattern = 0.5 + 0.5 * np.sin(2 * math.pi * periods * (u if rng.random() < 0.5 else v))
-    grain = 0.08 * rng.standard_normal((size, size))  # a little texture so no surface is perfectly flat in colour
+        cells = int(rng.choice([2, 4, 8]))
+        pattern = 0.35 * ((np.floor(u * cells) + np.floor(v * cells)) % 2)
+    grain = 0.04 * rng.standard_normal((size, size))  # a little texture so no surface is perfectly flat in colour
     image = base + (accent - base) * pattern[..., None] + grain[..., None]
     return (np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)
+
+
+def _hsv_to_rgb(hue: float, saturation: float, value: float) -> np.ndarray:
+    """(3,) RGB in [0, 1] of an HSV colour (hue in turns)."""
+    hsv = np.array([[[hue * 180.0, np.clip(saturation, 0, 1) * 255.0, np.clip(value, 0, 1) * 255.0]]], np.float32)
+    return cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0].astype(np.float64) / 255.0
 
 
 def _smooth_noise(rng: np.random.Generator, size: int) -> np.ndarray:

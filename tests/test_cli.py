@@ -252,3 +252,11 @@ def test_reading_commands_reject_a_missing_dataset(command: str, tmp_path: Path)
     extra = ["--out", str(tmp_path / "sheet.png")] if command == "preview" else []
     assert_one_line_error(datagen(command, tmp_path / "nothing", *extra))
     assert not (tmp_path / "sheet.png").exists()
+
+
+def test_a_negative_shard_range_is_read_as_a_range(tmp_path: Path):
+    """Was: argparse took `-1:2` for a flag ("expected one argument")."""
+    result = datagen("generate", tmp_path / "out", *SMALL, "--shard-range", "-1:2")
+    assert_one_line_error(result)
+    assert "shard range -1:2 must be START:STOP with 0 <= START < STOP" in result.stderr
+    assert not (tmp_path / "out").exists()

@@ -92,3 +92,14 @@ def test_field_help_shows_defaults_but_not_none_or_false():
     assert field_help(_Inner, "lr") == "learning rate (default 0.0001)"
     assert field_help(_Outer, "name") == "run name"
     assert field_help(_Outer, "flag") == "a switch"
+
+
+def test_values_starting_with_a_dash_and_a_digit_are_values_not_flags():
+    parser = OneLineParser(prog="tool")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run")
+    run.add_argument("--range")
+    run.add_argument("--offset", type=float)
+    run.add_argument("-v", action="store_true")
+    args = parser.parse_args(["run", "--range", "-1:2", "--offset", "-.5", "-v"])
+    assert (args.range, args.offset, args.v) == ("-1:2", -0.5, True)

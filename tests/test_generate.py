@@ -179,3 +179,35 @@ def test_scenes_without_objects_give_frames_without_labels(tmp_path: Path):
     reader = DatasetReader(tmp_path)
     assert len(reader) > 0 and all(len(reader.labels(i)[3]) == 0 for i in range(len(reader)))
     assert verify_dataset(tmp_path, progress=False) == []
+
+
+def test_a_non_empty_directory_that_is_not_a_dataset_is_refused(tmp_path: Path):
+    (tmp_path / "notes.txt").write_text("my thesis")
+    with pytest.raises(DatasetError, match="not empty and not a dataset.*notes.txt"):
+        generate_dataset(tiny_config(), tmp_path, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_resume_refuses_changed_model_files(ycbv_models_dir: Path, tmp_path: Path):
+    """The manifest records the sha256 of every PLY and texture; a texture changed between runs is named."""
+    import shutil
+
+    import cv2
+
+    models = tmp_path / "models"
+    models.mkdir()
+    info = json.loads((ycbv_models_dir / "models_info.json").read_text())
+    (models / "models_info.json").write_text(json.dumps({"2": info["2"]}))
+    for name in ("obj_000002.ply", "obj_000002.png"):
+        shutil.copyfile(ycbv_models_dir / name, models / name)
+    config = tiny_config(objects=str(models), obj_ids=[2], num_sequences=2, sequences_per_shard=1,
+                         frames_per_sequence=1, camera=Camera().scaled(64, 48))  # fmt: skip
+    root = tmp_path / "data"
+    generate_dataset(config, root, shard_range=range(0, 1), progress=False)
+    stored = json.loads((root / MANIFEST_NAME).read_text())["config"]["model_files"]
+    assert sorted(stored) == ["obj_000002.ply", "obj_000002.png"] and all(len(v) == 64 for v in stored.values())
+    texture = cv2.imread(str(models / "obj_000002.png"))
+    cv2.imwrite(str(models / "obj_000002.png"), 255 - texture)  # still a valid texture, another one
+    with pytest.raises(DatasetError, match=r"model file .*obj_000002\.png changed since dataset"):
+        generate_dataset(config, root, progress=False)
+    assert len(manifest_shards(root)) == 1

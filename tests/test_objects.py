@@ -186,3 +186,61 @@ def test_object_meta_array_form_round_trips_and_checks_shapes(ycbv_models_dir):
     assert unsorted.shape_problems() == ["obj_ids [5, 3] must be a non-empty ascending list"]
     with pytest.raises(ObjectSetError, match=r"lacks the arrays \['model_points'\]"):
         ObjectSetMeta.from_arrays({k: v for k, v in arrays.items() if k != "model_points"}, meta.names, {})
+
+
+def _one_object_models_dir(ycbv_models_dir, tmp_path, entry_update=None, drop=()):
+    """A models directory holding YCB-V object 2 (its PLY and texture copied) with an editable models_info entry."""
+    import shutil
+
+    models = tmp_path / "models"
+    models.mkdir()
+    entry = json.loads((ycbv_models_dir / "models_info.json").read_text())["2"]
+    entry.update(entry_update or {})
+    for key in drop:
+        del entry[key]
+    (models / "models_info.json").write_text(json.dumps({"2": entry}))
+    for name in ("obj_000002.ply", "obj_000002.png"):
+        shutil.copyfile(ycbv_models_dir / name, models / name)
+    return models
+
+
+@pytest.mark.parametrize("damage", ["missing", "corrupt", "truncated"])
+def test_a_bad_texture_is_one_error_naming_the_file(ycbv_models_dir, tmp_path, damage, capfd):
+    """Was: trimesh logged a traceback, the object rendered untextured (near black), the run went on."""
+    models = _one_object_models_dir(ycbv_models_dir, tmp_path)
+    texture = models / "obj_000002.png"
+    if damage == "missing":
+        texture.unlink()
+    elif damage == "corrupt":
+        texture.write_bytes(b"not a png at all")
+    else:
+        texture.write_bytes(texture.read_bytes()[:5000])
+    with pytest.raises(ObjectSetError, match=r"obj_000002\.png (is missing|cannot be read as an image)") as info:
+        load_bop_models(models)
+    assert "\n" not in str(info.value) and str(texture) in str(info.value)
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_model_files_are_the_plys_and_their_textures(ycbv_models_dir):
+    from datagen.objects import model_files
+
+    names = [p.name for p in model_files(ycbv_models_dir, [5, 2])]
+    assert names == ["obj_000002.ply", "obj_000002.png", "obj_000005.ply", "obj_000005.png"]
+
+
+@pytest.mark.parametrize(
+    ("update", "drop", "message"),
+    [
+        ({}, ("diameter",), "diameter missing"),
+        ({}, ("size_x", "min_z"), "min_z, size_x missing"),
+        ({"diameter": "172.06"}, (), "diameter must be a number"),
+        ({"size_y": None}, (), "size_y must be a number"),
+        ({"diameter": -1.0}, (), "must be positive"),
+    ],
+)
+def test_models_info_geometry_is_required_and_numeric(ycbv_models_dir, tmp_path, update, drop, message):
+    """Was: a missing diameter or box was derived from the mesh; a string diameter named neither file nor object."""
+    models = _one_object_models_dir(ycbv_models_dir, tmp_path, update, drop)
+    with pytest.raises(ObjectSetError, match=message) as info:
+        load_bop_models(models)
+    assert f"{models / 'models_info.json'} object 2" in str(info.value)

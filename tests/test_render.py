@@ -1,6 +1,7 @@
 """The renderer against independent geometry: re-projecting the real YCB-V meshes must reproduce its masks."""
 
 import ctypes.util
+import dataclasses
 import subprocess
 import sys
 import textwrap
@@ -8,16 +9,19 @@ import textwrap
 import cv2
 import numpy as np
 import pytest
+from conftest import SHARED_YCBV
 
 from datagen.format.camera import Camera
+from datagen.format.codecs import clipped_fraction
 from datagen.format.geometry import project_points
 from datagen.format.objects import box_corners
 from datagen.labels import compute_labels
 from datagen.objects import load_bop_models
-from datagen.render import RenderBackendError, Renderer
-from datagen.scene import SceneConfig, camera_trajectory, sample_scene
+from datagen.render import RenderBackendError, RenderConfig, Renderer
+from datagen.scene import AppearanceConfig, SceneConfig, camera_trajectory, sample_scene
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
+SHARED_FRAME = SHARED_YCBV / "test_sample" / "000048" / "rgb" / "000001.png"
 
 
 @pytest.fixture(scope="module")
@@ -184,3 +188,146 @@ def test_objects_outside_the_view_are_skipped_without_losing_pixels(objects, ren
     away = pose.copy()
     away[:3, :3] = away[:3, :3] @ cv2.Rodrigues(np.array([0.0, np.pi, 0.0]))[0]
     assert renderer._objects_in_view(away, K) == []
+
+
+# -- image formation: every feature changes the color image only, never a label ------------------------------------
+
+SMALL = Camera().scaled(160, 120)
+
+
+@pytest.fixture(scope="module")
+def lit_scene(objects):
+    """Four objects lit by one shadow-casting spot light, and a camera pose from its trajectory."""
+    config = SceneConfig(objects_per_scene=(4, 4), distractors_per_scene=(0, 0), lights_per_scene=(1, 1),
+                         appearance=AppearanceConfig(spot_lights=(1, 1)))  # fmt: skip
+    rng = np.random.default_rng(3)
+    scene = sample_scene(objects, config, rng)
+    assert scene.lights[0].cone_deg > 0
+    return scene, camera_trajectory(scene, config, 3, rng)[1]
+
+
+def render_small(scene, pose, **config):
+    with Renderer(SMALL.width, SMALL.height, config=RenderConfig(**config)) as renderer:
+        renderer.set_scene(scene)
+        return renderer.render(pose, SMALL.K)
+
+
+@pytest.fixture(scope="module")
+def plain(lit_scene):
+    """No shadows, plain clipping, no anti-aliasing: the image of every feature switched off."""
+    return render_small(*lit_scene, shadows=False, tone_mapping="clip", antialias="none")
+
+
+def assert_same_labels(a, b):
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.visible_mask, b.visible_mask)
+    np.testing.assert_array_equal(a.amodal_masks, b.amodal_masks)
+
+
+def test_spot_lights_cast_shadows(lit_scene, plain):
+    shadowed = render_small(*lit_scene, tone_mapping="clip", antialias="none")
+    assert_same_labels(shadowed, plain)
+    darker = plain.color.astype(int) - shadowed.color.astype(int)
+    assert darker.min() >= -1  # a shadow only takes light away
+    shadow = darker.max(axis=-1) > 20
+    assert 0.01 < shadow.mean() < 0.6
+    assert (plain.visible_mask[shadow] == -1).mean() > 0.5  # mostly on the table, behind the objects
+
+
+def test_shadow_maps_are_rendered_once_per_scene(lit_scene, monkeypatch):
+    scene, pose = lit_scene
+    with Renderer(SMALL.width, SMALL.height) as renderer:
+        passes = []
+        original = type(renderer._offscreen._renderer)._shadow_mapping_pass
+        monkeypatch.setattr(type(renderer._offscreen._renderer), "_shadow_mapping_pass",
+                            lambda self, *args: (passes.append(1), original(self, *args)))  # fmt: skip
+        renderer.set_scene(scene)
+        first = renderer.render_color(pose, SMALL.K)[0]
+        renderer.render(pose, SMALL.K)
+        assert len(passes) == 1
+        renderer.set_scene(scene)
+        np.testing.assert_array_equal(renderer.render_color(pose, SMALL.K)[0], first)
+        assert len(passes) == 2
+
+
+def test_filmic_tone_mapping_rolls_off_instead_of_clipping(lit_scene, plain):
+    scene, pose = lit_scene
+    bright = dataclasses.replace(scene, exposure=4.0)
+    clipped = render_small(bright, pose, shadows=False, tone_mapping="clip", antialias="none")
+    filmic = render_small(bright, pose, shadows=False, antialias="none")
+    assert_same_labels(filmic, plain)
+    assert clipped_fraction(filmic.color) < 0.5 * clipped_fraction(clipped.color)
+    assert clipped_fraction(clipped.color) > 0.2
+
+
+def test_edge_antialiasing_touches_only_silhouette_edges(lit_scene, plain):
+    smoothed = render_small(*lit_scene, shadows=False, tone_mapping="clip", antialias="edge")
+    assert_same_labels(smoothed, plain)
+    changed = (smoothed.color != plain.color).any(axis=-1)
+    near_edge = cv2.dilate((cv2.Laplacian(plain.depth, cv2.CV_32F) != 0).astype(np.uint8), np.ones((5, 5)))
+    assert changed.any() and not (changed & ~near_edge.astype(bool)).any()
+    for k in range(len(lit_scene[0].objects)):  # every silhouette gets a blended border
+        border = cv2.morphologyEx(plain.amodal_masks[k].astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3)))
+        if border.any():
+            assert changed[border.astype(bool)].mean() > 0.5
+
+
+def test_supersampling_keeps_the_labels_of_the_1x_pass(lit_scene, plain):
+    supersampled = render_small(*lit_scene, shadows=False, tone_mapping="clip", antialias="ssaa2")
+    assert_same_labels(supersampled, plain)
+    difference = np.abs(supersampled.color.astype(int) - plain.color.astype(int))
+    assert 0 < difference.mean() < 8  # the same picture, smoother
+
+
+def test_textures_from_an_image_folder(objects, tmp_path):
+    cv2.imwrite(str(tmp_path / "green.png"), np.full((40, 60, 3), (40, 190, 40), np.uint8))  # BGR
+    config = SceneConfig(objects_per_scene=(1, 1), distractors_per_scene=(0, 0),
+                         appearance=AppearanceConfig(texture_dir=str(tmp_path)))  # fmt: skip
+    rng = np.random.default_rng(0)
+    scene = sample_scene(objects, config, rng)
+    output = render_small(scene, camera_trajectory(scene, config, 1, rng)[0])
+    background = output.color[output.visible_mask == -1].astype(int)
+    assert (background[:, 1] > background[:, [0, 2]].max(axis=1)).mean() > 0.95
+
+
+def test_clipped_fraction_of_the_real_frame():
+    image = cv2.imread(str(SHARED_FRAME))
+    if image is None:
+        pytest.skip(f"{SHARED_FRAME} not found")
+    assert clipped_fraction(image[..., ::-1]) == pytest.approx(0.2436, abs=1e-3)  # the window is blown out
+    assert clipped_fraction(np.full((4, 4, 3), 254, np.uint8)) == 0.0
+
+
+def test_backend_hint_names_only_missing_libraries(monkeypatch):
+    """Was: 'install libegl1 libegl-mesa0' whatever was installed."""
+    import datagen.render as render
+
+    installed = {"EGL": "libEGL.so.1", "EGL_mesa": "libEGL_mesa.so.0", "OSMesa": "libOSMesa.so.8"}
+    monkeypatch.setattr(render.ctypes.util, "find_library", lambda name: installed.get(name))
+    hint = render._backend_hint("egl", RuntimeError("eglInitialize failed"))
+    assert "install" not in hint and "are installed" in hint and "eglInitialize failed" in hint
+    del installed["EGL_mesa"]
+    hint = render._backend_hint("egl", RuntimeError("no display"))
+    assert hint.endswith("install libegl-mesa0")
+
+
+def test_a_crashing_backend_probe_is_one_clear_error(monkeypatch):
+    """A broken OSMesa driver segfaulted the generator (exit 139, no message); the probe's child takes the crash."""
+    import datagen.render as render
+
+    monkeypatch.setattr(render, "_PROBE_SCRIPT", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)")
+    render.probe_backend.cache_clear()
+    try:
+        with pytest.raises(RenderBackendError, match="crashed with signal 11, SIGSEGV") as info:
+            render.probe_backend("osmesa")
+        assert "\n" not in str(info.value)
+    finally:
+        render.probe_backend.cache_clear()
+
+
+@pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="libosmesa6 is not installed")
+def test_the_real_osmesa_probe_passes():
+    import datagen.render as render
+
+    render.probe_backend.cache_clear()
+    render.probe_backend("osmesa")  # raises if the installed driver cannot draw a frame

@@ -2,17 +2,21 @@
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
 from datagen.objects import load_bop_models
 from datagen.scene import (
+    AppearanceConfig,
     SceneConfig,
     SceneConfigError,
     camera_trajectory,
     convex_hull_2d,
+    image_texture,
     polygon_separation,
+    random_texture,
     sample_scene,
     stable_poses,
 )
@@ -139,3 +143,40 @@ def test_polygon_separation():
     assert polygon_separation(square, square + [1.5, 0]) == pytest.approx(0.5)
     assert polygon_separation(square, square + [0.5, 0.5]) < 0
     np.testing.assert_allclose(convex_hull_2d(np.vstack([square, [[0.5, 0.5]]])), square)
+
+
+def test_procedural_textures_are_muted():
+    """Was: two random RGB colours per texture (mean HSV saturation ~0.5, checkers of cyan and magenta)."""
+    textures = [random_texture(np.random.default_rng(seed)) for seed in range(40)]
+    saturation = [cv2.cvtColor(t, cv2.COLOR_RGB2HSV)[..., 1].mean() / 255 for t in textures]
+    assert np.mean(saturation) < 0.25 and max(saturation) < 0.45
+    assert np.std([t.mean() for t in textures]) > 15  # still light and dark surfaces
+
+
+def test_textures_come_from_the_image_folder(objects, tmp_path):
+    for k, colour in enumerate([(200, 30, 30), (30, 200, 30), (30, 30, 200)]):
+        image = np.zeros((30, 50, 3), np.uint8)
+        image[:, :25] = colour  # left half coloured: the mirror tiling must show it on both outer sides
+        cv2.imwrite(str(tmp_path / f"tex{k}.png"), image)
+    (tmp_path / "readme.txt").write_text("not an image")
+    config = SceneConfig(appearance=AppearanceConfig(texture_dir=str(tmp_path)))
+    expected = [image_texture(tmp_path / f"tex{k}.png") for k in range(3)]
+    assert expected[0].shape == (60, 100, 3) and np.array_equal(expected[0][:, 0], expected[0][:, -1])
+    seen = set()
+    for seed in range(4):
+        for surface in sample_scene(objects, config, np.random.default_rng(seed)).surfaces:
+            matches = [k for k, e in enumerate(expected) if np.array_equal(surface.texture, e)]
+            assert len(matches) == 1, surface.name
+            seen.add(matches[0])
+    assert len(seen) >= 2
+
+
+def test_a_bad_texture_folder_is_named(objects, tmp_path):
+    with pytest.raises(ValidationError, match="does not exist"):
+        AppearanceConfig(texture_dir=str(tmp_path / "nothing"))
+    with pytest.raises(ValidationError, match="holds no"):
+        AppearanceConfig(texture_dir=str(tmp_path))
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 not really")
+    config = SceneConfig(appearance=AppearanceConfig(texture_dir=str(tmp_path)))
+    with pytest.raises(SceneConfigError, match=r"broken\.jpg cannot be read as an image"):
+        sample_scene(objects, config, np.random.default_rng(0))

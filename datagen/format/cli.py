@@ -8,6 +8,7 @@ pydantic), so any CLI can use it.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 from typing import Any, NoReturn
@@ -23,7 +24,15 @@ class ConfigError(ValueError):
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one `TOOL: error: COMMAND: message (see TOOL COMMAND --help)` line."""
+    """argparse, but a usage error is one `TOOL: error: COMMAND: message (see TOOL COMMAND --help)` line.
+
+    A value starting with a dash and a digit (`-1`, `-0.5`, `-1:2`) is a value, not a flag: argparse's own test
+    takes only plain numbers, so `--shard-range -1:2` failed as "expected one argument" instead of naming the range.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
 
     def error(self, message: str) -> NoReturn:
         tool, _, command = self.prog.partition(" ")

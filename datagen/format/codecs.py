@@ -104,6 +104,17 @@ def write_image(path: str | Path, image: np.ndarray, *, quality: int = 90) -> Pa
     return path
 
 
+def clipped_fraction(image: np.ndarray) -> float:
+    """Fraction of the pixels of an (H, W, 3) uint8 image with at least one channel at 255 (blown-out highlights).
+
+    The one measure of over-exposure for synthetic and real frames alike (YCB-V test frame 48/1: 0.244).
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.dtype != np.uint8:
+        raise CodecError(f"clipped_fraction needs an (H, W, C) uint8 image, got {image.dtype} {image.shape}")
+    return float((image == 255).any(axis=-1).mean())
+
+
 def _imencode(extension: str, array: np.ndarray, params: list[int]) -> bytes:
     ok, buffer = cv2.imencode(extension, np.ascontiguousarray(array), params)
     if not ok:

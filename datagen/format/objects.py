@@ -235,12 +235,23 @@ def symmetries_from_models_info(entry: dict, where: str) -> tuple[list[np.ndarra
     return discrete, continuous
 
 
-def bbox_from_models_info(entry: dict) -> tuple[np.ndarray, np.ndarray] | None:
-    keys = [f"{k}_{a}" for k in ("min", "size") for a in "xyz"]
-    if not all(k in entry for k in keys):
-        return None
+def geometry_from_models_info(entry: dict, where: str) -> tuple[float, np.ndarray, np.ndarray]:
+    """A BOP models_info entry's diameter, box min and box size in metres; `where` names the file and the object.
+
+    All seven values (diameter, min_x..z, size_x..z) must be JSON numbers: a missing one or a string is an error,
+    not a value guessed from the mesh.
+    """
+    keys = ["diameter"] + [f"{k}_{a}" for k in ("min", "size") for a in "xyz"]
+    missing = [k for k in keys if k not in entry]
+    if missing:
+        raise ObjectSetError(f"{where}: {', '.join(missing)} missing (BOP needs the diameter and the 3D box)")
+    bad = [k for k in keys if isinstance(entry[k], bool) or not isinstance(entry[k], int | float)]
+    if bad:
+        raise ObjectSetError(f"{where}: {bad[0]} must be a number (millimetres), got {entry[bad[0]]!r}")
     values = np.array([float(entry[k]) for k in keys]) / 1000.0
-    return values[:3], values[3:]
+    if values[0] <= 0 or np.any(values[4:] <= 0):
+        raise ObjectSetError(f"{where}: the diameter and box sizes must be positive (millimetres)")
+    return float(values[0]), values[1:4], values[4:]
 
 
 def read_models_info(models_dir: Path) -> dict[int, dict]:

@@ -4,7 +4,13 @@
 atomically), `reader` (lazy, fork-safe frames). The public API is re-exported here.
 """
 
-from datagen.format.shards.manifest import completed_shards, dataset_config, incomplete_files, init_dataset
+from datagen.format.shards.manifest import (
+    check_output_dir,
+    completed_shards,
+    dataset_config,
+    incomplete_files,
+    init_dataset,
+)
 from datagen.format.shards.reader import DatasetReader
 from datagen.format.shards.schema import (
     INSTANCE_FIELDS,
@@ -28,6 +34,7 @@ __all__ = [
     "FrameLabels",
     "ShardRecord",
     "ShardWriter",
+    "check_output_dir",
     "completed_shards",
     "dataset_config",
     "incomplete_files",

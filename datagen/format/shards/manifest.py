@@ -52,6 +52,22 @@ def init_dataset(dataset_dir: Path, config: dict) -> None:
         )
 
 
+def check_output_dir(dataset_dir: Path) -> None:
+    """A dataset may be written only into a new or empty directory, or into an existing dataset (a resume)."""
+    dataset_dir = Path(dataset_dir)
+    if not dataset_dir.is_dir() or (dataset_dir / MANIFEST_NAME).exists():
+        return  # absent (created by init_dataset), a file (init_dataset names it), or a dataset
+    try:
+        entries = [p.name for p in dataset_dir.iterdir() if p.name != LOCK_NAME]
+    except OSError as err:
+        raise DatasetError(f"cannot list output directory {dataset_dir}: {err.strerror}") from None
+    if entries:
+        raise DatasetError(
+            f"{dataset_dir} is not empty and not a dataset (no {MANIFEST_NAME}; holds e.g. {sorted(entries)[0]!r}): "
+            "choose a new or empty directory"
+        )
+
+
 def dataset_config(dataset_dir: Path) -> dict:
     """The dataset-level config stored in the manifest by init_dataset."""
     return read_manifest(Path(dataset_dir))["config"]
