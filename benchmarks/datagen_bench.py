@@ -1,30 +1,53 @@
 """Datagen throughput on real YCB-V objects: bare color render vs a fully labeled, encoded, written frame.
 
-    python benchmarks/datagen_bench.py [--frames 500] [--backend egl]
+    python benchmarks/datagen_bench.py [--frames 500] [--backend egl] [--feature-frames 8]
+                                       [--contact-sheet docs/figures/datagen_scenes.png]
 
-Prints medians (ms) of a bare color render of the scene and of one labeled frame (render + per-object depth passes
-+ labels + JPEG encode + ShardWriter.add), measured interleaved frame by frame, their ratio (goal <= 2), frames/s,
-bytes per frame in the shard, and the resident-memory growth over the run (goal < 100 MB).
+Prints medians (ms) of a bare color render of the scene (same lights, shadows, tone mapping and anti-aliasing) and
+of one labeled frame (render + per-object depth passes + labels + JPEG encode + ShardWriter.add), measured
+interleaved frame by frame, their ratio (goal <= 2), frames/s, bytes per frame in the shard, the resident-memory
+growth over the run (goal < 100 MB), and the clipped-pixel fraction of the frames next to the real YCB-V frame 48/1.
+Then the cost of each image-formation feature on its own: color renders of one scene with every feature off, with
+one feature on, and with the default (all on), interleaved. `--contact-sheet` writes the first frame of each
+sequence next to the real frame.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from datagen.format.camera import Camera
+from datagen.format.codecs import clipped_fraction, write_image
 from datagen.format.shards import ShardWriter, init_dataset
 from datagen.objects import load_bop_models
-from datagen.render import Renderer
+from datagen.preview import tile
+from datagen.render import RenderConfig, Renderer
 from datagen.scene import SceneConfig, camera_trajectory, sample_scene
 from datagen.sequence import render_sequence, sequence_rng
 
-DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "ycbv" / "models_bop_textured"
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "ycbv"
+DEFAULT_MODELS = SHARED / "models_bop_textured"
+REAL_FRAME = SHARED / "test_sample" / "000048" / "rgb" / "000001.png"
 OBJ_IDS = (1, 2, 5, 10, 14, 15)
+# Each image-formation feature alone (on top of all off), then the default with all of them.
+ALL_OFF = RenderConfig(shadows=False, tone_mapping="clip", antialias="none")
+FEATURES = {
+    "all off": ALL_OFF,
+    "+ shadows": ALL_OFF.model_copy(update={"shadows": True}),
+    "+ filmic tone mapping": ALL_OFF.model_copy(update={"tone_mapping": "filmic"}),
+    "+ edge anti-aliasing": ALL_OFF.model_copy(update={"antialias": "edge"}),
+    "+ 2x supersampling": ALL_OFF.model_copy(update={"antialias": "ssaa2"}),
+    "+ pyrender 4x MSAA": ALL_OFF,  # the same renderer with pyrender's own multisampled framebuffer (see msaa_renderer)
+    "default (all on)": RenderConfig(),
+}
+CELL = (256, 192)  # contact-sheet cell (width, height)
 
 
 def rss_mb() -> float:
@@ -47,18 +70,21 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
     Interleaving the two measurements exposes them to the same machine load (the CPU is shared).
     """
     init_dataset(out_dir, {"benchmark": True})
-    bare, labeled, instances, rss = [], [], 0, []
+    bare, labeled, instances, rss, clipped, firsts = [], [], 0, [], [], []
     with ShardWriter(out_dir, 0, objects=objects.meta(), source="generated", seed=0, config={}) as writer:
         scene_id = 0
         while len(labeled) < frames:
             n = min(sequence_length, frames - len(labeled))
             poses = sequence_poses(objects, config, scene_id, n)
             sequence = render_sequence(objects, config, camera, renderer, 0, scene_id, n)
-            for pose in poses:
+            for i, pose in enumerate(poses):
                 start = time.perf_counter()
                 frame = next(sequence)
                 writer.add(frame)
                 labeled.append((time.perf_counter() - start) * 1000.0)
+                clipped.append(clipped_fraction(frame.image))
+                if i == 0:
+                    firsts.append(frame.image)
                 start = time.perf_counter()
                 renderer.render_color(pose, camera.K)
                 bare.append((time.perf_counter() - start) * 1000.0)
@@ -73,7 +99,54 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
         "rss": rss,
         "bytes": record.bytes,
         "sequences": scene_id,
+        "clipped": clipped,
+        "firsts": firsts,
     }
+
+
+def msaa_renderer(renderer: Renderer) -> Renderer:
+    """For comparison only: the renderer drawing into pyrender's own 4x multisampled framebuffer (labels unusable)."""
+    offscreen = renderer._offscreen
+    cache = offscreen._renderer._program_cache
+    offscreen._platform.make_current()
+    offscreen._renderer = renderer._pyrender.renderer.Renderer(renderer.width, renderer.height)
+    offscreen._renderer._program_cache = cache
+    offscreen._platform.make_uncurrent()
+    return renderer
+
+
+def feature_costs(objects, config, camera, backend: str, frames: int) -> dict[str, float]:
+    """Median color-render ms of one scene per image-formation setting, the settings interleaved frame by frame."""
+    rng = sequence_rng(0, 0)
+    scene = sample_scene(objects, config, rng)
+    poses = camera_trajectory(scene, config, frames + 1, rng)
+    renderers = {}
+    for name, render_config in FEATURES.items():
+        renderer = Renderer(camera.width, camera.height, backend=backend, config=render_config)
+        renderers[name] = msaa_renderer(renderer) if "MSAA" in name else renderer
+        renderers[name].set_scene(scene)
+        renderers[name].render_color(poses[0], camera.K)  # shaders compiled, shadow maps drawn: not timed
+    times: dict[str, list[float]] = {name: [] for name in renderers}
+    for pose in poses[1:]:
+        for name, renderer in renderers.items():
+            start = time.perf_counter()
+            renderer.render_color(pose, camera.K)
+            times[name].append((time.perf_counter() - start) * 1000.0)
+    for renderer in renderers.values():
+        renderer.close()
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
+def contact_sheet(firsts: list[np.ndarray], out: Path) -> Path:
+    """The real frame 48/1 then the first frame of each synthetic sequence, captioned, 3 columns."""
+    real = cv2.imread(str(REAL_FRAME))[..., ::-1]
+    cells = []
+    for caption, image in [("real YCB-V test 48/1", real)] + [(f"synthetic {k}", im) for k, im in enumerate(firsts)]:
+        cell = cv2.resize(np.ascontiguousarray(image), CELL, interpolation=cv2.INTER_AREA)
+        cv2.putText(cell, caption, (4, CELL[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(cell, caption, (4, CELL[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        cells.append(cell)
+    return write_image(out, tile(cells, 3))
 
 
 def main() -> None:
@@ -84,6 +157,8 @@ def main() -> None:
     parser.add_argument("--sequence-length", type=int, default=50, help="frames per sequence (a new scene after each)")
     parser.add_argument("--backend", default="egl", choices=["egl", "osmesa"])
     parser.add_argument("--models-dir", type=Path, default=DEFAULT_MODELS)
+    parser.add_argument("--feature-frames", type=int, default=8, help="frames per image-formation setting (0: skip)")
+    parser.add_argument("--contact-sheet", type=Path, help="write the first frame of each sequence + the real frame")
     args = parser.parse_args()
 
     objects = load_bop_models(args.models_dir, OBJ_IDS)
@@ -104,6 +179,18 @@ def main() -> None:
     print(f"shard bytes / frame   {result['bytes'] / n:9.0f}")
     print(f"RSS growth            {growth:7.1f} MB over frames {warm}..{n - 1} (goal < 100 MB)")
     print(f"RSS final             {result['rss'][-1]:7.0f} MB")
+    real = clipped_fraction(cv2.imread(str(REAL_FRAME))[..., ::-1])
+    clipped = np.asarray(result["clipped"])
+    print(f"clipped pixels        median {np.median(clipped):.3f}, mean {clipped.mean():.3f}, "
+          f"max {clipped.max():.3f} (real frame 48/1: {real:.3f})")  # fmt: skip
+    print(f"load average          {' '.join(f'{v:.1f}' for v in os.getloadavg())} (1, 5, 15 min)", flush=True)
+    if args.contact_sheet:
+        print(f"contact sheet         {contact_sheet(result['firsts'], args.contact_sheet)}", flush=True)
+    if args.feature_frames > 0:
+        costs = feature_costs(objects, config, camera, args.backend, args.feature_frames)
+        for name, ms in costs.items():
+            print(f"{name:24s} median {ms:7.1f} ms  ({ms / costs['all off']:.2f}x all off)")
+        print(f"load average          {' '.join(f'{v:.1f}' for v in os.getloadavg())} (1, 5, 15 min)")
 
 
 if __name__ == "__main__":
