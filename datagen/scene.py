@@ -39,6 +39,14 @@ TEXTURE_SUFFIXES = (".png", ".jpg", ".jpeg")
 MAX_IMAGE_TEXTURE_SIDE = 512  # pixels; a user's image is shrunk to this before mirror-tiling (GPU memory, upload time)
 
 
+def ordered_range(value: tuple, name: str) -> tuple:
+    """A config range (low, high) with 0 <= low <= high, else a ValueError naming the field."""
+    low, high = value
+    if low < 0 or low > high:
+        raise ValueError(f"{name} must be (low, high) with 0 <= low <= high, got {value}")
+    return value
+
+
 class AppearanceConfig(BaseModel):
     """How a scene looks beyond its geometry: shadow-casting lights, exposure, table / room textures."""
 
@@ -55,10 +63,7 @@ class AppearanceConfig(BaseModel):
     @field_validator("spot_lights", "spot_cone_deg", "exposure", "texture_saturation")
     @classmethod
     def _ordered(cls, value: tuple, info) -> tuple:  # noqa: ANN001
-        low, high = value
-        if low < 0 or low > high:
-            raise ValueError(f"{info.field_name} must be (low, high) with 0 <= low <= high, got {value}")
-        return value
+        return ordered_range(value, info.field_name)
 
     @field_validator("spot_cone_deg")
     @classmethod
@@ -137,10 +142,7 @@ class SceneConfig(BaseModel):
     )
     @classmethod
     def _ordered_non_negative(cls, value: tuple, info) -> tuple:  # noqa: ANN001
-        low, high = value
-        if low < 0 or low > high:
-            raise ValueError(f"{info.field_name} must be (low, high) with 0 <= low <= high, got {value}")
-        return value
+        return ordered_range(value, info.field_name)
 
     @field_validator("elevation_deg")
     @classmethod

@@ -305,7 +305,7 @@ def test_backend_hint_names_only_missing_libraries(monkeypatch):
     installed = {"EGL": "libEGL.so.1", "EGL_mesa": "libEGL_mesa.so.0", "OSMesa": "libOSMesa.so.8"}
     monkeypatch.setattr(render.ctypes.util, "find_library", lambda name: installed.get(name))
     hint = render._backend_hint("egl", RuntimeError("eglInitialize failed"))
-    assert "install" not in hint and "are installed" in hint and "eglInitialize failed" in hint
+    assert "; install" not in hint and "are installed" in hint and "eglInitialize failed" in hint
     del installed["EGL_mesa"]
     hint = render._backend_hint("egl", RuntimeError("no display"))
     assert hint.endswith("install libegl-mesa0")
