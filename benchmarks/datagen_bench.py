@@ -47,7 +47,7 @@ FEATURES = {
     "+ pyrender 4x MSAA": ALL_OFF,  # the same renderer with pyrender's own multisampled framebuffer (see msaa_renderer)
     "default (all on)": RenderConfig(),
 }
-CELL = (256, 192)  # contact-sheet cell (width, height)
+CELL = (208, 156)  # contact-sheet cell (width, height): 6 cells stay under 300 kB as PNG
 
 
 def rss_mb() -> float:
@@ -138,10 +138,11 @@ def feature_costs(objects, config, camera, backend: str, frames: int) -> dict[st
 
 
 def contact_sheet(firsts: list[np.ndarray], out: Path) -> Path:
-    """The real frame 48/1 then the first frame of each synthetic sequence, captioned, 3 columns."""
+    """The real frame 48/1 then the first frames of up to 5 synthetic sequences, captioned, 3 columns."""
     real = cv2.imread(str(REAL_FRAME))[..., ::-1]
     cells = []
-    for caption, image in [("real YCB-V test 48/1", real)] + [(f"synthetic {k}", im) for k, im in enumerate(firsts)]:
+    synthetic = [(f"synthetic {k}", im) for k, im in enumerate(firsts[:5])]
+    for caption, image in [("real YCB-V test 48/1", real), *synthetic]:
         cell = cv2.resize(np.ascontiguousarray(image), CELL, interpolation=cv2.INTER_AREA)
         cv2.putText(cell, caption, (4, CELL[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(cell, caption, (4, CELL[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
