@@ -22,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from datagen.format.camera import Camera
 from datagen.format.codecs import clipped_fraction, write_image
@@ -147,7 +148,9 @@ def contact_sheet(firsts: list[np.ndarray], out: Path) -> Path:
         cv2.putText(cell, caption, (4, CELL[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(cell, caption, (4, CELL[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
         cells.append(cell)
-    return write_image(out, tile(cells, 3))
+    # Palette-quantized (256 colours, dithered): a photographic sheet as full-colour PNG is over 300 kB.
+    quantized = Image.fromarray(tile(cells, 3)).quantize(256, method=Image.Quantize.MEDIANCUT)
+    return write_image(out, np.asarray(quantized.convert("RGB")))
 
 
 def main() -> None:
