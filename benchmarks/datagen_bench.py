@@ -37,7 +37,7 @@ def rss_mb() -> float:
 def sequence_poses(objects, config, scene_id: int, n_frames: int) -> np.ndarray:
     """The camera poses render_sequence will use for (seed 0, scene_id): the same RNG draws in the same order."""
     rng = sequence_rng(0, scene_id)
-    scene = sample_scene(objects, config, rng)
+    scene = sample_scene(objects, config, rng, balance=(0, scene_id))
     return camera_trajectory(scene, config, n_frames, rng)
 
 

@@ -27,7 +27,7 @@ from datagen.format.objects import ObjectSetError
 from datagen.format.shards import Frame, ShardRecord, ShardWriter, completed_shards, init_dataset
 from datagen.objects import ObjectSet, load_object_set
 from datagen.render import Renderer
-from datagen.scene import SceneConfig
+from datagen.scene import SceneConfig, prepare_objects
 from datagen.sequence import render_sequence
 
 # A shard is the unit of loss on a kill and of work per job; beyond this it is too coarse to resume cheaply.
@@ -186,6 +186,7 @@ def generate_dataset(
     unknown = sorted(set(config.scene.obj_ids or ()) - set(objects.ids))
     if unknown:  # otherwise only the first scene to draw one would notice, after the dataset was created
         raise ObjectSetError(f"scene.obj_ids {unknown} are not in the object set {objects.ids}")
+    prepare_objects(objects, config.scene)  # once here, so that workers read the per-object cache
     with open_renderer(config) as renderer:
         init_dataset(out_dir, config.model_dump(mode="json"))
         done = completed_shards(out_dir)

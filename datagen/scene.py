@@ -1,21 +1,28 @@
 """Tabletop scenes and camera trajectories: one sequence's arrangement, lights and camera path from one seeded RNG.
 
-World frame: z up, the table top is the plane z = 0 centred on the origin. Objects rest on it in one of their stable
-poses (trimesh's quasi-static analysis of the convex hull), with random yaw, and never overlap: their 2D footprints
-(convex hulls of the resting hull projected onto the table) are kept apart by a separating-axis test with a small gap.
-Everything here is plain data (numpy arrays) so that `datagen.render` and `datagen.labels` derive all from a `Scene`.
+World frame: z up, the table top is the plane z = 0 centred on the origin. Each object's orientation comes from the
+pose prior (`PosePrior`: upright on its natural base, a stable pose by probability, or a random orientation dropped
+from above); standing objects get a random yaw and a spot where their 2D footprints (convex hulls projected onto the
+table) keep a small gap (separating-axis test), the rest are dropped onto them, and PyBullet (datagen.physics) lets
+everything settle into contact: leaning, stacked. Labels are computed from the settled poses. Without physics the
+footprints stay disjoint and nothing touches. Everything here is plain data (numpy arrays) so that `datagen.render`
+and `datagen.labels` derive all from a `Scene`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from importlib.metadata import version
 
 import numpy as np
 import trimesh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from scipy.spatial import ConvexHull, QhullError
 
+from datagen.cache import cached_arrays, mesh_digest
 from datagen.objects import ObjectModel, ObjectSet
+from datagen.physics import CollisionShape, PhysicsConfig, Simulation, convex_collision_shape, object_collision_shape
 
 DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere", "cone")
 TEXTURE_SIZE = 128
@@ -24,6 +31,8 @@ ROOM_HEIGHT = 2.6  # metres from the floor to the ceiling
 MAX_OBJECT_HEIGHT = 0.35  # metres; bounds the look-at height (YCB objects stand < 0.3 m tall)
 _MAX_PLACEMENT_TRIES = 100
 _STABLE_POSE_MERGE_DEG = 10.0  # poses whose "down" directions in the object frame differ less are one pose
+_RESTING_WITHIN = 0.003  # metres: a body's lowest point this close to the table top rests on it
+_BALANCE_STREAM = 0x0B1EC7  # separates the dataset-level object rotation's RNG stream from the scenes' streams
 
 
 class SceneConfigError(ValueError):
@@ -32,6 +41,37 @@ class SceneConfigError(ValueError):
 
 Range = tuple[float, float]
 IntRange = tuple[int, int]
+
+
+class PosePrior(BaseModel):
+    """How objects are posed on the table: the weights (normalised) of three ways, and how tightly they stand.
+
+    - upright: resting on its natural base, the stable pose whose "down" is nearest the model frame's -z (BOP YCB-V
+      models are z-up: cans, boxes and bottles stand, flat objects lie flat), within `upright_max_tilt_deg`; an object
+      with no such pose uses its most probable stable pose;
+    - stable: one of its stable poses drawn by its probability (trimesh's quasi-static analysis);
+    - drop: a uniformly random orientation, dropped from above onto the table and the other objects (with physics
+      only; without it, a drop counts as `stable`).
+    `clutter` is the fraction of the placement square that the standing objects' footprints cover: it sets the
+    square's side (within `SceneConfig.placement_area`), so higher values pack objects closer (more occlusion and
+    contact). Objects that find no free spot are dropped too (with physics), so large objects are not left out.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    upright: float = Field(0.7, ge=0.0)
+    stable: float = Field(0.15, ge=0.0)
+    drop: float = Field(0.15, ge=0.0)
+    upright_max_tilt_deg: float = Field(20.0, ge=0.0, le=90.0)
+    clutter: Range = (0.15, 0.35)
+
+    @model_validator(mode="after")
+    def _some_weight(self) -> PosePrior:
+        if self.upright + self.stable + self.drop <= 0:
+            raise ValueError("pose_prior weights upright + stable + drop must be positive")
+        if not 0.0 < self.clutter[0] <= self.clutter[1] <= 1.0:
+            raise ValueError(f"pose_prior.clutter must be (low, high) with 0 < low <= high <= 1, got {self.clutter}")
+        return self
 
 
 class SceneConfig(BaseModel):
@@ -44,11 +84,11 @@ class SceneConfig(BaseModel):
     distractors_per_scene: IntRange = (0, 3)  # unlabeled primitive shapes
     distractor_size: Range = (0.03, 0.12)  # metres, largest extent
     table_size: Range = (0.9, 1.6)  # metres, side length of the (rectangular) table, sampled per side
-    placement_area: Range = (0.4, 0.6)  # metres, side of the square in the table centre where objects stand
+    placement_area: Range = (0.25, 0.6)  # metres, bounds of the side of the square where objects stand (see clutter)
     object_gap: float = Field(0.005, ge=0.0)  # metres, minimum distance between footprints
     room_half_size: Range = (1.8, 3.0)  # metres from the table centre to the walls
     camera_distance: Range = (0.6, 1.25)  # metres from the camera to the look-at point (YCB-V test range)
-    elevation_deg: Range = (20.0, 70.0)  # camera elevation above the table plane
+    elevation_deg: Range = (10.0, 70.0)  # camera elevation above the table plane (YCB-V test frames reach ~13)
     roll_max_deg: float = Field(10.0, ge=0.0, le=45.0)  # in-plane rotation about the optical axis
     arc_deg: Range = (20.0, 90.0)  # azimuth swept by one sequence's camera
     lights_per_scene: IntRange = (1, 4)  # point lights
@@ -56,6 +96,8 @@ class SceneConfig(BaseModel):
     light_distance: Range = (0.8, 1.6)  # metres from the look-at point
     light_color_jitter: float = Field(0.25, ge=0.0, le=1.0)  # each channel is 1 - U(0, jitter)
     ambient: Range = (0.15, 0.45)  # ambient light, grey level
+    pose_prior: PosePrior = Field(default_factory=PosePrior)
+    physics: PhysicsConfig = Field(default_factory=PhysicsConfig)
 
     @field_validator(
         "objects_per_scene",
@@ -173,22 +215,25 @@ class StablePoses:
     probabilities: np.ndarray
 
 
-_STABLE_POSE_CACHE: dict[tuple[int, str], StablePoses] = {}
+_STABLE_POSES: dict[str, StablePoses] = {}
 
 
 def stable_poses(obj: ObjectModel) -> StablePoses:
-    """The object's stable resting rotations, cached per mesh because trimesh's analysis takes up to seconds."""
-    key = (obj.obj_id, obj.mesh.identifier_hash)
-    if key not in _STABLE_POSE_CACHE:
-        _STABLE_POSE_CACHE[key] = _compute_stable_poses(obj.mesh)
-    return _STABLE_POSE_CACHE[key]
+    """The object's stable resting rotations: trimesh's analysis takes seconds, so it is cached in memory and on disk
+    (content-addressed by the mesh, datagen.cache), computed once per object for all workers and runs."""
+    digest = mesh_digest(obj.mesh)
+    if digest not in _STABLE_POSES:
+        key = {"mesh": digest, "trimesh": version("trimesh"), "merge_deg": _STABLE_POSE_MERGE_DEG}
+        arrays = cached_arrays("stable_poses", key, lambda: _compute_stable_poses(obj.mesh))
+        _STABLE_POSES[digest] = StablePoses(arrays["rotations"], arrays["probabilities"])
+    return _STABLE_POSES[digest]
 
 
-def _compute_stable_poses(mesh: trimesh.Trimesh) -> StablePoses:
+def _compute_stable_poses(mesh: trimesh.Trimesh) -> dict[str, np.ndarray]:
     # Resting faces are faces of the convex hull, so analysing the hull gives the same poses, much faster.
     transforms, probabilities = trimesh.poses.compute_stable_poses(mesh.convex_hull)
     if len(transforms) == 0:
-        return StablePoses(np.eye(3)[None], np.ones(1))
+        return {"rotations": np.eye(3)[None], "probabilities": np.ones(1)}
     order = np.argsort(-np.asarray(probabilities), kind="stable")
     # Poses differing only by a rotation about the vertical are duplicates: yaw is sampled anyway.
     merge_cos = math.cos(math.radians(_STABLE_POSE_MERGE_DEG))
@@ -206,7 +251,31 @@ def _compute_stable_poses(mesh: trimesh.Trimesh) -> StablePoses:
         else:
             kept_prob[match] += float(probabilities[index])
     prob = np.asarray(kept_prob)
-    return StablePoses(np.stack(kept_rotations), prob / prob.sum())
+    return {"rotations": np.stack(kept_rotations), "probabilities": prob / prob.sum()}
+
+
+def natural_rotation(obj: ObjectModel, max_tilt_deg: float = 20.0) -> np.ndarray:
+    """The rotation resting `obj` on its natural base: the stable pose whose "down" direction is nearest the model
+    frame's -z (z-up models), if within max_tilt_deg of it, else the most probable stable pose."""
+    poses = stable_poses(obj)
+    down = poses.rotations.transpose(0, 2, 1) @ np.array([0.0, 0.0, -1.0])  # (n, 3) in the object frame
+    best = int(np.argmax(-down[:, 2]))
+    if -down[best, 2] >= math.cos(math.radians(max_tilt_deg)):
+        return poses.rotations[best]
+    return poses.rotations[int(np.argmax(poses.probabilities))]
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly distributed rotation (a normalised Gaussian quaternion)."""
+    q = rng.standard_normal(4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -231,25 +300,15 @@ def distractor_mesh(shape: str, extents: np.ndarray) -> trimesh.Trimesh:
 
 
 def convex_hull_2d(points: np.ndarray) -> np.ndarray:
-    """Counter-clockwise convex hull (m, 2) of 2D points (Andrew's monotone chain: exact, dependency-free)."""
-    pts = sorted(set(map(tuple, np.round(np.asarray(points, np.float64), 9))))
-    if len(pts) <= 2:
-        return np.asarray(pts)
-
-    def half(seq: list) -> list:
-        chain: list = []
-        for p in seq:
-            while len(chain) >= 2 and _cross(chain[-2], chain[-1], p) <= 0:
-                chain.pop()
-            chain.append(p)
-        return chain
-
-    lower, upper = half(pts), half(pts[::-1])
-    return np.asarray(lower[:-1] + upper[:-1])
-
-
-def _cross(o: tuple, a: tuple, b: tuple) -> float:
-    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    """Counter-clockwise convex hull (m, 2) of 2D points (Qhull via scipy); degenerate input gives its extremes."""
+    points = np.asarray(points, np.float64)
+    unique = np.unique(points, axis=0)
+    if len(unique) <= 2:
+        return unique
+    try:
+        return points[ConvexHull(points).vertices]  # counter-clockwise for 2D input
+    except QhullError:  # collinear points: the segment's two ends
+        return unique[[0, -1]]
 
 
 def polygon_separation(a: np.ndarray, b: np.ndarray) -> float:
@@ -273,6 +332,11 @@ class _Resting:
     footprint: np.ndarray
     lift: float
 
+    @property
+    def area(self) -> float:
+        x, y = self.footprint[:, 0], self.footprint[:, 1]
+        return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+
 
 def _resting(hull_vertices: np.ndarray, rotation: np.ndarray) -> _Resting:
     rotated = hull_vertices @ rotation.T
@@ -285,26 +349,24 @@ def _yaw(angle: float) -> np.ndarray:
 
 
 def _place(
-    hull_vertices: np.ndarray,
-    rotation: np.ndarray,
-    half_area: float,
-    placed: list[np.ndarray],
-    gap: float,
-    rng: np.random.Generator,
+    resting: _Resting, half_area: float, placed: list[np.ndarray], gap: float, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Try random yaw + position in the square [-half_area, half_area]^2; returns (4x4 pose, footprint) or None."""
+    """Try random yaw + position in the square [-half_area, half_area]^2; returns (4x4 pose, footprint) or None.
+
+    A yaw about the vertical turns the footprint in the plane, so the hull is projected once, not once per try."""
     for _ in range(_MAX_PLACEMENT_TRIES):
-        resting = _resting(hull_vertices, _yaw(rng.uniform(0.0, 2.0 * math.pi)) @ rotation)
-        low, high = resting.footprint.min(axis=0), resting.footprint.max(axis=0)
+        yaw = _yaw(rng.uniform(0.0, 2.0 * math.pi))
+        footprint = resting.footprint @ yaw[:2, :2].T
+        low, high = footprint.min(axis=0), footprint.max(axis=0)
         x_range = (-half_area - low[0], half_area - high[0])
         y_range = (-half_area - low[1], half_area - high[1])
         if x_range[0] > x_range[1] or y_range[0] > y_range[1]:
             continue  # too large in this yaw for the placement area
         xy = np.array([rng.uniform(*x_range), rng.uniform(*y_range)])
-        shape = resting.footprint + xy
+        shape = footprint + xy
         if all(polygon_separation(shape, other) >= gap for other in placed):
             pose = np.eye(4)
-            pose[:3, :3] = resting.rotation
+            pose[:3, :3] = yaw @ resting.rotation
             pose[:3, 3] = [xy[0], xy[1], resting.lift]
             return pose, shape
     return None
@@ -314,31 +376,53 @@ def _place(
 # Scene sampling
 
 
-def sample_scene(objects: ObjectSet, config: SceneConfig, rng: np.random.Generator) -> Scene:
-    """Sample one tabletop scene. Objects that find no free spot after many tries are left out."""
+def balanced_objects(pool_size: int, per_scene: int, seed: int, scene_id: int) -> list[int]:
+    """`per_scene` distinct pool indices for scene `scene_id`, so that every object appears equally often over the
+    dataset: scenes come in cycles of `pool_size`; in a cycle, scene row r holds sigma[(r + o_j) % pool_size] for
+    distinct offsets o_j (a Latin-square design over a shuffled object order sigma, rows shuffled), so each object is
+    in exactly `per_scene` scenes of each cycle. A pure function of (seed, scene_id), like the rest of a scene."""
+    cycle, row = divmod(scene_id, pool_size)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, cycle, _BALANCE_STREAM]))
+    order = rng.permutation(pool_size)
+    offsets = rng.choice(pool_size, size=per_scene, replace=False)
+    rows = rng.permutation(pool_size)
+    return [int(order[(rows[row] + offset) % pool_size]) for offset in offsets]
+
+
+def sample_scene(
+    objects: ObjectSet, config: SceneConfig, rng: np.random.Generator, *, balance: tuple[int, int] | None = None
+) -> Scene:
+    """Sample one tabletop scene. `balance` = (dataset seed, scene_id) draws the objects from the dataset-wide
+    balanced rotation (`balanced_objects`); None draws them uniformly. Objects that find no place are left out."""
     pool = _object_pool(objects, config)
-    count = int(
-        rng.integers(min(config.objects_per_scene[0], len(pool)), min(config.objects_per_scene[1], len(pool)) + 1)
-    )
-    chosen = sorted(rng.choice(len(pool), size=count, replace=False).tolist())
-    half_area = rng.uniform(*config.placement_area) / 2
-    footprints: list[np.ndarray] = []
-    placed_objects: list[PlacedObject] = []
-    for index in chosen:
-        obj = pool[index]
-        poses = stable_poses(obj)
-        rotation = poses.rotations[rng.choice(len(poses.rotations), p=poses.probabilities)]
-        result = _place(obj.mesh.convex_hull.vertices, rotation, half_area, footprints, config.object_gap, rng)
-        if result is not None:
-            placed_objects.append(PlacedObject(obj.obj_id, result[0]))
-            footprints.append(result[1])
-    distractors = _sample_distractors(config, half_area, footprints, rng)
+    low, high = min(config.objects_per_scene[0], len(pool)), min(config.objects_per_scene[1], len(pool))
+    count = int(rng.integers(low, high + 1))
+    if balance is None:
+        candidates = rng.choice(len(pool), size=high, replace=False).tolist()
+    else:
+        candidates = rng.permutation(balanced_objects(len(pool), high, *balance)).tolist()
+    chosen = [pool[i] for i in sorted(candidates[:count])]
     table_size = rng.uniform(config.table_size[0], config.table_size[1], size=2)
+    standing, dropped = _draw_orientations(chosen, config, rng)
+    half_area = _placement_half_side(standing, config, rng)
+    footprints: list[np.ndarray] = []
+    placed: list[PlacedObject] = []
+    for obj, resting in standing:
+        result = _place(resting, half_area, footprints, config.object_gap, rng)
+        if result is not None:
+            placed.append(PlacedObject(obj.obj_id, result[0]))
+            footprints.append(result[1])
+        elif config.physics.enabled:  # no free spot on the table: on top of the others
+            dropped.append(obj)
+    distractors = _sample_distractors(config, half_area, footprints, rng)
+    if config.physics.enabled:
+        placed, distractors = _settle(objects, placed, dropped, distractors, table_size, half_area, config, rng)
+    placed.sort(key=lambda p: p.obj_id)
     room_half = float(rng.uniform(*config.room_half_size))
-    look_at = _objects_centre(objects, placed_objects)
+    look_at = _objects_centre(objects, placed)
     return Scene(
-        objects=tuple(placed_objects),
-        distractors=distractors,
+        objects=tuple(placed),
+        distractors=tuple(distractors),
         surfaces=_table_surfaces(table_size, rng) + _room_surfaces(room_half, rng),
         lights=_sample_lights(config, look_at, rng),
         ambient=float(rng.uniform(*config.ambient)),
@@ -346,6 +430,15 @@ def sample_scene(objects: ObjectSet, config: SceneConfig, rng: np.random.Generat
         look_at=look_at,
         object_set=objects,
     )
+
+
+def prepare_objects(objects: ObjectSet, config: SceneConfig) -> None:
+    """Compute (or load from the cache) every per-object analysis scenes need: stable poses and, with physics, the
+    convex decompositions. The generator's driver calls it once, so its workers only read the cache."""
+    for obj in _object_pool(objects, config):
+        stable_poses(obj)
+        if config.physics.enabled:
+            object_collision_shape(obj.mesh)
 
 
 def _object_pool(objects: ObjectSet, config: SceneConfig) -> list[ObjectModel]:
@@ -357,9 +450,116 @@ def _object_pool(objects: ObjectSet, config: SceneConfig) -> list[ObjectModel]:
     return [objects.by_id(i) for i in sorted(set(config.obj_ids))]
 
 
+def _draw_orientations(
+    chosen: list[ObjectModel], config: SceneConfig, rng: np.random.Generator
+) -> tuple[list[tuple[ObjectModel, _Resting]], list[ObjectModel]]:
+    """Each object's way of posing (pose prior): standing ones with their resting rotation, largest footprint first
+    (so large objects find a spot while the table is empty), and the ones to drop."""
+    prior = config.pose_prior
+    weights = np.array([prior.upright, prior.stable, prior.drop if config.physics.enabled else 0.0])
+    if weights.sum() <= 0:  # only drops were asked for, without physics: stable poses instead
+        weights = np.array([0.0, 1.0, 0.0])
+    standing, dropped = [], []
+    for obj in chosen:
+        way = int(rng.choice(3, p=weights / weights.sum()))
+        if way == 2:
+            dropped.append(obj)
+            continue
+        if way == 0:
+            rotation = natural_rotation(obj, prior.upright_max_tilt_deg)
+        else:
+            poses = stable_poses(obj)
+            rotation = poses.rotations[rng.choice(len(poses.rotations), p=poses.probabilities)]
+        standing.append((obj, _resting(obj.mesh.convex_hull.vertices, rotation)))
+    standing.sort(key=lambda item: -item[1].area)
+    return standing, dropped
+
+
+def _placement_half_side(
+    standing: list[tuple[ObjectModel, _Resting]], config: SceneConfig, rng: np.random.Generator
+) -> float:
+    """Half the side of the placement square: the standing footprints cover a `clutter` fraction of it."""
+    clutter = float(rng.uniform(*config.pose_prior.clutter))
+    area = sum(resting.area for _, resting in standing)
+    side = math.sqrt(area / clutter) if area > 0 else float(rng.uniform(*config.placement_area))
+    return float(np.clip(side, *config.placement_area)) / 2
+
+
+def _settle(
+    objects: ObjectSet,
+    placed: list[PlacedObject],
+    dropped: list[ObjectModel],
+    distractors: list[Distractor],
+    table_size: np.ndarray,
+    half_area: float,
+    config: SceneConfig,
+    rng: np.random.Generator,
+) -> tuple[list[PlacedObject], list[Distractor]]:
+    """Drop `dropped` from random orientations above the placed bodies and let everything settle (datagen.physics).
+
+    Objects that fall off the table, keep moving or sink into another body are removed and dropped again (up to
+    max_attempts rounds); distractors that do are left out. Returns the objects and distractors at their final poses.
+    """
+    physics = config.physics
+    with Simulation(table_size, physics) as sim:
+        owners: dict[int, ObjectModel | Distractor] = {}
+        for p in placed:
+            obj = objects.by_id(p.obj_id)
+            owners[sim.add(object_collision_shape(obj.mesh), p.world_from_obj)] = obj
+        for d in distractors:
+            owners[sim.add(convex_collision_shape(d.mesh()), d.world_from_shape)] = d
+        pending = list(dropped)
+        for _ in range(physics.max_attempts):
+            for obj in pending:
+                owners[_drop(sim, obj, object_collision_shape(obj.mesh), half_area, physics, rng)] = obj
+            removed = sim.settle()
+            pending = [o for o in (owners.pop(b) for b in removed) if isinstance(o, ObjectModel)]
+            if not pending:
+                break
+        final = {body: sim.pose(body) for body in owners}
+    _lower_onto_table(final, owners)
+    settled_objects = [PlacedObject(o.obj_id, final[b]) for b, o in owners.items() if isinstance(o, ObjectModel)]
+    settled_distractors = [
+        Distractor(o.shape, o.extents, final[b], o.color) for b, o in owners.items() if isinstance(o, Distractor)
+    ]
+    return settled_objects, settled_distractors
+
+
+def _lower_onto_table(poses: dict[int, np.ndarray], owners: dict[int, ObjectModel | Distractor]) -> None:
+    """Bodies rest on PyBullet's collision margin (~0.8 mm above the surface): move the whole arrangement down by the
+    median height of the bodies' lowest points over the table, so resting objects touch it (stacks keep their order)."""
+    lowest = []
+    for body, pose in poses.items():
+        owner = owners[body]
+        vertices = owner.mesh.convex_hull.vertices if isinstance(owner, ObjectModel) else owner.mesh().vertices
+        lowest.append(float((vertices @ pose[:3, :3].T)[:, 2].min() + pose[2, 3]))
+    resting = [z for z in lowest if z < _RESTING_WITHIN]
+    shift = float(np.clip(np.median(resting), 0.0, _RESTING_WITHIN)) if resting else 0.0
+    for pose in poses.values():
+        pose[2, 3] -= shift
+
+
+def _drop(
+    sim: Simulation,
+    obj: ObjectModel,
+    shape: CollisionShape,
+    half_area: float,
+    physics: PhysicsConfig,
+    rng: np.random.Generator,
+) -> int:
+    """Add `obj` in a random orientation over a random point of the placement square, above everything in the sim."""
+    rotation = random_rotation(rng)
+    rotated = obj.mesh.convex_hull.vertices @ rotation.T
+    xy = rng.uniform(-half_area, half_area, size=2)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = [xy[0], xy[1], sim.top() + rng.uniform(*physics.drop_height) - rotated[:, 2].min()]
+    return sim.add(shape, pose)
+
+
 def _sample_distractors(
     config: SceneConfig, half_area: float, footprints: list[np.ndarray], rng: np.random.Generator
-) -> tuple[Distractor, ...]:
+) -> list[Distractor]:
     distractors = []
     for _ in range(int(rng.integers(config.distractors_per_scene[0], config.distractors_per_scene[1] + 1))):
         shape = DISTRACTOR_SHAPES[int(rng.integers(len(DISTRACTOR_SHAPES)))]
@@ -369,12 +569,12 @@ def _sample_distractors(
         if shape == "sphere":
             size[2] = size[0]
         mesh = distractor_mesh(shape, size)
-        result = _place(mesh.vertices, np.eye(3), half_area, footprints, config.object_gap, rng)
+        result = _place(_resting(mesh.vertices, np.eye(3)), half_area, footprints, config.object_gap, rng)
         if result is not None:
             color = rng.uniform(0.05, 0.95, size=3)
             distractors.append(Distractor(shape, size, result[0], color))
             footprints.append(result[1])
-    return tuple(distractors)
+    return distractors
 
 
 def _objects_centre(objects: ObjectSet, placed: list[PlacedObject]) -> np.ndarray:

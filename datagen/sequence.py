@@ -1,6 +1,7 @@
 """One rendered, labeled sequence: a pure function of (dataset seed, scene_id).
 
-The RNG `default_rng(SeedSequence([seed, scene_id]))` draws the scene first, then the camera trajectory (a fixed
+The RNG `default_rng(SeedSequence([seed, scene_id]))` draws the scene first (its objects from the dataset-wide balanced
+rotation of `datagen.scene.balanced_objects`, also keyed by (seed, scene_id)), then the camera trajectory (a fixed
 number of draws: n_frames only sets how densely the same arc is sampled), so reruns reproduce every frame.
 Image ids are 0-based frame indices within the sequence (im_id = i for the i-th frame).
 """
@@ -45,7 +46,7 @@ def render_sequence(
     if seed < 0 or scene_id < 0:
         raise ValueError(f"seed and scene_id must be non-negative, got seed={seed}, scene_id={scene_id}")
     rng = sequence_rng(seed, scene_id)
-    scene = sample_scene(objects, scene_config, rng)
+    scene = sample_scene(objects, scene_config, rng, balance=(seed, scene_id))
     trajectory = camera_trajectory(scene, scene_config, n_frames, rng)
     K = camera.K  # noqa: N806
     renderer.set_scene(scene)

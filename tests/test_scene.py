@@ -18,7 +18,7 @@ from datagen.scene import (
 )
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
-CONFIG = SceneConfig()
+CONFIG = SceneConfig(physics={"enabled": False})  # kinematic placement: disjoint footprints
 
 
 @pytest.fixture(scope="module")
