@@ -4,7 +4,8 @@
 
 Prints medians (ms) of a bare color render of the scene and of one labeled frame (render + per-object depth passes
 + labels + JPEG encode + ShardWriter.add), measured interleaved frame by frame, their ratio (goal <= 2), frames/s,
-bytes per frame in the shard, and the resident-memory growth over the run (goal < 100 MB).
+bytes per frame in the shard, and the resident-memory growth over the run (goal < 100 MB); then the cost of building a
+scene with and without physics settling (median wall and CPU ms) against rendering its sequence (goal <= 10 %).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from datagen.format.camera import Camera
 from datagen.format.shards import ShardWriter, init_dataset
 from datagen.objects import load_bop_models
 from datagen.render import Renderer
-from datagen.scene import SceneConfig, camera_trajectory, sample_scene
+from datagen.scene import SceneConfig, camera_trajectory, prepare_objects, sample_scene
 from datagen.sequence import render_sequence, sequence_rng
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[2] / "shared" / "ycbv" / "models_bop_textured"
@@ -76,6 +77,21 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
     }
 
 
+def scene_build_ms(objects, config, scenes: int) -> dict:
+    """Median wall and CPU ms of sample_scene with physics on and off over the same scene ids (caches warm)."""
+    result = {}
+    for physics in (True, False):
+        scene_config = config.model_copy(update={"physics": config.physics.model_copy(update={"enabled": physics})})
+        wall, cpu = [], []
+        for scene_id in range(scenes):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            sample_scene(objects, scene_config, sequence_rng(0, scene_id), balance=(0, scene_id))
+            wall.append((time.perf_counter() - start) * 1000.0)
+            cpu.append((time.process_time() - start_cpu) * 1000.0)
+        result[physics] = (float(np.median(wall)), float(np.median(cpu)))
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -84,11 +100,14 @@ def main() -> None:
     parser.add_argument("--sequence-length", type=int, default=50, help="frames per sequence (a new scene after each)")
     parser.add_argument("--backend", default="egl", choices=["egl", "osmesa"])
     parser.add_argument("--models-dir", type=Path, default=DEFAULT_MODELS)
+    parser.add_argument("--scenes", type=int, default=20, help="scenes built to time scene building and physics")
     args = parser.parse_args()
 
     objects = load_bop_models(args.models_dir, OBJ_IDS)
     config = SceneConfig(objects_per_scene=(len(OBJ_IDS), len(OBJ_IDS)))
     camera = Camera()
+    prepare_objects(objects, config)  # the per-object cache (stable poses, convex decompositions), once
+    build = scene_build_ms(objects, config, args.scenes)
     with Renderer(camera.width, camera.height, backend=args.backend) as renderer, tempfile.TemporaryDirectory() as tmp:
         result = run(objects, config, camera, renderer, args.frames, args.sequence_length, Path(tmp))
     bare_ms, labeled_ms = float(np.median(result["bare"][3:])), float(np.median(result["labeled"][3:]))
@@ -104,6 +123,12 @@ def main() -> None:
     print(f"shard bytes / frame   {result['bytes'] / n:9.0f}")
     print(f"RSS growth            {growth:7.1f} MB over frames {warm}..{n - 1} (goal < 100 MB)")
     print(f"RSS final             {result['rss'][-1]:7.0f} MB")
+    (wall_on, cpu_on), (wall_off, cpu_off) = build[True], build[False]
+    sequence_ms = labeled_ms * args.sequence_length
+    print(f"scene build, physics  median {wall_on:7.1f} ms wall, {cpu_on:7.1f} ms CPU  ({args.scenes} scenes)")
+    print(f"scene build, no phys. median {wall_off:7.1f} ms wall, {cpu_off:7.1f} ms CPU")
+    print(f"physics settling      {wall_on - wall_off:7.1f} ms wall, {cpu_on - cpu_off:7.1f} ms CPU per scene")
+    print(f"build / {args.sequence_length}-frame render {wall_on / sequence_ms:7.3f}  (goal <= 0.10)")
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from datagen.format.cli import (
     one_line,
 )
 from datagen.format.objects import ObjectSetError
+from datagen.format.realism import format_realism, realism_summary
 from datagen.format.shards import DatasetError, completed_shards
 from datagen.format.summary import dataset_summary, format_summary
 from datagen.format.verify import verify_dataset
@@ -93,6 +94,8 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="summarise a dataset: frames, instances, objects, visibility")
     p.add_argument("dataset", type=Path, metavar="DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--realism", action="store_true", help="add realism statistics (poses, occlusion, clipped pixels)")
+    p.add_argument("--compare", type=Path, metavar="OTHER", help="realism statistics of DIR and OTHER side by side")
     p.set_defaults(func=run_info)
 
 
@@ -169,7 +172,14 @@ def run_verify(args: argparse.Namespace) -> int:
 
 def run_info(args: argparse.Namespace) -> int:
     summary = dataset_summary(args.dataset)
-    print(json.dumps(summary, indent=2, default=str) if args.json else format_summary(summary))
+    realism = []
+    if args.realism or args.compare:
+        realism = [realism_summary(root) for root in (args.dataset, args.compare) if root is not None]
+        summary["realism"] = realism
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(format_summary(summary) + ("\n\n" + format_realism(realism) if realism else ""))
     return 0
 
 

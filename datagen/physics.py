@@ -34,7 +34,7 @@ from datagen.cache import cached_file, mesh_digest
 
 # V-HACD settings: resolution (voxels) trades accuracy for time (seconds to tens of seconds per YCB-V mesh, once).
 VHACD_PARAMS = {"resolution": 50_000, "maxNumVerticesPerCH": 32, "concavity": 0.0025}
-_DECOMPOSITION_VERSION = 4  # bump when _decompose changes: part of the cache key
+_DECOMPOSITION_VERSION = 5  # bump when _decompose changes: part of the cache key
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
@@ -138,8 +138,7 @@ def _decompose(mesh: trimesh.Trimesh) -> bytes:
             _bullet().vhacd(str(source), str(target), str(Path(tmp) / "log.txt"), **VHACD_PARAMS)
         if not target.is_file() or target.stat().st_size == 0:
             raise RuntimeError("V-HACD produced no convex parts")
-        loaded = trimesh.load(target, force="scene", process=False, split_object=True, group_material=False)
-    parts = [_snap_to_surface(g.vertices, mesh.vertices) for g in loaded.geometry.values() if len(g.vertices) >= 4]
+        parts = [_snap_to_surface(v, mesh.vertices) for v in read_obj_parts(target.read_text()) if len(v) >= 4]
     lines = []
     offset = 1
     for k, hull in enumerate(parts):
@@ -148,6 +147,17 @@ def _decompose(mesh: trimesh.Trimesh) -> bytes:
         lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in hull.faces]
         offset += len(hull.vertices)
     return ("\n".join(lines) + "\n").encode()
+
+
+def read_obj_parts(text: str) -> list[np.ndarray]:
+    """The vertices (n, 3) of each `o` group of an OBJ text (V-HACD's and our decompositions: one group per part)."""
+    parts: list[list[list[float]]] = []
+    for line in text.splitlines():
+        if line.startswith("o ") or (line.startswith("v ") and not parts):
+            parts.append([])
+        if line.startswith("v "):
+            parts[-1].append([float(x) for x in line.split()[1:4]])
+    return [np.asarray(p, np.float64) for p in parts if p]
 
 
 def _snap_to_surface(part_vertices: np.ndarray, mesh_vertices: np.ndarray) -> trimesh.Trimesh:
@@ -173,12 +183,9 @@ def object_collision_shape(mesh: trimesh.Trimesh) -> CollisionShape:
     digest = mesh_digest(mesh)
     if digest not in _SHAPES:
         path = cached_file("convex", {"mesh": digest, **_engine_key()}, ".obj", lambda: _decompose(mesh))
-        loaded = trimesh.load(path, force="scene", process=False, split_object=True, group_material=False)
-        parts = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
-        volumes = np.array([abs(float(p.volume)) for p in parts])
-        centres = np.stack(
-            [p.center_mass if v > 0 else p.vertices.mean(axis=0) for p, v in zip(parts, volumes, strict=True)]
-        )
+        hulls = [trimesh.convex.convex_hull(v) for v in read_obj_parts(path.read_text())]
+        volumes = np.array([float(h.volume) for h in hulls])
+        centres = np.stack([h.center_mass for h in hulls])
         volume = float(volumes.sum())
         com = (volumes @ centres) / volume if volume > 0 else centres.mean(axis=0)
         _SHAPES[digest] = CollisionShape(np.asarray(com, np.float64), DENSITY * max(volume, 1e-6), obj_file=str(path))
@@ -270,6 +277,11 @@ class Simulation:
         """The body's current 4x4 object pose (world from object frame)."""
         position, quaternion = self._pb.getBasePositionAndOrientation(body, physicsClientId=self._client)
         return _pose_matrix(position, quaternion, self._bodies[body].center_of_mass)
+
+    def positions(self) -> np.ndarray:
+        """(n, 3) centres of mass of the bodies, in creation order."""
+        pb = self._pb
+        return np.array([pb.getBasePositionAndOrientation(b, physicsClientId=self._client)[0] for b in self._bodies])
 
     def top(self) -> float:
         """The highest point of all bodies (their bounding boxes), at least the table top."""

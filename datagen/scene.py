@@ -59,11 +59,11 @@ class PosePrior(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    upright: float = Field(0.7, ge=0.0)
+    upright: float = Field(0.65, ge=0.0)
     stable: float = Field(0.15, ge=0.0)
-    drop: float = Field(0.15, ge=0.0)
+    drop: float = Field(0.2, ge=0.0)
     upright_max_tilt_deg: float = Field(20.0, ge=0.0, le=90.0)
-    clutter: Range = (0.15, 0.35)
+    clutter: Range = (0.25, 0.45)
 
     @model_validator(mode="after")
     def _some_weight(self) -> PosePrior:
@@ -85,7 +85,7 @@ class SceneConfig(BaseModel):
     distractor_size: Range = (0.03, 0.12)  # metres, largest extent
     table_size: Range = (0.9, 1.6)  # metres, side length of the (rectangular) table, sampled per side
     placement_area: Range = (0.25, 0.6)  # metres, bounds of the side of the square where objects stand (see clutter)
-    object_gap: float = Field(0.005, ge=0.0)  # metres, minimum distance between footprints
+    object_gap: float = Field(0.002, ge=0.0)  # metres, minimum distance between standing objects' footprints
     room_half_size: Range = (1.8, 3.0)  # metres from the table centre to the walls
     camera_distance: Range = (0.6, 1.25)  # metres from the camera to the look-at point (YCB-V test range)
     elevation_deg: Range = (10.0, 70.0)  # camera elevation above the table plane (YCB-V test frames reach ~13)
@@ -527,14 +527,15 @@ def _settle(
 
 def _lower_onto_table(poses: dict[int, np.ndarray], owners: dict[int, ObjectModel | Distractor]) -> None:
     """Bodies rest on PyBullet's collision margin (~0.8 mm above the surface): move the whole arrangement down by the
-    median height of the bodies' lowest points over the table, so resting objects touch it (stacks keep their order)."""
+    smallest height of the bodies' lowest points over the table, so resting objects touch it and none sinks into it
+    (stacks keep their order)."""
     lowest = []
     for body, pose in poses.items():
         owner = owners[body]
         vertices = owner.mesh.convex_hull.vertices if isinstance(owner, ObjectModel) else owner.mesh().vertices
         lowest.append(float((vertices @ pose[:3, :3].T)[:, 2].min() + pose[2, 3]))
     resting = [z for z in lowest if z < _RESTING_WITHIN]
-    shift = float(np.clip(np.median(resting), 0.0, _RESTING_WITHIN)) if resting else 0.0
+    shift = float(np.clip(min(resting), 0.0, _RESTING_WITHIN)) if resting else 0.0
     for pose in poses.values():
         pose[2, 3] -= shift
 
@@ -547,10 +548,14 @@ def _drop(
     physics: PhysicsConfig,
     rng: np.random.Generator,
 ) -> int:
-    """Add `obj` in a random orientation over a random point of the placement square, above everything in the sim."""
+    """Add `obj` in a random orientation above everything in the sim: over a body already there (so it lands on it
+    or leans against it) or, as often, over a random point of the placement square."""
     rotation = random_rotation(rng)
     rotated = obj.mesh.convex_hull.vertices @ rotation.T
     xy = rng.uniform(-half_area, half_area, size=2)
+    targets = sim.positions()
+    if len(targets) and rng.random() < 0.5:
+        xy = targets[int(rng.integers(len(targets)))][:2] + rng.normal(0.0, 0.02, size=2)
     pose = np.eye(4)
     pose[:3, :3] = rotation
     pose[:3, 3] = [xy[0], xy[1], sim.top() + rng.uniform(*physics.drop_height) - rotated[:, 2].min()]

@@ -179,3 +179,16 @@ def test_scenes_without_objects_give_frames_without_labels(tmp_path: Path):
     reader = DatasetReader(tmp_path)
     assert len(reader) > 0 and all(len(reader.labels(i)[3]) == 0 for i in range(len(reader)))
     assert verify_dataset(tmp_path, progress=False) == []
+
+
+def test_physics_scenes_resume_byte_identical(ycbv_models_dir: Path, tmp_path: Path):
+    """Settled (PyBullet) scenes on the real meshes: shard ranges run separately and two workers equal one run."""
+    from datagen.scene import SceneConfig
+
+    scene = SceneConfig(pose_prior={"upright": 0.4, "stable": 0.0, "drop": 0.6})
+    config = tiny_config(objects=str(ycbv_models_dir), obj_ids=[1, 2, 10, 14], sequences_per_shard=1, scene=scene)
+    assert config.scene.physics.enabled
+    generate_dataset(config, tmp_path / "one", progress=False)
+    generate_dataset(config, tmp_path / "split", shard_range=range(2, 3), progress=False)
+    generate_dataset(config, tmp_path / "split", workers=2, progress=False)
+    assert_same_dataset(tmp_path / "split", tmp_path / "one")

@@ -21,7 +21,7 @@ def test_yolopose_imports_only_the_contract_layer():
 
 
 def test_contract_layer_imports_no_renderer():
-    modules = "datagen.format.shards, datagen.format.verify, datagen.format.summary"
+    modules = "datagen.format.shards, datagen.format.verify, datagen.format.summary, datagen.format.realism"
     code = f"import {modules}, sys; print('trimesh' in sys.modules, 'pyrender' in sys.modules)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert result.stdout.strip() == "False False"
