@@ -299,7 +299,7 @@ class Simulation:
     def settle(self, check_every: int = 24) -> list[int]:
         """Step until every body rests (or max_steps); remove and return the bodies that fell off the table, still
         move at the end, or sank deeper than max_penetration into another body."""
-        pb, removed = self._pb, []
+        pb, removed, calm = self._pb, [], 0
         for _ in range(0, self.config.max_steps, check_every):
             for _ in range(check_every):
                 pb.stepSimulation(physicsClientId=self._client)
@@ -307,7 +307,8 @@ class Simulation:
             for body in [b for b in self._bodies if not self._on_table(b)]:
                 self.remove(body)
                 removed.append(body)
-            if all(self._at_rest(b) for b in self._bodies):
+            calm = calm + 1 if all(self._at_rest(b) for b in self._bodies) else 0
+            if calm >= 3:  # at rest over 3 checks in a row: not just a rocking body at its turning point
                 break
         failed = {b for b in self._bodies if not self._at_rest(b)}
         for contact in pb.getContactPoints(physicsClientId=self._client):

@@ -31,7 +31,6 @@ ROOM_HEIGHT = 2.6  # metres from the floor to the ceiling
 MAX_OBJECT_HEIGHT = 0.35  # metres; bounds the look-at height (YCB objects stand < 0.3 m tall)
 _MAX_PLACEMENT_TRIES = 100
 _STABLE_POSE_MERGE_DEG = 10.0  # poses whose "down" directions in the object frame differ less are one pose
-_RESTING_WITHIN = 0.003  # metres: a body's lowest point this close to the table top rests on it
 _BALANCE_STREAM = 0x0B1EC7  # separates the dataset-level object rotation's RNG stream from the scenes' streams
 
 
@@ -517,27 +516,11 @@ def _settle(
             if not pending:
                 break
         final = {body: sim.pose(body) for body in owners}
-    _lower_onto_table(final, owners)
     settled_objects = [PlacedObject(o.obj_id, final[b]) for b, o in owners.items() if isinstance(o, ObjectModel)]
     settled_distractors = [
         Distractor(o.shape, o.extents, final[b], o.color) for b, o in owners.items() if isinstance(o, Distractor)
     ]
     return settled_objects, settled_distractors
-
-
-def _lower_onto_table(poses: dict[int, np.ndarray], owners: dict[int, ObjectModel | Distractor]) -> None:
-    """Bodies rest on PyBullet's collision margin (~0.8 mm above the surface): move the whole arrangement down by the
-    smallest height of the bodies' lowest points over the table, so resting objects touch it and none sinks into it
-    (stacks keep their order)."""
-    lowest = []
-    for body, pose in poses.items():
-        owner = owners[body]
-        vertices = owner.mesh.convex_hull.vertices if isinstance(owner, ObjectModel) else owner.mesh().vertices
-        lowest.append(float((vertices @ pose[:3, :3].T)[:, 2].min() + pose[2, 3]))
-    resting = [z for z in lowest if z < _RESTING_WITHIN]
-    shift = float(np.clip(min(resting), 0.0, _RESTING_WITHIN)) if resting else 0.0
-    for pose in poses.values():
-        pose[2, 3] -= shift
 
 
 def _drop(
