@@ -43,17 +43,21 @@ def lowest_point(objects, placed) -> float:
     return float((objects.by_id(placed.obj_id).mesh.vertices @ pose[:3, :3].T + pose[:3, 3])[:, 2].min())
 
 
-@pytest.mark.xfail(
-    strict=True, reason="known gap: dropped objects end apart (see report, issue 10), not yet in contact"
-)
-def test_settled_objects_rest_on_the_table_and_touch_each_other(objects, settled):
-    touching = 0
+def test_settled_objects_rest_on_the_table(objects, settled):
     for scene in settled:
         assert len(scene.objects) >= 3
         half = scene.table_size / 2
         for placed in scene.objects:
             assert lowest_point(objects, placed) > -2e-3, f"object {placed.obj_id} sinks into the table"
             assert np.all(np.abs(placed.world_from_obj[:2, 3]) < half)
+
+
+@pytest.mark.xfail(
+    strict=True, reason="known gap: dropped objects end apart (see report, issue 10), not yet in contact"
+)
+def test_settled_objects_touch_each_other(objects, settled):
+    touching = 0
+    for scene in settled:
         with Simulation(scene.table_size, PhysicsConfig()) as sim:
             bodies = [
                 sim.add(object_collision_shape(objects.by_id(p.obj_id).mesh), p.world_from_obj) for p in scene.objects
