@@ -10,6 +10,8 @@ growth over the run (goal < 100 MB), and the clipped-pixel fraction of the frame
 Then the cost of each image-formation feature on its own: color renders of one scene with every feature off, with
 one feature on, and with the default (all on), interleaved. `--contact-sheet` writes the first frame of each
 sequence next to the real frame.
+Then the cost of building a scene with and without physics settling (median wall and CPU ms) against rendering
+its sequence (goal <= 10 %).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from datagen.format.shards import ShardWriter, init_dataset
 from datagen.objects import load_bop_models
 from datagen.preview import tile
 from datagen.render import RenderConfig, Renderer
-from datagen.scene import SceneConfig, camera_trajectory, sample_scene
+from datagen.scene import SceneConfig, camera_trajectory, prepare_objects, sample_scene
 from datagen.sequence import render_sequence, sequence_rng
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "ycbv"
@@ -61,7 +63,7 @@ def rss_mb() -> float:
 def sequence_poses(objects, config, scene_id: int, n_frames: int) -> np.ndarray:
     """The camera poses render_sequence will use for (seed 0, scene_id): the same RNG draws in the same order."""
     rng = sequence_rng(0, scene_id)
-    scene = sample_scene(objects, config, rng)
+    scene = sample_scene(objects, config, rng, balance=(0, scene_id))
     return camera_trajectory(scene, config, n_frames, rng)
 
 
@@ -153,6 +155,21 @@ def contact_sheet(firsts: list[np.ndarray], out: Path) -> Path:
     return write_image(out, np.asarray(quantized.convert("RGB")))
 
 
+def scene_build_ms(objects, config, scenes: int) -> dict:
+    """Median wall and CPU ms of sample_scene with physics on and off over the same scene ids (caches warm)."""
+    result = {}
+    for physics in (True, False):
+        scene_config = config.model_copy(update={"physics": config.physics.model_copy(update={"enabled": physics})})
+        wall, cpu = [], []
+        for scene_id in range(scenes):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            sample_scene(objects, scene_config, sequence_rng(0, scene_id), balance=(0, scene_id))
+            wall.append((time.perf_counter() - start) * 1000.0)
+            cpu.append((time.process_time() - start_cpu) * 1000.0)
+        result[physics] = (float(np.median(wall)), float(np.median(cpu)))
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -163,11 +180,14 @@ def main() -> None:
     parser.add_argument("--models-dir", type=Path, default=DEFAULT_MODELS)
     parser.add_argument("--feature-frames", type=int, default=8, help="frames per image-formation setting (0: skip)")
     parser.add_argument("--contact-sheet", type=Path, help="write the first frame of each sequence + the real frame")
+    parser.add_argument("--scenes", type=int, default=20, help="scenes built to time scene building and physics")
     args = parser.parse_args()
 
     objects = load_bop_models(args.models_dir, OBJ_IDS)
     config = SceneConfig(objects_per_scene=(len(OBJ_IDS), len(OBJ_IDS)))
     camera = Camera()
+    prepare_objects(objects, config)  # the per-object cache (stable poses, convex decompositions), once
+    build = scene_build_ms(objects, config, args.scenes)
     with Renderer(camera.width, camera.height, backend=args.backend) as renderer, tempfile.TemporaryDirectory() as tmp:
         result = run(objects, config, camera, renderer, args.frames, args.sequence_length, Path(tmp))
     bare_ms, labeled_ms = float(np.median(result["bare"][3:])), float(np.median(result["labeled"][3:]))
@@ -195,6 +215,12 @@ def main() -> None:
         for name, ms in costs.items():
             print(f"{name:24s} median {ms:7.1f} ms  ({ms / costs['all off']:.2f}x all off)")
         print(f"load average          {' '.join(f'{v:.1f}' for v in os.getloadavg())} (1, 5, 15 min)")
+    (wall_on, cpu_on), (wall_off, cpu_off) = build[True], build[False]
+    sequence_ms = labeled_ms * args.sequence_length
+    print(f"scene build, physics  median {wall_on:7.1f} ms wall, {cpu_on:7.1f} ms CPU  ({args.scenes} scenes)")
+    print(f"scene build, no phys. median {wall_off:7.1f} ms wall, {cpu_off:7.1f} ms CPU")
+    print(f"physics settling      {wall_on - wall_off:7.1f} ms wall, {cpu_on - cpu_off:7.1f} ms CPU per scene")
+    print(f"build / {args.sequence_length}-frame render {wall_on / sequence_ms:7.3f}  (goal <= 0.10)")
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ from datagen.format.shards import (
 )
 from datagen.objects import ObjectSet, load_object_set, model_files
 from datagen.render import RenderConfig, Renderer
-from datagen.scene import SceneConfig
+from datagen.scene import SceneConfig, prepare_objects
 from datagen.sequence import render_sequence
 
 # A shard is the unit of loss on a kill and of work per job; beyond this it is too coarse to resume cheaply.
@@ -224,6 +224,7 @@ def generate_dataset(
     checksums = model_checksums(config, objects)
     check_output_dir(out_dir)
     check_model_files(out_dir, config.objects, checksums)
+    prepare_objects(objects, config.scene)  # once here, so that workers read the per-object cache
     with open_renderer(config) as renderer:
         init_dataset(out_dir, {**config.model_dump(mode="json"), "model_files": checksums})
         done = completed_shards(out_dir)
