@@ -16,7 +16,7 @@ from typing import NoReturn
 
 from pydantic import ValidationError
 
-from datagen import cli_bop
+from datagen import cli_bop, cli_ycbv
 from datagen.bop import BopFormatError
 from datagen.format.camera import Camera
 from datagen.format.cli import (
@@ -55,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_info(sub)
     _add_preview(sub)
     cli_bop.register(sub)
+    cli_ycbv.register(sub)
     return parser
 
 

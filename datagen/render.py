@@ -235,6 +235,17 @@ class Renderer:
 
     def render_color(self, world_from_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
         """Only the lit color (H, W, 3) uint8 and depth (H, W) float32 of the whole scene."""
+        self._set_camera(world_from_cam, K)
+        color, depth = self._offscreen.render(self._pr_scene)
+        self._frames_since_create += 1
+        return np.ascontiguousarray(color[..., :3]), np.asarray(depth, np.float32)
+
+    def render_silhouettes(self, world_from_cam: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
+        """Only each labeled object's amodal silhouette (n_objects, H, W) bool: no color pass (e.g. for real images)."""
+        self._set_camera(world_from_cam, K)
+        return self._object_depths(self._objects_in_view(world_from_cam, K)) > 0
+
+    def _set_camera(self, world_from_cam: np.ndarray, K: np.ndarray) -> None:  # noqa: N803
         if self._pr_scene is None:
             raise RuntimeError("call set_scene(scene) before render")
         if self.backend == "osmesa" and self._frames_since_create >= OSMESA_RECREATE_EVERY:
@@ -242,9 +253,6 @@ class Renderer:
             self._create_context()
         _set_intrinsics(self._camera_node.camera, K)
         self._pr_scene.set_pose(self._camera_node, _opengl_camera(world_from_cam))
-        color, depth = self._offscreen.render(self._pr_scene)
-        self._frames_since_create += 1
-        return np.ascontiguousarray(color[..., :3]), np.asarray(depth, np.float32)
 
     def _objects_in_view(self, world_from_cam: np.ndarray, K: np.ndarray) -> list[int]:  # noqa: N803
         """Indices of the objects whose bounding sphere meets the view frustum (the others cover no pixel)."""

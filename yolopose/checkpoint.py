@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from datagen.format.atomic import open_atomic
-from datagen.format.objects import OBJECT_ARRAYS, ObjectSetMeta
+from datagen.format.objects import METRIC_POINTS, OBJECT_ARRAYS, ObjectSetMeta
 from yolopose.config import TrainConfig, config_from_json
 from yolopose.data.dataset import DataError
 from yolopose.model.detector import YOLOPose, build_model
@@ -65,7 +65,7 @@ def meta_to_state(meta: ObjectSetMeta) -> dict:
 
 
 def meta_from_state(state: dict) -> ObjectSetMeta:
-    arrays = {name: state[name].numpy() for name in OBJECT_ARRAYS if name in state}
+    arrays = {name: state[name].numpy() for name in (*OBJECT_ARRAYS, METRIC_POINTS) if name in state}
     return ObjectSetMeta.from_arrays(arrays, state["names"], json.loads(state["models_info"]), "checkpoint meta")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing
+from collections.abc import Callable
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -384,9 +385,19 @@ def _run_import_tasks(tasks: list[tuple], workers: int, bar: tqdm) -> None:
 
 
 def _write_import_shard(
-    out_dir: Path, shard_index: int, frames: list[_FrameSource], meta: ObjectSetMeta, source: str, config: dict
+    out_dir: Path,
+    shard_index: int,
+    frames: list[Any],
+    meta: ObjectSetMeta,
+    source: str,
+    config: dict,
+    read_frame: Callable[[Any, ObjectSetMeta], Frame] | None = None,
 ) -> ShardRecord:
-    """Read and label the frames of one shard and commit it; the writer removes its temp file on any error."""
+    """Read and label the frames of one shard and commit it; the writer removes its temp file on any error.
+
+    `read_frame` turns one frame source into a Frame (default: a BOP frame; datagen.ycbv passes its native reader).
+    """
+    read_frame = _read_frame if read_frame is None else read_frame
     with ShardWriter(
         out_dir,
         shard_index,
@@ -398,7 +409,7 @@ def _write_import_shard(
         jpeg_quality=config["jpeg_quality"],
     ) as writer:
         for frame in frames:
-            writer.add(_read_frame(frame, meta))
+            writer.add(read_frame(frame, meta))
         return writer.commit()
 
 

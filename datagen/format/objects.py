@@ -55,6 +55,9 @@ N_IBB_KEYPOINTS = 8 + 2 * len(BOX_EDGES)  # 32
 # The 2D keypoint representations a model can predict; model.keypoints of the training config picks one for the
 # model, the loader, the loss and predict alike (it is stored with the checkpoint).
 KeypointRepresentation = Literal["ibb32", "bb8", "fps8"]
+# The points ADD / ADD-S use: the 1500 sampled model_points, or YCB-Video's points.xyz (ObjectSetMeta.metric_points).
+MetricPointsSource = Literal["sampled", "points.xyz"]
+METRIC_POINTS = "metric_points"  # the optional array of a stored object set
 DEFAULT_KEYPOINTS: KeypointRepresentation = "ibb32"  # the paper's
 SHARD_KEYPOINTS: KeypointRepresentation = "ibb32"  # what FrameLabels.keypoints_2d holds
 
@@ -150,6 +153,19 @@ class ObjectSetMeta:
     keypoints_fps: np.ndarray  # (O, 8, 3) float32
     model_points: np.ndarray  # (O, N_MODEL_POINTS, 3) float32
     models_info: dict = field(default_factory=dict, repr=False)  # BOP models_info (mm), keys are str(obj_id)
+    # ADD / ADD-S points when they are not model_points: YCB-Video's points.xyz (the PoseCNN toolbox's) mapped into
+    # the model frame, (O, P, 3) float32 metres, any P. None: ADD / ADD-S use the sampled model_points.
+    metric_points: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def metric_points_source(self) -> MetricPointsSource:
+        """Which points ADD / ADD-S use: 'sampled' (model_points) or 'points.xyz' (metric_points)."""
+        return "sampled" if self.metric_points is None else "points.xyz"
+
+    def points_for_metrics(self, class_index: int) -> np.ndarray:
+        """The (P, 3) points ADD / ADD-S use for one class (metric_points if the set has them, else model_points)."""
+        points = self.model_points if self.metric_points is None else self.metric_points
+        return points[class_index]
 
     @property
     def num_objects(self) -> int:
@@ -168,6 +184,10 @@ class ObjectSetMeta:
                 problems.append(f"{name} must have shape {expected}, got {shape}")
         if len(self.names) != count:
             problems.append(f"names has {len(self.names)} entries for {count} objects")
+        if self.metric_points is not None:
+            shape = np.shape(self.metric_points)
+            if len(shape) != 3 or shape[0] != count or shape[1] < 1 or shape[2] != 3:
+                problems.append(f"metric_points must have shape ({count}, P, 3), got {shape}")
         return problems
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -175,17 +195,23 @@ class ObjectSetMeta:
         problems = self.shape_problems()
         if problems:
             raise ObjectSetError(f"ObjectSetMeta: {'; '.join(problems)}")
-        return {name: np.ascontiguousarray(getattr(self, name), dtype) for name, (dtype, _) in OBJECT_ARRAYS.items()}
+        arrays = {name: np.ascontiguousarray(getattr(self, name), dtype) for name, (dtype, _) in OBJECT_ARRAYS.items()}
+        if self.metric_points is not None:
+            arrays[METRIC_POINTS] = np.ascontiguousarray(self.metric_points, np.float32)
+        return arrays
 
     @classmethod
     def from_arrays(
         cls, arrays: Mapping[str, np.ndarray], names: Sequence[str], models_info: dict, where: str = "object set"
     ) -> ObjectSetMeta:
-        """The inverse of to_arrays (arrays cast to the OBJECT_ARRAYS dtypes); shapes are checked by the caller."""
+        """The inverse of to_arrays (arrays cast to the OBJECT_ARRAYS dtypes, metric_points optional); shapes are
+        checked by the caller."""
         missing = [name for name in OBJECT_ARRAYS if name not in arrays]
         if missing:
             raise ObjectSetError(f"{where} lacks the arrays {missing}")
         values = {name: np.asarray(arrays[name]).astype(dtype) for name, (dtype, _) in OBJECT_ARRAYS.items()}
+        if METRIC_POINTS in arrays:
+            values[METRIC_POINTS] = np.asarray(arrays[METRIC_POINTS]).astype(np.float32)
         return cls(names=tuple(str(n) for n in names), models_info=dict(models_info), **values)
 
     @property

@@ -10,6 +10,7 @@ table.csv, metrics.json, accuracy_curve.png (yolopose.evaluate.pose_eval) and th
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -157,8 +158,10 @@ def evaluate_checkpoint(
     model, config, meta = load_trained_model(checkpoint, torch_device)
     loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames)
     check_object_set(loader.dataset.objects, meta, str(data_dir))
+    # ADD / ADD-S use the data's points (the toolbox's points.xyz where the data carries them), same ids and order.
+    scoring = dataclasses.replace(meta, metric_points=loader.dataset.objects.metric_points)
     dtype = amp_dtype(torch_device, config.run.amp, config.run.amp_dtype)
-    evaluation = evaluate_model(model, loader, meta, torch_device, score_threshold=score_threshold, amp_dtype=dtype)
+    evaluation = evaluate_model(model, loader, scoring, torch_device, score_threshold=score_threshold, amp_dtype=dtype)
     assert evaluation is not None  # one process: rank 0
     out_dir = Path(out_dir)
     evaluation.result.write(out_dir)

@@ -84,6 +84,9 @@ class PoseEvalResult:
     time_ms_mean: float  # over all given ImageDetections with a known time; NaN if none
     time_ms_median: float
     n_timed_images: int
+    # The points ADD / ADD-S were computed with (ObjectSetMeta.metric_points_source) and their count per object.
+    metric_points_source: str = "sampled"
+    metric_points_count: int = 0
 
     @property
     def n_missed(self) -> int:
@@ -113,7 +116,8 @@ class PoseEvalResult:
         lines += [
             "",
             f"MEAN: mean over the {n_classes} classes with ground truth; ALL: pooled over all {len(self.add)} "
-            f"instances ({self.n_missed} missed, counted as infinite error). * = symmetric (ADD(-S) uses ADD-S).",
+            f"instances ({self.n_missed} missed, counted as infinite error). * = symmetric (ADD(-S) uses ADD-S). "
+            f"ADD / ADD-S points: {self.metric_points_source} ({self.metric_points_count} per object).",
             f"Cardinality error: {self.cardinality_error:.3f} over {self.n_images} images "
             f"(score >= {self.score_threshold:g}). "
             f"Inference time: {fmt(self.time_ms_mean)} ms/frame mean, {fmt(self.time_ms_median)} median "
@@ -154,6 +158,7 @@ class PoseEvalResult:
         return {
             "units": {"errors": "m", "auc": "percent", "time": "ms"},
             "thresholds": {"auc_max_m": AUC_MAX_THRESHOLD, "relative_to_diameter": RELATIVE_THRESHOLD},
+            "model_points": {"source": self.metric_points_source, "per_object": self.metric_points_count},
             "columns": dict(COLUMNS),
             "classes": [
                 {
@@ -285,7 +290,7 @@ def evaluate_poses(
             if d < 0:
                 rows.append((*key, c, np.nan, np.inf, np.inf))
                 continue
-            pose = (labels.R[k], labels.t[k], dets.R[d], dets.t[d], meta.model_points[c])
+            pose = (labels.R[k], labels.t[k], dets.R[d], dets.t[d], meta.points_for_metrics(c))
             rows.append((*key, c, float(dets.score[d]), add_error(*pose), adds_error(*pose)))
 
     table = np.array(rows, np.float64).reshape(-1, 6)
@@ -339,4 +344,6 @@ def evaluate_poses(
         time_ms_mean=float(np.mean(times)) if times else float("nan"),
         time_ms_median=float(np.median(times)) if times else float("nan"),
         n_timed_images=len(times),
+        metric_points_source=meta.metric_points_source,
+        metric_points_count=int(meta.points_for_metrics(0).shape[0]),
     )

@@ -12,7 +12,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from datagen.format.objects import IBB_EDGE_POINTS, OBJECT_ARRAYS, ObjectSetMeta
+from datagen.format.objects import IBB_EDGE_POINTS, METRIC_POINTS, OBJECT_ARRAYS, ObjectSetMeta
 
 SHARD_FORMAT = "yolopose-shard"
 SHARD_FORMAT_VERSION = 1
@@ -205,5 +205,5 @@ def read_object_meta(h5_group: h5py.Group) -> ObjectSetMeta:
         models_info = json.loads(group.attrs["models_info"])
     except json.JSONDecodeError as err:
         raise DatasetError(f"{where} attribute models_info is not JSON: {err}") from None
-    arrays = {name: group[name][()] for name in OBJECT_ARRAYS}
+    arrays = {name: group[name][()] for name in (*OBJECT_ARRAYS, METRIC_POINTS) if name in group}
     return ObjectSetMeta.from_arrays(arrays, group["names"].asstr()[()].tolist(), models_info, where)

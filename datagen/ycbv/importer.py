@@ -1,0 +1,349 @@
+"""Import: native YCB-Video frames (PoseCNN's layout, datagen.ycbv.native) -> shards, poses in the BOP model frames.
+
+The shard contract is the BOP import's (docs/bop.md): same fields and units, same checks before anything is written,
+resume by manifest, one worker process per shard (datagen.bop.importer's machinery). What differs is where the labels
+come from: poses from `-meta.mat`, mapped from each object's native frame into its BOP frame with the transform
+derived from `points.xyz` and the BOP mesh (datagen.ycbv.frames); the visible mask from `-label.png`; px_count_all
+from the BOP model's silhouette rendered at the pose (datagen.render), united with the labelled pixels so that
+visib_fract = px_count_visib / px_count_all stays within [0, 1]; bbox_obj and keypoints projected from the model.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
+from tqdm import tqdm
+
+from datagen.bop.importer import (
+    ImportConfig,
+    ImportSummary,
+    _decode,
+    _decode_single_channel,
+    _image_size,
+    _run_import_tasks,
+    _selection_digest,
+)
+from datagen.format.atomic import write_text_atomic
+from datagen.format.codecs import decode_image
+from datagen.format.geometry import project_points
+from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta, read_models_info
+from datagen.format.shards import Frame, FrameLabels, completed_shards, init_dataset
+from datagen.labels import bbox_from_mask, bbox_from_points
+from datagen.objects import ObjectSet, load_bop_models
+from datagen.render import Renderer
+from datagen.scene import PlacedObject, Scene
+from datagen.ycbv.frames import NativeFrame, load_points_xyz, native_frames
+from datagen.ycbv.native import (
+    NativeFormatError,
+    NativeFramePaths,
+    NativePaths,
+    list_frames,
+    read_box_names,
+    read_image_set,
+    read_meta,
+)
+
+# Written into the output dataset: the derived native -> BOP transform of each object, its residuals and the SHA-256
+# of both model files, so a resume (or another import into the same directory) does not derive it again.
+FRAMES_CACHE = "ycbv_model_frames.json"
+
+
+def _field(name: str) -> object:
+    # The options shared with import-bop keep one spelling: its field (default, bounds, help).
+    return ImportConfig.model_fields[name]
+
+
+class YcbvImportConfig(BaseModel):
+    """Everything that determines a native YCB-Video import (the `datagen import-ycbv` flags); kept in the manifest."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    dataset_root: Path = Field(description="YCB-Video root: data/, data_syn/, image_sets/, models/<name>/points.xyz")
+    models_dir: Path = Field(description="BOP ycbv models dir (models_info.json, obj_XXXXXX.ply in mm)")
+    split: Literal["data", "data_syn"] = Field("data", description="data (real videos) or data_syn (synthetic)")
+    image_set: str | None = Field(
+        None, description="image set: a name under ROOT/image_sets (keyframe, train, trainval) or a file"
+    )
+    scene_ids: list[int] | None = Field(None, description="comma-separated video ids (default: all, or the set's)")
+    obj_ids: list[int] | None = _field("obj_ids")
+    frames_per_shard: int = _field("frames_per_shard")
+    image_encoding: Literal["jpeg", "png"] = _field("image_encoding")
+    jpeg_quality: int = _field("jpeg_quality")
+    with_depth: bool = Field(False, description="import -depth.png")
+    with_masks: bool = Field(False, description="import -label.png as the visible-mask label image")
+    model_points: MetricPointsSource = Field(
+        "points.xyz", description="ADD / ADD-S points stored with the objects: points.xyz (the toolbox's) or sampled"
+    )
+    render_backend: Literal["egl", "osmesa"] = Field("egl", description="renderer of the model silhouettes")
+
+    @field_serializer("dataset_root", "models_dir")
+    def _absolute(self, value: Path) -> str:
+        return str(value.expanduser().absolute())
+
+    @field_validator("obj_ids", "scene_ids")
+    @classmethod
+    def _sorted_ids(cls, value: list[int] | None) -> list[int] | None:
+        if value is None:
+            return None
+        if not value or min(value) < 0:
+            raise ValueError(f"an id list must be non-empty and non-negative (or omitted for all), got {value}")
+        return sorted(set(value))
+
+    def image_set_file(self) -> Path | None:
+        """The image set file: a bare name (`keyframe`) is ROOT/image_sets/<name>.txt, anything else a path."""
+        if self.image_set is None:
+            return None
+        if "/" in self.image_set or self.image_set.endswith(".txt"):
+            return Path(self.image_set)
+        return NativePaths(self.dataset_root).image_set(self.image_set)
+
+
+@dataclass(frozen=True)
+class _NativeFrameSource:
+    """One native frame, checked, with its kept instances already in the BOP model frames (metres)."""
+
+    scene_id: int
+    im_id: int
+    paths: NativeFramePaths
+    size: tuple[int, int]  # height, width
+    K: np.ndarray
+    factor_depth: float
+    obj_id: np.ndarray  # (n,) = the label value of each instance
+    R: np.ndarray  # (n, 3, 3) BOP model frame
+    t: np.ndarray  # (n, 3) metres
+    dropped: int
+    with_depth: bool
+    with_masks: bool
+    models_dir: Path
+    set_ids: tuple[int, ...]  # the object set, for the worker's meshes
+    backend: str
+
+
+def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, progress: bool = True) -> ImportSummary:
+    """Import (or resume importing) the selected native YCB-Video frames into a shard dataset (docs/bop.md)."""
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    root = NativePaths(config.dataset_root)
+    all_ids = set(read_models_info(config.models_dir))
+    set_ids = tuple(sorted(all_ids if config.obj_ids is None else config.obj_ids))
+    unknown = sorted(set(set_ids) - all_ids)
+    if unknown:
+        raise NativeFormatError(f"obj_ids {unknown} are not in {config.models_dir / 'models_info.json'}")
+    sources = {i: (root.points_xyz(YCBV_NAMES.get(i, f"obj_{i:06d}")), _ply(config, i)) for i in set_ids}
+    for points, _ in sources.values():
+        if not points.is_file():
+            raise NativeFormatError(f"{points} is missing: the native model frame is derived from it")
+    # Everything cheap is checked before the meshes are loaded, so bad input fails fast.
+    frames = [_frame_source(config, root, scene_id, im_id, set_ids) for scene_id, im_id in _selection(config, root)]
+    meshes = _worker_objects(str(config.models_dir), set_ids)
+    out_dir = Path(out_dir)
+    cache = out_dir / FRAMES_CACHE
+    model_frames, cache_content = native_frames(sources, {o.obj_id: o.mesh for o in meshes}, cache)
+    frames = [_to_bop(frame, model_frames) for frame in frames]
+    meta = _object_meta(meshes, model_frames, sources, config.model_points)
+
+    source = f"ycbv:{config.dataset_root.absolute().name}/{config.split}"
+    stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
+    k = config.frames_per_shard
+    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
+    init_dataset(out_dir, stored)
+    write_text_atomic(cache, json.dumps(cache_content, indent=1) + "\n")
+    done = completed_shards(out_dir)
+    todo = [s for s in range(len(chunks)) if s not in done]
+    tasks = [(out_dir, s, chunks[s], meta, source, stored, _read_native_frame) for s in todo]
+    bar = tqdm(
+        total=len(frames),
+        initial=len(frames) - sum(len(chunks[s]) for s in todo),
+        unit="frame",
+        desc=f"import {source}",
+        disable=not progress,
+    )
+    with bar:
+        _run_import_tasks(tasks, workers, bar)
+    return ImportSummary(
+        out_dir=out_dir,
+        source=source,
+        scenes=len({f.scene_id for f in frames}),
+        frames=len(frames),
+        instances=sum(len(f.obj_id) for f in frames),
+        invisible_instances=0,  # known only once the labels are read (in the workers)
+        dropped_instances=sum(f.dropped for f in frames),
+        shards=len(chunks),
+        shards_written=len(todo),
+        shards_skipped=len(chunks) - len(todo),
+    )
+
+
+def _ply(config: YcbvImportConfig, obj_id: int) -> Path:
+    return config.models_dir / f"obj_{obj_id:06d}.ply"
+
+
+def _selection(config: YcbvImportConfig, root: NativePaths) -> list[tuple[int, int]]:
+    """The selected (scene_id, im_id), sorted: the image set's (default: every frame of the split), by video."""
+    listed = config.image_set_file()
+    if listed is not None and not listed.is_file():
+        raise NativeFormatError(f"image set {listed} is missing (a name under {root.root / 'image_sets'} or a file)")
+    frames = read_image_set(listed, config.split) if listed is not None else list_frames(root, config.split)
+    if config.scene_ids is not None:
+        frames = [f for f in frames if f[0] in set(config.scene_ids)]
+    if not frames:
+        raise NativeFormatError(f"the selection names no frames of {root.split_dir(config.split)}")
+    return frames
+
+
+def _frame_source(
+    config: YcbvImportConfig, root: NativePaths, scene_id: int, im_id: int, set_ids: tuple[int, ...]
+) -> _NativeFrameSource:
+    """Check one frame's files (image headers, the whole -meta.mat, -box.txt names) and gather its kept poses."""
+    paths = root.frame(config.split, scene_id, im_id)
+    split_dir = root.split_dir(config.split)
+    if not paths.meta.is_file():
+        raise NativeFormatError(f"{paths.meta} is missing (frame {scene_id}/{im_id} of the selection)")
+    size = _image_size(paths.color, split_dir)
+    for other in [paths.label] + ([paths.depth] if config.with_depth else []):
+        if _image_size(other, split_dir) != size:
+            raise NativeFormatError(f"{other} is not {size[1]}x{size[0]} like {paths.color}")
+    meta = read_meta(paths.meta)
+    unknown = sorted(set(meta.cls_indexes.tolist()) - set(read_models_info(config.models_dir)))
+    if unknown:
+        raise NativeFormatError(f"{paths.meta}: classes {unknown} are not in {config.models_dir / 'models_info.json'}")
+    if not (0.0 < meta.K[0, 2] < size[1] and 0.0 < meta.K[1, 2] < size[0]):
+        raise NativeFormatError(f"{paths.meta}: the principal point lies outside the {size[1]}x{size[0]} image")
+    if config.split == "data":
+        names = sorted(read_box_names(paths.box)) if paths.box.is_file() else None
+        expected = sorted(YCBV_NAMES.get(int(c), "?") for c in meta.cls_indexes)
+        if names is None or names != expected:
+            raise NativeFormatError(f"{paths.box} lists {names}, but {paths.meta} has the objects {expected}")
+    kept = [k for k, c in enumerate(meta.cls_indexes) if int(c) in set_ids]
+    return _NativeFrameSource(
+        scene_id=scene_id,
+        im_id=im_id,
+        paths=paths,
+        size=size,
+        K=meta.K,
+        factor_depth=meta.factor_depth,
+        obj_id=meta.cls_indexes[kept].astype(np.int32),
+        R=meta.R[kept],
+        t=meta.t[kept],
+        dropped=len(meta.cls_indexes) - len(kept),
+        with_depth=config.with_depth,
+        with_masks=config.with_masks,
+        models_dir=config.models_dir,
+        set_ids=set_ids,
+        backend=config.render_backend,
+    )
+
+
+def _to_bop(frame: _NativeFrameSource, model_frames: dict[int, NativeFrame]) -> _NativeFrameSource:
+    poses = [model_frames[int(i)].pose_to_bop(R, t) for i, R, t in zip(frame.obj_id, frame.R, frame.t, strict=True)]
+    R = np.array([p[0] for p in poses], np.float64).reshape(-1, 3, 3)  # noqa: N806
+    t = np.array([p[1] for p in poses], np.float64).reshape(-1, 3)
+    return _replace(frame, R=R, t=t)
+
+
+def _replace(frame: _NativeFrameSource, **changes: np.ndarray) -> _NativeFrameSource:
+    return _NativeFrameSource(**{**frame.__dict__, **changes})
+
+
+def _object_meta(
+    objects: ObjectSet,
+    model_frames: dict[int, NativeFrame],
+    sources: dict[int, tuple[Path, Path]],
+    points: MetricPointsSource,
+) -> ObjectSetMeta:
+    """The shards' object set; with points 'points.xyz' its ADD / ADD-S points are the toolbox's, in the BOP frame."""
+    meta = objects.meta()
+    if points == "sampled":
+        return meta
+    mapped = [model_frames[i].points_to_bop(load_points_xyz(sources[i][0])) for i in objects.ids]
+    counts = {len(p) for p in mapped}
+    if len(counts) != 1:
+        listing = {i: len(p) for i, p in zip(objects.ids, mapped, strict=True)}
+        raise NativeFormatError(f"the points.xyz files differ in point count {listing}; use --model-points sampled")
+    return ObjectSetMeta(**{**meta.__dict__, "metric_points": np.stack(mapped).astype(np.float32)})
+
+
+# -- per process: the meshes and the silhouette renderer (a spawned worker builds its own once) ------------------------
+
+
+@functools.cache
+def _worker_objects(models_dir: str, obj_ids: tuple[int, ...]) -> ObjectSet:
+    return load_bop_models(models_dir, obj_ids)
+
+
+@functools.cache
+def _worker_renderer(width: int, height: int, backend: str) -> Renderer:
+    return Renderer(width, height, backend=backend)
+
+
+def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
+    """(n, H, W) bool: each instance's BOP model rendered alone at its pose (the camera is the world frame)."""
+    placed = []
+    for obj_id, R, t in zip(src.obj_id, src.R, src.t, strict=True):
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = R, t
+        placed.append(PlacedObject(int(obj_id), pose))
+    scene = Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3), objects)
+    renderer = _worker_renderer(src.size[1], src.size[0], src.backend)
+    renderer.set_scene(scene)
+    return renderer.render_silhouettes(np.eye(4), src.K)
+
+
+def _read_native_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> Frame:
+    """Decode one checked native frame and label it (see the module docstring)."""
+    image = _decode(src.paths.color, decode_image)
+    label = _decode(src.paths.label, _decode_single_channel)
+    for name, array in (("color", image), ("label", label)):
+        if array.shape[:2] != src.size:
+            raise NativeFormatError(f"{src.paths.prefix}-{name}.png decodes to another size than its header says")
+    objects = _worker_objects(str(src.models_dir), src.set_ids)
+    silhouettes = _silhouettes(src, objects) if len(src.obj_id) else np.zeros((0, *src.size), bool)
+    classes = meta.class_index(src.obj_id)
+    rows = []
+    mask = np.zeros(src.size, np.uint16)
+    for k, (obj_id, c, R, t) in enumerate(zip(src.obj_id, classes, src.R, src.t, strict=True)):  # noqa: N806
+        visible = label == obj_id
+        mask[visible] = k + 1
+        px_all, px_visib = int(np.sum(silhouettes[k] | visible)), int(np.sum(visible))
+        hull = objects.by_id(int(obj_id)).mesh.convex_hull.vertices
+        rows.append(
+            (
+                bbox_from_points(project_points(hull, R, t, src.K)),
+                bbox_from_mask(visible),
+                px_all,
+                px_visib,
+                px_visib / px_all if px_all else 0.0,
+                project_points(meta.keypoints_ibb[c], R, t, src.K),
+            )
+        )
+    n = len(rows)
+    labels = FrameLabels(
+        obj_id=src.obj_id,
+        R=src.R.astype(np.float32),
+        t=src.t.astype(np.float32),
+        bbox_obj=np.array([r[0] for r in rows], np.float32).reshape(n, 4),
+        bbox_visib=np.array([r[1] for r in rows], np.float32).reshape(n, 4),
+        px_count_all=np.array([r[2] for r in rows], np.int32),
+        px_count_visib=np.array([r[3] for r in rows], np.int32),
+        visib_fract=np.array([r[4] for r in rows], np.float32),
+        keypoints_2d=np.array([r[5] for r in rows], np.float32).reshape(n, meta.keypoints_ibb.shape[1], 2),
+    )
+    depth = None
+    if src.with_depth:
+        raw = _decode(src.paths.depth, _decode_single_channel)
+        depth = (raw.astype(np.float64) / src.factor_depth).astype(np.float32)
+    return Frame(
+        image=image,
+        K=src.K,
+        scene_id=src.scene_id,
+        im_id=src.im_id,
+        labels=labels,
+        depth=depth,
+        mask_visib=mask if src.with_masks else None,
+    )
