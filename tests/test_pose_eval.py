@@ -9,7 +9,7 @@ from conftest import box_object_meta
 from scipy.spatial.transform import Rotation
 
 from datagen.format.objects import ObjectSetMeta
-from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
+from datagen.format.shards import DatasetReader, Frame, FrameLabels, ShardWriter, init_dataset
 from yolopose.data.dataset import DataConfig, PoseDataset, SourceConfig
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.evaluator import GroundTruth, evaluation_data_config
@@ -298,3 +298,39 @@ def test_shard_frame_labels_are_accepted():
     res = evaluate_poses(gt, [dets(7, 0, [1, 13], [T, T + [0.1, 0, 0]])], make_meta())
     assert res.n_images == 2 and res.cardinality_error == 0.0
     np.testing.assert_allclose(res.add_s, [0.0, 0.0], atol=1e-6)
+
+
+def test_metric_points_are_used_and_recorded(tmp_path):
+    """With metric_points (the toolbox's points.xyz) ADD uses them, not model_points; metrics.json says which."""
+    sampled = make_meta()
+    # Points all on the x axis: a rotation about x moves none of them, so ADD is 0 with these, > 0 with the box.
+    line = np.zeros((3, 7, 3), np.float32)
+    line[:, :, 0] = np.linspace(-0.05, 0.05, 7)
+    toolbox = ObjectSetMeta(**{**sampled.__dict__, "metric_points": line})
+    turned = R0 @ Rotation.from_euler("x", 30, degrees=True).as_matrix()
+    gt, det = [(48, 1, labels([1], [T]))], dets(48, 1, [1], [T], Rs=[turned])
+    res_sampled, res_toolbox = evaluate_poses(gt, [det], sampled), evaluate_poses(gt, [det], toolbox)
+    assert res_sampled.add[0] > 0.005 and res_toolbox.add[0] == pytest.approx(0.0, abs=1e-7)
+    assert (res_sampled.metric_points_source, res_sampled.metric_points_count) == (
+        "sampled",
+        len(box_points((1, 1, 1))),
+    )
+    res_toolbox.write(tmp_path)
+    written = json.loads((tmp_path / "metrics.json").read_text())["model_points"]
+    assert written == {"source": "points.xyz", "per_object": 7}
+    assert "ADD / ADD-S points: points.xyz (7 per object)" in (tmp_path / "table.md").read_text()
+
+
+def test_metric_points_travel_through_a_shard(tmp_path):
+    meta = box_object_meta((1, 5))
+    points = np.random.default_rng(0).normal(0, 0.02, (2, 11, 3)).astype(np.float32)
+    with_points = ObjectSetMeta(**{**meta.__dict__, "metric_points": points})
+    init_dataset(tmp_path, {"test": True})
+    frame_labels = FrameLabels.empty()
+    with ShardWriter(tmp_path, 0, objects=with_points, source="generated", seed=0, config={}) as writer:
+        writer.add(Frame(np.zeros((48, 64, 3), np.uint8), np.eye(3), 0, 0, frame_labels))
+        writer.commit()
+    read = DatasetReader(tmp_path).objects
+    assert read.metric_points_source == "points.xyz"
+    np.testing.assert_array_equal(read.metric_points, points)
+    np.testing.assert_array_equal(read.points_for_metrics(1), points[1])

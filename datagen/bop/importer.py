@@ -179,14 +179,43 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
     meta = load_bop_models(config.models_dir, config.obj_ids).meta()
     source = f"bop:{config.dataset_root.absolute().name}/{config.split}"
     stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
-    k = config.frames_per_shard
-    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
+    shards, written = write_import_shards(
+        Path(out_dir), frames, meta, source, stored, config.frames_per_shard, workers=workers, progress=progress
+    )
+    return ImportSummary(
+        out_dir=Path(out_dir),
+        source=source,
+        scenes=len({f.scene_id for f in frames}),
+        frames=len(frames),
+        instances=sum(len(f.obj_id) for f in frames),
+        invisible_instances=sum(int(np.sum(f.visib_fract <= 0.0)) for f in frames),
+        dropped_instances=sum(f.dropped for f in frames),
+        shards=shards,
+        shards_written=written,
+        shards_skipped=shards - written,
+    )
 
-    out_dir = Path(out_dir)
+
+def write_import_shards(
+    out_dir: Path,
+    frames: list[Any],
+    meta: ObjectSetMeta,
+    source: str,
+    stored: dict,
+    frames_per_shard: int,
+    *,
+    workers: int,
+    progress: bool,
+    read_frame: Callable[[Any, ObjectSetMeta], Frame] | None = None,
+) -> tuple[int, int]:
+    """Write the checked frames as shards of `frames_per_shard` (resuming: shards in the manifest are skipped), one
+    worker process per shard; returns (shards, shards written now). `read_frame` as in _write_import_shard."""
+    k = frames_per_shard
+    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
     init_dataset(out_dir, stored)
     done = completed_shards(out_dir)
     todo = [s for s in range(len(chunks)) if s not in done]
-    tasks = [(out_dir, s, chunks[s], meta, source, stored) for s in todo]
+    tasks = [(out_dir, s, chunks[s], meta, source, stored, read_frame) for s in todo]
     bar = tqdm(
         total=len(frames),
         initial=len(frames) - sum(len(chunks[s]) for s in todo),
@@ -196,18 +225,7 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
     )
     with bar:
         _run_import_tasks(tasks, workers, bar)
-    return ImportSummary(
-        out_dir=out_dir,
-        source=source,
-        scenes=len({f.scene_id for f in frames}),
-        frames=len(frames),
-        instances=sum(len(f.obj_id) for f in frames),
-        invisible_instances=sum(int(np.sum(f.visib_fract <= 0.0)) for f in frames),
-        dropped_instances=sum(f.dropped for f in frames),
-        shards=len(chunks),
-        shards_written=len(todo),
-        shards_skipped=len(chunks) - len(todo),
-    )
+    return len(chunks), len(todo)
 
 
 def _selection_digest(frames: list[_FrameSource]) -> str:

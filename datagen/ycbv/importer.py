@@ -18,7 +18,6 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
-from tqdm import tqdm
 
 from datagen.bop.importer import (
     ImportConfig,
@@ -26,14 +25,14 @@ from datagen.bop.importer import (
     _decode,
     _decode_single_channel,
     _image_size,
-    _run_import_tasks,
     _selection_digest,
+    write_import_shards,
 )
 from datagen.format.atomic import write_text_atomic
 from datagen.format.codecs import decode_image
 from datagen.format.geometry import project_points
 from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta, read_models_info
-from datagen.format.shards import Frame, FrameLabels, completed_shards, init_dataset
+from datagen.format.shards import DatasetReader, Frame, FrameLabels, init_dataset
 from datagen.labels import bbox_from_mask, bbox_from_points
 from datagen.objects import ObjectSet, load_bop_models
 from datagen.render import Renderer
@@ -150,33 +149,32 @@ def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, pr
 
     source = f"ycbv:{config.dataset_root.absolute().name}/{config.split}"
     stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
-    k = config.frames_per_shard
-    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
     init_dataset(out_dir, stored)
     write_text_atomic(cache, json.dumps(cache_content, indent=1) + "\n")
-    done = completed_shards(out_dir)
-    todo = [s for s in range(len(chunks)) if s not in done]
-    tasks = [(out_dir, s, chunks[s], meta, source, stored, _read_native_frame) for s in todo]
-    bar = tqdm(
-        total=len(frames),
-        initial=len(frames) - sum(len(chunks[s]) for s in todo),
-        unit="frame",
-        desc=f"import {source}",
-        disable=not progress,
+    shards, written = write_import_shards(
+        out_dir,
+        frames,
+        meta,
+        source,
+        stored,
+        config.frames_per_shard,
+        workers=workers,
+        progress=progress,
+        read_frame=_read_native_frame,
     )
-    with bar:
-        _run_import_tasks(tasks, workers, bar)
+    reader = DatasetReader(out_dir)  # visib_fract is known once the labels are read: count it in the shards' labels
+    invisible = sum(int(np.sum(reader.labels(i)[3].visib_fract <= 0.0)) for i in range(len(reader)))
     return ImportSummary(
         out_dir=out_dir,
         source=source,
         scenes=len({f.scene_id for f in frames}),
         frames=len(frames),
         instances=sum(len(f.obj_id) for f in frames),
-        invisible_instances=0,  # known only once the labels are read (in the workers)
+        invisible_instances=invisible,
         dropped_instances=sum(f.dropped for f in frames),
-        shards=len(chunks),
-        shards_written=len(todo),
-        shards_skipped=len(chunks) - len(todo),
+        shards=shards,
+        shards_written=written,
+        shards_skipped=shards - written,
     )
 
 
