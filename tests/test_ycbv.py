@@ -13,6 +13,7 @@ from datagen.bop import ImportConfig, import_bop, load_scene_camera, load_scene_
 from datagen.cli import main as datagen_main
 from datagen.format.objects import YCBV_NAMES
 from datagen.format.shards import DatasetReader
+from datagen.labels import bbox_from_mask
 from datagen.objects import load_bop_models
 from datagen.render import Renderer
 from datagen.scene import PlacedObject, Scene
@@ -74,6 +75,8 @@ def native_root(objects, frames_cache, ycbv_dir: Path, tmp_path_factory: pytest.
     boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in (i["bbox_visib"] for i in info)])
     color = (scene_dir / "rgb" / "000001.png").read_bytes()
     write_native_frame(NativePaths(root).frame("data", 48, 1), color, out.depth, label, meta, boxes)
+    # What the renderer says each model covers (for the expected px_count_all), kept beside the native root.
+    (root.parent / f"{root.name}_px_count_all.json").write_text(json.dumps(out.amodal_masks.sum(axis=(1, 2)).tolist()))
     (root / "image_sets").mkdir()
     (root / "image_sets" / "keyframe.txt").write_text("0048/000001\n")
     for obj_id in FRAME_OBJ_IDS:
@@ -139,8 +142,14 @@ def test_native_import_matches_the_bop_import(
         visible = label == obj_id
         np.testing.assert_array_equal(a.mask_visib == k + 1, visible)
         assert la.px_count_visib[k] == visible.sum()
-    np.testing.assert_allclose(la.visib_fract, lb.visib_fract, atol=0.03)
-    np.testing.assert_allclose(la.bbox_visib, lb.bbox_visib, atol=3.0)
+        np.testing.assert_array_equal(la.bbox_visib[k], bbox_from_mask(visible))
+    # px_count_all: the models' silhouettes, as the fixture's renderer drew them (the label lies inside them), and
+    # within 2 % of BOP's counts for the official models. visib_fract is not compared with BOP's: BOP's visibility
+    # test tolerates 15 mm of depth, so where objects touch it counts pixels visible that a z-buffer hides.
+    rendered = json.loads((native_root.parent / f"{native_root.name}_px_count_all.json").read_text())
+    np.testing.assert_array_equal(la.px_count_all, rendered)
+    np.testing.assert_allclose(la.px_count_all, lb.px_count_all, rtol=0.02)
+    np.testing.assert_allclose(la.visib_fract, la.px_count_visib / la.px_count_all, rtol=1e-6)
     depth = cv2.imread(str(native_root / "data" / "0048" / "000001-depth.png"), cv2.IMREAD_UNCHANGED)
     np.testing.assert_allclose(a.depth, depth / FACTOR_DEPTH, atol=1e-4)
 
