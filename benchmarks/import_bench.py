@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import shutil
 import statistics
 import time
@@ -103,7 +104,8 @@ def prepare_native(work: Path, frames: int, obj_ids: list[int]) -> Path:
         o.obj_id: (SHARED_YCBV / "models_points_xyz" / o.name / "points.xyz", MODELS_DIR / f"obj_{o.obj_id:06d}.ply")
         for o in objects
     }
-    model_frames, _ = native_frames(sources, {o.obj_id: o.mesh for o in objects}, work / "native_frames.json")
+    model_frames, cache = native_frames(sources, {o.obj_id: o.mesh for o in objects})
+    (work / "native_frames.json").write_text(json.dumps(cache))  # the import's own cache: not timed again
     reader = DatasetReader(work / "generated")
     paths = NativePaths(root)
     lines = []
@@ -136,15 +138,15 @@ def prepare_native(work: Path, frames: int, obj_ids: list[int]) -> Path:
     return root
 
 
-def time_import_ycbv(root: Path, out: Path, workers: int, cache: Path) -> tuple[float, int]:
+def time_import_ycbv(root: Path, out: Path, obj_ids: list[int], workers: int, cache: Path) -> tuple[float, int]:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     if cache.is_file():  # the model frames derived by prepare_native: the import's own cache
         shutil.copy(cache, out / "ycbv_model_frames.json")
     start = time.perf_counter()
     config = YcbvImportConfig(
-        dataset_root=root, models_dir=MODELS_DIR, image_set="bench", frames_per_shard=100, with_depth=True,
-        with_masks=True,
+        dataset_root=root, models_dir=MODELS_DIR, image_set="bench", obj_ids=obj_ids, frames_per_shard=100,
+        with_depth=True, with_masks=True,
     )  # fmt: skip
     summary = import_ycbv(config, out, workers=workers, progress=False)
     return time.perf_counter() - start, summary.frames
@@ -200,7 +202,9 @@ def main() -> None:
     bop_root = prepare(args.work, args.frames, obj_ids)
     native_root = prepare_native(args.work, args.ycbv_frames, obj_ids)
     runs = [
-        time_import_ycbv(native_root, args.work / "imported_ycbv", args.workers, args.work / "native_frames.json")
+        time_import_ycbv(
+            native_root, args.work / "imported_ycbv", obj_ids, args.workers, args.work / "native_frames.json"
+        )
         for _ in range(args.repeats)
     ]
     seconds = statistics.median(r[0] for r in runs)

@@ -139,7 +139,8 @@ def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, pr
         if not points.is_file():
             raise NativeFormatError(f"{points} is missing: the native model frame is derived from it")
     # Everything cheap is checked before the meshes are loaded, so bad input fails fast.
-    frames = [_frame_source(config, root, scene_id, im_id, set_ids) for scene_id, im_id in _selection(config, root)]
+    selection = _selection(config, root)
+    frames = [_frame_source(config, root, scene_id, im_id, set_ids, all_ids) for scene_id, im_id in selection]
     meshes = _worker_objects(str(config.models_dir), set_ids)
     out_dir = Path(out_dir)
     cache = out_dir / FRAMES_CACHE
@@ -196,7 +197,12 @@ def _selection(config: YcbvImportConfig, root: NativePaths) -> list[tuple[int, i
 
 
 def _frame_source(
-    config: YcbvImportConfig, root: NativePaths, scene_id: int, im_id: int, set_ids: tuple[int, ...]
+    config: YcbvImportConfig,
+    root: NativePaths,
+    scene_id: int,
+    im_id: int,
+    set_ids: tuple[int, ...],
+    all_ids: set[int],
 ) -> _NativeFrameSource:
     """Check one frame's files (image headers, the whole -meta.mat, -box.txt names) and gather its kept poses."""
     paths = root.frame(config.split, scene_id, im_id)
@@ -208,7 +214,7 @@ def _frame_source(
         if _image_size(other, split_dir) != size:
             raise NativeFormatError(f"{other} is not {size[1]}x{size[0]} like {paths.color}")
     meta = read_meta(paths.meta)
-    unknown = sorted(set(meta.cls_indexes.tolist()) - set(read_models_info(config.models_dir)))
+    unknown = sorted(set(meta.cls_indexes.tolist()) - all_ids)
     if unknown:
         raise NativeFormatError(f"{paths.meta}: classes {unknown} are not in {config.models_dir / 'models_info.json'}")
     if not (0.0 < meta.K[0, 2] < size[1] and 0.0 < meta.K[1, 2] < size[0]):
