@@ -14,6 +14,7 @@ from datagen.format.objects import (
     IBB_CROSS_RATIO,
     IBB_EDGE_POINTS,
     KEYPOINT_LAYOUTS,
+    METRIC_POINTS,
     N_MODEL_POINTS,
     OBJECT_ARRAYS,
     KeypointRepresentation,
@@ -168,7 +169,9 @@ def test_object_meta_array_form_round_trips_and_checks_shapes(ycbv_models_dir):
     meta = load_bop_models(ycbv_models_dir, [3, 5]).meta()
     arrays = meta.to_arrays()
     assert list(arrays) == list(OBJECT_ARRAYS)
-    assert {f.name for f in dataclasses.fields(ObjectSetMeta)} == {*OBJECT_ARRAYS, "names", "models_info"}
+    # Every field is stored: the arrays, names, models_info, and the optional metric_points (None: not stored).
+    assert {f.name for f in dataclasses.fields(ObjectSetMeta)} == {*OBJECT_ARRAYS, METRIC_POINTS, "names", "models_info"}
+    assert meta.metric_points is None and METRIC_POINTS not in arrays
     for name, (dtype, per_object) in OBJECT_ARRAYS.items():
         assert arrays[name].dtype == dtype and arrays[name].shape == (2, *per_object)
     back = ObjectSetMeta.from_arrays(arrays, list(meta.names), meta.models_info)
