@@ -170,7 +170,8 @@ def test_object_meta_array_form_round_trips_and_checks_shapes(ycbv_models_dir):
     arrays = meta.to_arrays()
     assert list(arrays) == list(OBJECT_ARRAYS)
     # Every field is stored: the arrays, names, models_info, and the optional metric_points (None: not stored).
-    assert {f.name for f in dataclasses.fields(ObjectSetMeta)} == {*OBJECT_ARRAYS, METRIC_POINTS, "names", "models_info"}
+    stored = {*OBJECT_ARRAYS, METRIC_POINTS, "names", "models_info"}
+    assert {f.name for f in dataclasses.fields(ObjectSetMeta)} == stored
     assert meta.metric_points is None and METRIC_POINTS not in arrays
     for name, (dtype, per_object) in OBJECT_ARRAYS.items():
         assert arrays[name].dtype == dtype and arrays[name].shape == (2, *per_object)
