@@ -10,6 +10,7 @@ visib_fract = px_count_visib / px_count_all stays within [0, 1]; bbox_obj and ke
 
 from __future__ import annotations
 
+import atexit
 import functools
 import json
 from dataclasses import dataclass
@@ -283,7 +284,9 @@ def _worker_objects(models_dir: str, obj_ids: tuple[int, ...]) -> ObjectSet:
 
 @functools.cache
 def _worker_renderer(width: int, height: int, backend: str) -> Renderer:
-    return Renderer(width, height, backend=backend)
+    renderer = Renderer(width, height, backend=backend)
+    atexit.register(renderer.close)  # before interpreter shutdown, where PyOpenGL can no longer clean up quietly
+    return renderer
 
 
 def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
