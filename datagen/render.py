@@ -399,22 +399,30 @@ class Renderer:
 
     def render_color(self, world_from_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
         """Only the lit color (H, W, 3) uint8 and depth (H, W) float32 of the whole scene."""
-        if self._pr_scene is None:
-            raise RuntimeError("call set_scene(scene) before render")
-        if self.backend == "osmesa" and self._frames_since_create >= OSMESA_RECREATE_EVERY:
-            self._delete_context()
-            self._create_context()
-        self._pr_scene.set_pose(self._camera_node, _opengl_camera(world_from_cam))
+        self._set_camera(world_from_cam, K)
         if self.config.antialias == "ssaa2":
             color, depth = self._supersampled(K)
         else:
-            _set_intrinsics(self._camera_node.camera, K)
             color, depth = self._offscreen.render(self._pr_scene, flags=self._color_flags)
             color, depth = np.ascontiguousarray(color[..., :3]), np.asarray(depth, np.float32)
             if self.config.antialias == "edge":
                 color = edge_antialias(color, depth)
         self._frames_since_create += 1
         return color, depth
+
+    def render_silhouettes(self, world_from_cam: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
+        """Only each labeled object's amodal silhouette (n_objects, H, W) bool: no color pass (e.g. for real images)."""
+        self._set_camera(world_from_cam, K)
+        return self._object_depths(self._objects_in_view(world_from_cam, K)) > 0
+
+    def _set_camera(self, world_from_cam: np.ndarray, K: np.ndarray) -> None:  # noqa: N803
+        if self._pr_scene is None:
+            raise RuntimeError("call set_scene(scene) before render")
+        if self.backend == "osmesa" and self._frames_since_create >= OSMESA_RECREATE_EVERY:
+            self._delete_context()
+            self._create_context()
+        _set_intrinsics(self._camera_node.camera, K)
+        self._pr_scene.set_pose(self._camera_node, _opengl_camera(world_from_cam))
 
     def _supersampled(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
         """Color rendered at 2x and area-averaged; depth from a 1x depth pass (the pixel-centre depth labels need)."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -195,14 +195,44 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
         check_instance_labels(frame.where, frame.label_fields(), K=K, object_keypoints=meta.keypoints_ibb[classes])
     source = f"bop:{config.dataset_root.absolute().name}/{config.split}"
     stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
-    k = config.frames_per_shard
-    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
+    shards, written = write_import_shards(
+        Path(out_dir), frames, meta, source, stored, config.frames_per_shard, workers=workers, progress=progress
+    )
+    return ImportSummary(
+        out_dir=Path(out_dir),
+        source=source,
+        scenes=len({f.scene_id for f in frames}),
+        frames=len(frames),
+        instances=sum(len(f.obj_id) for f in frames),
+        invisible_instances=sum(int(np.sum(f.visib_fract <= 0.0)) for f in frames),
+        dropped_instances=sum(f.dropped for f in frames),
+        shards=shards,
+        shards_written=written,
+        shards_skipped=shards - written,
+        obj_ids_restricted=config.obj_ids is not None,
+    )
 
-    out_dir = Path(out_dir)
+
+def write_import_shards(
+    out_dir: Path,
+    frames: list[Any],
+    meta: ObjectSetMeta,
+    source: str,
+    stored: dict,
+    frames_per_shard: int,
+    *,
+    workers: int,
+    progress: bool,
+    read_frame: Callable[[Any, ObjectSetMeta], Frame] | None = None,
+) -> tuple[int, int]:
+    """Write the checked frames as shards of `frames_per_shard` (resuming: shards in the manifest are skipped), one
+    worker process per shard; returns (shards, shards written now). `read_frame` as in _write_import_shard."""
+    k = frames_per_shard
+    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
     init_dataset(out_dir, stored)
     done = completed_shards(out_dir)
     todo = [s for s in range(len(chunks)) if s not in done]
-    tasks = [(out_dir, s, chunks[s], meta, source, stored) for s in todo]
+    tasks = [(out_dir, s, chunks[s], meta, source, stored, read_frame) for s in todo]
     bar = tqdm(
         total=len(frames),
         initial=len(frames) - sum(len(chunks[s]) for s in todo),
@@ -212,19 +242,7 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
     )
     with bar:
         _run_import_tasks(tasks, workers, bar)
-    return ImportSummary(
-        out_dir=out_dir,
-        source=source,
-        scenes=len({f.scene_id for f in frames}),
-        frames=len(frames),
-        instances=sum(len(f.obj_id) for f in frames),
-        invisible_instances=sum(int(np.sum(f.visib_fract <= 0.0)) for f in frames),
-        dropped_instances=sum(f.dropped for f in frames),
-        shards=len(chunks),
-        shards_written=len(todo),
-        shards_skipped=len(chunks) - len(todo),
-        obj_ids_restricted=config.obj_ids is not None,
-    )
+    return len(chunks), len(todo)
 
 
 def check_instance_labels(
@@ -453,9 +471,19 @@ def _run_import_tasks(tasks: list[tuple], workers: int, bar: tqdm) -> None:
 
 
 def _write_import_shard(
-    out_dir: Path, shard_index: int, frames: list[_FrameSource], meta: ObjectSetMeta, source: str, config: dict
+    out_dir: Path,
+    shard_index: int,
+    frames: list[Any],
+    meta: ObjectSetMeta,
+    source: str,
+    config: dict,
+    read_frame: Callable[[Any, ObjectSetMeta], Frame] | None = None,
 ) -> ShardRecord:
-    """Read and label the frames of one shard and commit it; the writer removes its temp file on any error."""
+    """Read and label the frames of one shard and commit it; the writer removes its temp file on any error.
+
+    `read_frame` turns one frame source into a Frame (default: a BOP frame, its JPEG bytes passed through;
+    datagen.ycbv passes its native reader).
+    """
     with ShardWriter(
         out_dir,
         shard_index,
@@ -468,6 +496,9 @@ def _write_import_shard(
         jpeg_subsampling=config["jpeg_subsampling"],
     ) as writer:
         for frame in frames:
+            if read_frame is not None:
+                writer.add(read_frame(frame, meta))
+                continue
             data = _read_bytes(frame.rgb)
             # A JPEG source into JPEG shards is stored byte for byte: re-encoding would only lose quality.
             passthrough = data if config["image_encoding"] == "jpeg" == image_encoding_of(data) else None
