@@ -65,13 +65,24 @@ def iou(a, b):
     return (a & b).sum() / max((a | b).sum(), 1)
 
 
+def off_edge_disagreements(expected, actual):
+    """Pixels where two silhouettes disagree farther than one pixel from `expected`'s edge (rasterisation rules
+    may differ on edge pixels only; a shift or a wrong pose shows up off the edge)."""
+    kernel = np.ones((3, 3), np.uint8)
+    edge = expected ^ cv2.erode(expected.astype(np.uint8), kernel).astype(bool)
+    band = cv2.dilate(edge.astype(np.uint8), kernel).astype(bool)
+    return int(((expected ^ actual) & ~band).sum())
+
+
 def test_amodal_masks_match_reprojected_meshes(objects, rendered):
     checked = 0
     for scene, _, K, output, labels, _ in rendered:
         for row, obj_id in enumerate(labels.obj_id):
             k = [p.obj_id for p in scene.objects].index(obj_id)
             expected = rasterize(objects.by_id(obj_id).mesh, labels.R[row], labels.t[row], K, output.depth.shape)
-            assert iou(expected, output.amodal_masks[k]) > 0.95, f"object {obj_id}"
+            # Small objects (a 400 px mug) have IoU ~0.93 from edge pixels alone: every disagreement is on the edge.
+            assert off_edge_disagreements(expected, output.amodal_masks[k]) == 0, f"object {obj_id}"
+            assert iou(expected, output.amodal_masks[k]) > 0.9, f"object {obj_id}"
             assert labels.px_count_all[row] == output.amodal_masks[k].sum()
             checked += 1
     assert checked >= 8
@@ -266,8 +277,9 @@ def test_edge_antialiasing_touches_only_silhouette_edges(lit_scene, plain):
     changed = (smoothed.color != plain.color).any(axis=-1)
     near_edge = cv2.dilate((cv2.Laplacian(plain.depth, cv2.CV_32F) != 0).astype(np.uint8), np.ones((5, 5)))
     assert changed.any() and not (changed & ~near_edge.astype(bool)).any()
-    for k in range(len(lit_scene[0].objects)):  # every silhouette gets a blended border
-        border = cv2.morphologyEx(plain.amodal_masks[k].astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3)))
+    for k in range(len(lit_scene[0].objects)):  # every visible silhouette gets a blended border
+        visible = (plain.visible_mask == k).astype(np.uint8)
+        border = cv2.morphologyEx(visible, cv2.MORPH_GRADIENT, np.ones((3, 3)))
         if border.any():
             assert changed[border.astype(bool)].mean() > 0.5
 

@@ -176,6 +176,7 @@ def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, pr
         shards=shards,
         shards_written=written,
         shards_skipped=shards - written,
+        obj_ids_restricted=config.obj_ids is not None,
     )
 
 
