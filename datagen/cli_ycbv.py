@@ -33,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     option("--frames-per-shard", type=int, dest="frames_per_shard")
     option("--encoding", choices=choices("image_encoding"), dest="image_encoding")
     option("--jpeg-quality", type=int, dest="jpeg_quality")
+    option("--jpeg-subsampling", choices=choices("jpeg_subsampling"), dest="jpeg_subsampling")
     option("--depth", action="store_true", dest="with_depth")
     option("--masks", action="store_true", dest="with_masks")
     option("--model-points", choices=choices("model_points"), dest="model_points")

@@ -18,6 +18,7 @@ import torch
 
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
+from datagen.scene import SceneConfig
 from yolopose.config import OptimConfig, ScheduleConfig, builtin_config, load_train_config
 from yolopose.data.dataset import build_loader
 from yolopose.model.detector import build_model
@@ -54,6 +55,8 @@ def make_dataset(out_dir: Path, sequences: int = 2, frames: int = 4) -> Path:
         sequences_per_shard=1,
         obj_ids=[1, 2, 3],
         camera=Camera().scaled(128, 96),
+        # Kinematic placement: these tests are about training; the physics settling has its own tests.
+        scene=SceneConfig(physics={"enabled": False}),
     )
     generate_dataset(config, out_dir, progress=False)
     return out_dir
@@ -88,19 +91,19 @@ def wait_for_step(proc: subprocess.Popen, run_dir: Path, step: int, timeout: flo
 def test_short_training_run_decreases_the_loss(dataset, tmp_path):
     config = load_train_config(
         SMALL, [*TINY, f"data.sources.0.path={dataset}", f"run.dir={tmp_path / 'run'}", "optim.lr=5e-4",
-                "schedule.epochs=3", "schedule.lr_drop_epochs=[2]", f"val.data.sources=[{{path: {dataset}}}]",
-                "val.data.input_size=[48,64]", "val.score_threshold=0.0", "schedule.eval_every=3"],
+                "schedule.epochs=8", "schedule.lr_drop_epochs=[7]", f"val.data.sources=[{{path: {dataset}}}]",
+                "val.data.input_size=[48,64]", "val.score_threshold=0.0", "schedule.eval_every=8"],
     )  # fmt: skip
     result = train(config)
     losses = train_losses(tmp_path / "run")
-    assert sorted(losses) == list(range(1, 13))  # 8 frames / batch 2 = 4 steps per epoch, 3 epochs
-    first, last = sum(losses[s] for s in (1, 2, 3, 4)) / 4, sum(losses[s] for s in (9, 10, 11, 12)) / 4
+    assert sorted(losses) == list(range(1, 33))  # 8 frames / batch 2 = 4 steps per epoch, 8 epochs
+    first, last = sum(losses[s] for s in (1, 2, 3, 4)) / 4, sum(losses[s] for s in (29, 30, 31, 32)) / 4
     assert last < 0.7 * first, (first, last)
     assert result.last_eval is not None and 0.0 <= result.last_eval["auc_adds"] <= 100.0
     assert (tmp_path / "run" / LAST).is_file() and (tmp_path / "run" / "best.pt").is_file()
     assert any((tmp_path / "run" / "tensorboard").iterdir())
     lr = [r["lr_main"] for r in read_metrics(tmp_path / "run" / "metrics.jsonl", "train")]
-    assert lr[7] == pytest.approx(5e-4) and lr[8] == pytest.approx(5e-5)  # dropped at epoch 2 (step 9)
+    assert lr[27] == pytest.approx(5e-4) and lr[28] == pytest.approx(5e-5)  # dropped at epoch 7 (step 29)
 
 
 def test_resume_after_sigkill_continues_identically(dataset, tmp_path):

@@ -74,6 +74,7 @@ class YcbvImportConfig(BaseModel):
     frames_per_shard: int = _field("frames_per_shard")
     image_encoding: Literal["jpeg", "png"] = _field("image_encoding")
     jpeg_quality: int = _field("jpeg_quality")
+    jpeg_subsampling: Literal["420", "444"] = _field("jpeg_subsampling")
     with_depth: bool = Field(False, description="import -depth.png")
     with_masks: bool = Field(False, description="import -label.png as the visible-mask label image")
     model_points: MetricPointsSource = Field(
