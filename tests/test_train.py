@@ -110,7 +110,10 @@ def test_resume_after_sigkill_continues_identically(dataset, tmp_path):
     # 4 steps per epoch, 3 epochs; checkpoints every 5 steps and at epoch ends, so the kill after step 6 resumes
     # from step 5, in the middle of epoch 1, and the learning-rate drop after epoch 1 happens after the resume.
     extra = [*RANDOM, "schedule.epochs=3", "schedule.lr_drop_epochs=[2]", "schedule.checkpoint_every_steps=5"]
-    train(load_train_config(SMALL, cli_args(dataset, tmp_path / "a", *extra)[5:]))  # uninterrupted, in this process
+    # Uninterrupted, in a fresh process like the killed and resumed runs: the test process may hold libraries (e.g.
+    # pybullet from earlier tests) that change floating-point state, and with it the last bits of the losses.
+    uninterrupted = subprocess.run(cli_args(dataset, tmp_path / "a", *extra), capture_output=True, text=True)
+    assert uninterrupted.returncode == 0, uninterrupted.stderr
     expected = train_losses(tmp_path / "a")
     assert sorted(expected) == list(range(1, 13))
 
