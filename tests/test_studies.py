@@ -107,7 +107,7 @@ def test_datasize_errors_are_one_line(datasize_run, tmp_path, capsys):
 
 def test_parts_lists_the_job_array_indices(capsys):
     assert datasize.main(["parts", "smoke"]) == 0
-    assert capsys.readouterr().out.splitlines() == ["0\tseq002", "1\tseq004", "2\tseq006", "3\tseq008", "4\tseq010"]
+    assert capsys.readouterr().out.splitlines() == ["0\tseq004", "1\tseq008", "2\tseq012", "3\tseq016", "4\tseq020"]
 
 
 def test_error_bins_match_the_papers_figure():

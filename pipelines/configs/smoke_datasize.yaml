@@ -1,20 +1,20 @@
-# CPU smoke run (about 20 minutes on 2 cores): the paper's nesting (each subset = the previous + the same number of
-# new sequences, all + the same synthetic set) at a fifth of its scale in sequences and far fewer frames.
+# CPU smoke run (about 20 minutes on one core): the paper's nesting (each subset = the previous + the same number of
+# new sequences, all + the same synthetic set) at a quarter of its scale in sequences and far fewer frames.
 out: runs/datasize_smoke
 base_config: cpu  # the CPU recipe (yolopose/configs/cpu.yaml); its validation is switched off per subset
 train_overrides:
   - data.epoch_length=64  # equal compute per subset: 8 steps per epoch whatever the subset size
-  - schedule.epochs=16
-  - schedule.lr_drop_epochs=[12]
+  - schedule.epochs=40
+  - schedule.lr_drop_epochs=[32]
   - schedule.eval_every=0
   - run.progress=false
-subsets: [2, 4, 6, 8, 10]
+subsets: [4, 8, 12, 16, 20]
 generated:  # pipelines.recipe.RecipeData (the recipe's 96 x 72 scenes, closer objects) + the study's counts
   objects: builtin
   obj_ids: [1, 2, 3, 4, 5]
-  frames_per_sequence: 4
-  test_sequences: 4
-  synthetic_images: 20
+  frames_per_sequence: 10
+  test_sequences: 8
+  synthetic_images: 40
   seed: 0
-score_threshold: 0.3
+score_threshold: 0.5
 torch_threads: 1
