@@ -33,6 +33,7 @@ FLOOR_BELOW_TABLE = 0.75  # metres from the table top down to the floor
 ROOM_HEIGHT = 2.6  # metres from the floor to the ceiling
 MAX_OBJECT_HEIGHT = 0.35  # metres; bounds the look-at height (YCB objects stand < 0.3 m tall)
 _MAX_PLACEMENT_TRIES = 100
+_CONTACT_TOLERANCE = 2e-4  # metres: how close to the contact position the bisection of a slide ends
 _STABLE_POSE_MERGE_DEG = 10.0  # poses whose "down" directions in the object frame differ less are one pose
 _BALANCE_STREAM = 0x0B1EC7  # separates the dataset-level object rotation's RNG stream from the scenes' streams
 
@@ -120,7 +121,10 @@ class PosePrior(BaseModel):
       only; without it, a drop counts as `stable`).
     `clutter` is the fraction of the placement square that the standing objects' footprints cover: it sets the
     square's side (within `SceneConfig.placement_area`), so higher values pack objects closer (more occlusion and
-    contact). Objects that find no free spot are dropped too (with physics), so large objects are not left out.
+    contact). `contact` is the probability that a standing object, once it has a free spot, is slid toward the
+    nearest standing one until their footprints are `SceneConfig.object_gap` apart: side by side, as YCB-Video's
+    objects often stand (most of frame 48/1's instances touch another). Objects that find no free spot are dropped
+    too (with physics), so large objects are not left out.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -130,6 +134,7 @@ class PosePrior(BaseModel):
     drop: float = Field(0.2, ge=0.0)
     upright_max_tilt_deg: float = Field(20.0, ge=0.0, le=90.0)
     clutter: Range = (0.25, 0.45)
+    contact: float = Field(0.8, ge=0.0, le=1.0)
 
     @model_validator(mode="after")
     def _some_weight(self) -> PosePrior:
@@ -417,10 +422,32 @@ def _yaw(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _slide_into_contact(shape: np.ndarray, placed: list[np.ndarray], gap: float) -> np.ndarray:
+    """The translation that moves the free footprint `shape` toward the nearest placed one until it comes `gap` from
+    a placed footprint (bisection on the straight path; at its end the centroids meet, which overlaps)."""
+    centre = shape.mean(axis=0)
+    target = min(placed, key=lambda other: float(np.linalg.norm(other.mean(axis=0) - centre))).mean(axis=0)
+    path = target - centre
+    free, blocked = 0.0, 1.0
+    while (blocked - free) * np.linalg.norm(path) > _CONTACT_TOLERANCE:
+        middle = (free + blocked) / 2
+        if all(polygon_separation(shape + middle * path, other) >= gap for other in placed):
+            free = middle
+        else:
+            blocked = middle
+    return free * path
+
+
 def _place(
-    resting: _Resting, half_area: float, placed: list[np.ndarray], gap: float, rng: np.random.Generator
+    resting: _Resting,
+    half_area: float,
+    placed: list[np.ndarray],
+    gap: float,
+    contact: bool,
+    rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Try random yaw + position in the square [-half_area, half_area]^2; returns (4x4 pose, footprint) or None.
+    With `contact`, the free spot found is then slid against the nearest placed footprint.
 
     A yaw about the vertical turns the footprint in the plane, so the hull is projected once, not once per try."""
     for _ in range(_MAX_PLACEMENT_TRIES):
@@ -434,6 +461,9 @@ def _place(
         xy = np.array([rng.uniform(*x_range), rng.uniform(*y_range)])
         shape = footprint + xy
         if all(polygon_separation(shape, other) >= gap for other in placed):
+            if contact and placed:
+                xy = xy + _slide_into_contact(shape, placed, gap)
+                shape = footprint + xy
             pose = np.eye(4)
             pose[:3, :3] = yaw @ resting.rotation
             pose[:3, 3] = [xy[0], xy[1], resting.lift]
@@ -477,7 +507,8 @@ def sample_scene(
     footprints: list[np.ndarray] = []
     placed: list[PlacedObject] = []
     for obj, resting in standing:
-        result = _place(resting, half_area, footprints, config.object_gap, rng)
+        contact = bool(rng.random() < config.pose_prior.contact)
+        result = _place(resting, half_area, footprints, config.object_gap, contact, rng)
         if result is not None:
             placed.append(PlacedObject(obj.obj_id, result[0]))
             footprints.append(result[1])
@@ -629,7 +660,7 @@ def _sample_distractors(
         if shape == "sphere":
             size[2] = size[0]
         mesh = distractor_mesh(shape, size)
-        result = _place(_resting(mesh.vertices, np.eye(3)), half_area, footprints, config.object_gap, rng)
+        result = _place(_resting(mesh.vertices, np.eye(3)), half_area, footprints, config.object_gap, False, rng)
         if result is not None:
             color = rng.uniform(0.05, 0.95, size=3)
             distractors.append(Distractor(shape, size, result[0], color))

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -43,12 +42,12 @@ from pipelines.study import (
     run_step,
     save_figure,
     set_torch_threads,
-    study_main,
     train_model,
     write_table,
 )
 
 NAME = "datasize"
+DESCRIPTION = "one model per nested subset of training sequences (+ the same synthetic set): AUC and CE"
 # The paper's figure (tex, fig:video_subset): YOLOPose A trained on 16 .. 80 YCB-V videos + all synthetic images.
 PAPER = {
     "sequences": (16, 32, 48, 64, 80),
@@ -336,19 +335,8 @@ def comparison(rows: list[dict]) -> str:
     return text
 
 
-STUDY = Study(
-    name=NAME,
-    description="one model per nested subset of training sequences (+ the same synthetic set): AUC and CE",
-    config_cls=DatasizeConfig,
-    parts=parts,
-    prepare=prepare,
-    run_part=run_part,
-    aggregate=aggregate,
-)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return study_main(STUDY, argv)
+STUDY = Study(NAME, DESCRIPTION, DatasizeConfig, parts, prepare, run_part, aggregate)
+main = STUDY.main
 
 
 if __name__ == "__main__":

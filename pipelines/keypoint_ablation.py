@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Literal
@@ -44,13 +43,13 @@ from pipelines.study import (
     run_step,
     save_figure,
     set_torch_threads,
-    study_main,
     train_model,
     write_table,
 )
 from yolopose.detections import ImageDetections
 
 NAME = "keypoint_ablation"
+DESCRIPTION = "one model per keypoint representation; EPnP / EPnP R + head t / heads: ADD(-S) and its AUC"
 REPRESENTATION_TITLES = {"fps8": "FPS-8", "bb8": "BB-8", "ibb32": "IBB-32"}
 METHOD_TITLES = {"epnp": "EPnP", "epnp_r_head_t": "EPnP for R; head for t", "heads": "heads for R and t"}
 # The paper's Table tab:ablation (YCB-V): (representation, method, ADD(-S) accuracy, AUC of ADD(-S)). Its second
@@ -352,19 +351,8 @@ def report_text(config: KeypointAblationConfig, metrics: dict[str, dict], missin
     return "\n".join(lines) + "\n"
 
 
-STUDY = Study(
-    name=NAME,
-    description="one model per keypoint representation; EPnP / EPnP R + head t / heads: ADD(-S) and its AUC",
-    config_cls=KeypointAblationConfig,
-    parts=parts,
-    prepare=prepare,
-    run_part=run_part,
-    aggregate=aggregate,
-)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return study_main(STUDY, argv)
+STUDY = Study(NAME, DESCRIPTION, KeypointAblationConfig, parts, prepare, run_part, aggregate)
+main = STUDY.main
 
 
 if __name__ == "__main__":

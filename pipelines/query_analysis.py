@@ -20,7 +20,6 @@ representation (run, or reused when it has finished: the study machinery skips f
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -43,12 +42,12 @@ from pipelines.study import (
     run_study,
     save_figure,
     set_torch_threads,
-    study_main,
     write_json,
     write_npz,
 )
 
 NAME = "query_analysis"
+DESCRIPTION = "object queries vs detected classes and image patches, their box centres, decoder cross-attention"
 PART = "queries"
 SOURCE_RECORD = "source.json"
 
@@ -350,19 +349,8 @@ def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
-STUDY = Study(
-    name=NAME,
-    description="object queries vs detected classes and image patches, their box centres, decoder cross-attention",
-    config_cls=QueryAnalysisConfig,
-    parts=parts,
-    prepare=prepare,
-    run_part=run_part,
-    aggregate=aggregate,
-)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return study_main(STUDY, argv)
+STUDY = Study(NAME, DESCRIPTION, QueryAnalysisConfig, parts, prepare, run_part, aggregate)
+main = STUDY.main
 
 
 if __name__ == "__main__":

@@ -45,7 +45,6 @@ from pipelines.study import (
     part_dir,
     run_step,
     save_figure,
-    study_main,
     write_npz,
     write_table,
 )
@@ -57,6 +56,7 @@ from yolopose.model.losses import point_matching_loss
 from yolopose.model.rotest import RotEst
 
 NAME = "rotest_vs_epnp"
+DESCRIPTION = "RotEst vs OpenCV EPnP on the same IBB-32 keypoints, by keypoint error (the paper's ablation figure)"
 PAPER_BINS = ("0-2", "2-4", "4-6", "6-8", "8-10", "10-12", "12-14", "14-16", "16-18", "18-20", ">20")
 # The paper's figure (tex, fig:epnp_rotest_comp): AUC per keypoint-error bin, YOLOPose on YCB-V test.
 PAPER_AUC = {
@@ -597,19 +597,8 @@ def report_text(config: RotEstVsEpnpConfig, sections: list[str], missing: list[s
     return "\n".join([*header, "", *sections])
 
 
-STUDY = Study(
-    name=NAME,
-    description="RotEst vs OpenCV EPnP on the same IBB-32 keypoints, by keypoint error (the paper's ablation figure)",
-    config_cls=RotEstVsEpnpConfig,
-    parts=parts,
-    prepare=prepare,
-    run_part=run_part,
-    aggregate=aggregate,
-)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    return study_main(STUDY, argv)
+STUDY = Study(NAME, DESCRIPTION, RotEstVsEpnpConfig, parts, prepare, run_part, aggregate)
+main = STUDY.main
 
 
 if __name__ == "__main__":

@@ -223,6 +223,10 @@ class Study(Generic[C]):
     run_part: Callable[[C, Path, str], dict]
     aggregate: Callable[[C, Path, dict[str, dict], list[str]], list[Path]]
 
+    def main(self, argv: Sequence[str] | None = None) -> int:
+        """The study's console entry: each study module's `main` (pyproject.toml's scripts)."""
+        return study_main(self, argv)
+
 
 def part_dir(out: Path, name: str) -> Path:
     return out / PARTS_DIR / name

@@ -52,21 +52,23 @@ def test_settled_objects_rest_on_the_table(objects, settled):
             assert np.all(np.abs(placed.world_from_obj[:2, 3]) < half)
 
 
-@pytest.mark.xfail(
-    strict=True, reason="known gap: dropped objects end apart (see report, issue 10), not yet in contact"
-)
-def test_settled_objects_touch_each_other(objects, settled):
-    touching = 0
-    for scene in settled:
+def test_default_scenes_have_objects_in_contact(objects):
+    """Standing objects slid side by side (pose_prior.contact, default 0.8) stay in contact after settling: most
+    scenes of the default prior have a touching pair, as YCB-Video's tabletops do."""
+    scenes = [sample_scene(objects, SceneConfig(), np.random.default_rng(seed)) for seed in range(4)]
+    touching: set[tuple[int, int]] = set()
+    for index, scene in enumerate(scenes):
         with Simulation(scene.table_size, PhysicsConfig()) as sim:
             bodies = [
                 sim.add(object_collision_shape(objects.by_id(p.obj_id).mesh), p.world_from_obj) for p in scene.objects
             ]
-            for a in bodies:
-                for b in bodies:
-                    if a < b and sim._pb.getClosestPoints(a, b, 0.003, physicsClientId=sim._client):
-                        touching += 1
-    assert touching >= 1, "no two settled objects are in contact (leaning, stacked or side by side)"
+            for i, a in enumerate(bodies):
+                for b in bodies[i + 1 :]:
+                    if sim._pb.getClosestPoints(a, b, 0.003, physicsClientId=sim._client):
+                        touching |= {(index, a), (index, b)}
+    instances = sum(len(scene.objects) for scene in scenes)
+    assert len({index for index, _ in touching}) > len(scenes) // 2, "most scenes have objects in contact"
+    assert len(touching) / instances >= 0.4, f"{len(touching)} of {instances} instances touch another"
 
 
 def test_settled_scenes_stay_put_when_simulated_again(objects, settled):

@@ -30,7 +30,7 @@ def datasize_tree() -> dict:
         "train_overrides": [*TINY, "schedule.epochs=1", "schedule.lr_drop_epochs=[5]", "schedule.eval_every=0"],
         "subsets": [1, 2],
         "generated": {
-            "obj_ids": [1, 2, 3],
+            "obj_ids": [2, 3],  # non-symmetric only: every prediction of the 1-step model feeds rotest_vs_epnp
             "width": 64,
             "height": 48,
             "frames_per_sequence": 1,
