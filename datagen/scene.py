@@ -63,7 +63,7 @@ class AppearanceConfig(BaseModel):
 
     spot_lights: IntRange = Field((1, 2), description="how many of the scene's lights are shadow-casting spot lights")
     spot_cone_deg: Range = Field((45.0, 65.0), description="outer half-angle of a spot light's cone (degrees)")
-    exposure: Range = Field((0.8, 2.4), description="multiplier of all light (log-uniform): the camera's exposure")
+    exposure: Range = Field((0.25, 0.8), description="multiplier of all light (log-uniform): the camera's exposure")
     texture_saturation: Range = Field((0.0, 0.3), description="HSV saturation of the procedural textures' colours")
     texture_dir: str | None = Field(
         None, description="folder of images (png/jpg) for the table, floor and wall textures; None: procedural"

@@ -187,6 +187,7 @@ def test_realism_statistics_of_generated_and_real_shards(ycbv_models_dir: Path, 
         "stacked",
         "touching",
         "clipped pixels",
+        "brightness",
         "elev deg",
         "002_master_chef_can",
     ):

@@ -14,7 +14,8 @@ and no world frame is needed:
   1500-point samples plus 2 mm, so surfaces closer than ~5 mm count);
 - **camera**: distance from the camera to the mean of the instances' centres, elevation of the camera above the table
   plane seen from there;
-- **clipped pixels**: pixels with a channel at 0 or 255, over a sample of decoded images.
+- **clipped pixels**: pixels with a channel at 0 or 255, over a sample of decoded images;
+- **brightness**: each sampled image's mean luma (Rec. 601 weights, 0-255), p10/p50/p90 over the images.
 Frames are subsampled evenly (`max_frames`, `max_images`), so the cost stays bounded on large datasets.
 """
 
@@ -31,6 +32,7 @@ from datagen.format.shards import DatasetReader, FrameLabels
 
 TABLE_TOLERANCE = 0.01  # metres
 UPRIGHT_DEG = 20.0
+LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], np.float32)  # Rec. 601 luma of RGB
 TOUCH_DISTANCE = 0.006  # metres between sampled surface points
 OCCLUDED_BELOW = 0.9  # visib_fract below this: occluded by more than 10 %
 _SUPPORT_POINTS = 300  # model points used for support heights (of the 1500 stored)
@@ -129,10 +131,11 @@ def realism_summary(root: Path, *, max_frames: int = 1000, max_images: int = 100
             touching.extend(geometry["touching"].tolist())
             distance.append(geometry["distance"])
             elevation.append(geometry["elevation"])
-        clipped = []
+        clipped, brightness = [], []
         for i in _evenly(len(reader), max_images):
             image = reader[int(i)].image
             clipped.append(float(np.any((image == 0) | (image == 255), axis=-1).mean()))
+            brightness.append(float((image.astype(np.float32) @ LUMA_WEIGHTS).mean()))
     counts, edges = np.histogram(visib, bins=10, range=(0.0, 1.0))
     objects_hist = np.bincount(np.asarray(per_frame, int)) if per_frame else np.zeros(0, int)
     return {
@@ -151,6 +154,7 @@ def realism_summary(root: Path, *, max_frames: int = 1000, max_images: int = 100
         "stacked_fraction": _fraction(stacked),
         "touching_fraction": _fraction(touching),
         "clipped_pixel_fraction": float(np.mean(clipped)) if clipped else None,
+        "brightness": _stats(brightness),
         "camera_distance_m": _stats(distance),
         "camera_elevation_deg": _stats(elevation),
     }
@@ -176,6 +180,7 @@ def format_realism(summaries: list[dict]) -> str:
         ("stacked", "stacked_fraction"),
         ("touching", "touching_fraction"),
         ("clipped pixels", "clipped_pixel_fraction"),
+        ("brightness p10/50/90", "brightness"),
         ("cam dist p10/50/90", "camera_distance_m"),
         ("elev deg p10/50/90", "camera_elevation_deg"),
     ]
