@@ -203,6 +203,17 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
                     glBindRenderbuffer(GL_RENDERBUFFER, buffer)
                     glRenderbufferStorage(GL_RENDERBUFFER, storage, *size)
 
+        # pyrender draws opaque meshes back to front, so under llvmpipe every hidden fragment of the room and table
+        # is shaded (with every light) before a nearer one overwrites it. Front to back, the depth test rejects them
+        # before shading; the image is the same (opaque meshes, depth test), the color pass about 1.5x cheaper.
+        def _sorted_mesh_nodes(self, scene: object) -> list:
+            camera = scene.get_pose(scene.main_camera_node)[:3, 3]
+            nodes = scene.mesh_nodes  # in name order (_OrderedScene): ties keep it, so the order is deterministic
+            solid = [n for n in nodes if not n.mesh.is_transparent]
+            transparent = super()._sorted_mesh_nodes(scene)[len(solid) :]
+            solid.sort(key=lambda node: float(np.linalg.norm(scene.get_pose(node)[:3, 3] - camera)))
+            return solid + transparent
+
         # pyrender renders every light's shadow map on every call. The lights and meshes of a sequence never move
         # (`Renderer.set_scene` builds a new pyrender scene for the next one), so one pass per light and scene does.
         def render(self, scene: object, flags: int, seg_node_map: dict | None = None) -> object:

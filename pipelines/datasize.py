@@ -47,6 +47,7 @@ from pipelines.study import (
 )
 
 NAME = "datasize"
+UNDERFIT_GAP = 5.0  # AUC points: a model that scores its training frames less above held-out ones underfits
 DESCRIPTION = "one model per nested subset of training sequences (+ the same synthetic set): AUC and CE"
 # The paper's figure (tex, fig:video_subset): YOLOPose A trained on 16 .. 80 YCB-V videos + all synthetic images.
 PAPER = {
@@ -170,16 +171,19 @@ def _train(config: DatasizeConfig, out: Path, sequences: int) -> dict:
     return train_model(config.base_config, training_overrides(config, out, sequences), part_name(sequences))
 
 
-def _evaluate(config: DatasizeConfig, out: Path, checkpoint: Path, name: str) -> dict:
+def _evaluate(
+    config: DatasizeConfig, checkpoint: Path, data_dir: Path, out_dir: Path, scene_ids: list[int] | None = None
+) -> dict:
     from yolopose.evaluate import evaluate_checkpoint
 
     set_torch_threads(config.torch_threads)
     result = evaluate_checkpoint(
         checkpoint,
-        data_dirs(config, out)["test"],
-        part_dir(out, name) / "eval",
+        data_dir,
+        out_dir,
         score_threshold=config.score_threshold,
         max_frames=config.eval_max_frames,
+        scene_ids=scene_ids,
         device=config.eval_device,
     )
     return result.to_json()
@@ -189,11 +193,21 @@ def run_part(config: DatasizeConfig, out: Path, name: str) -> dict:
     sequences = next(n for n in config.subsets if part_name(n) == name)
     directory = part_dir(out, name)
     trained = run_step(directory / "trained.json", lambda: _train(config, out, sequences), f"training {name}")
+    checkpoint, dirs = Path(trained["checkpoint"]), data_dirs(config, out)
     evaluation = run_step(
-        directory / "evaluated.json", lambda: _evaluate(config, out, Path(trained["checkpoint"]), name), f"eval {name}"
+        directory / "evaluated.json",
+        lambda: _evaluate(config, checkpoint, dirs["test"], directory / "eval"),
+        f"eval {name}",
     )
-    dirs = data_dirs(config, out)
-    scene_ids = read_json(out / "data" / "sequences.json")["order"][:sequences]
+    order = read_json(out / "data" / "sequences.json")["order"]
+    # The smallest subset's sequences are in every subset's training set: scored on them, each model shows how well
+    # it fits frames it trained on, beside how it generalizes (an underfit model scores both alike).
+    seen = run_step(
+        directory / "evaluated_seen.json",
+        lambda: _evaluate(config, checkpoint, dirs["train"], directory / "eval_seen", order[: config.subsets[0]]),
+        f"eval {name} on the first subset's training frames",
+    )
+    scene_ids = order[:sequences]
     return {
         "sequences": sequences,
         "scene_ids": scene_ids,
@@ -207,6 +221,10 @@ def run_part(config: DatasizeConfig, out: Path, name: str) -> dict:
         "test_images": evaluation["n_images"],
         "test_instances": evaluation["n_instances"],
         "missed": evaluation["n_missed"],
+        "seen_auc_adds": seen["class_mean"]["auc_adds"],
+        "seen_auc_add_s": seen["class_mean"]["auc_add_s"],
+        "seen_cardinality_error": seen["cardinality_error"],
+        "seen_images": seen["n_images"],
         "checkpoint": trained["checkpoint"],
     }
 
@@ -218,6 +236,9 @@ COLUMNS = (
     ("auc_adds", "AUC ADD-S", ".1f"),
     ("auc_add_s", "AUC ADD(-S)", ".1f"),
     ("cardinality_error", "CE", ".2f"),
+    ("seen_auc_adds", "seen AUC ADD-S", ".1f"),
+    ("seen_auc_add_s", "seen AUC ADD(-S)", ".1f"),
+    ("seen_cardinality_error", "seen CE", ".2f"),
     ("paper_sequences", "paper sequences", "d"),
     ("paper_auc_adds", "paper AUC ADD-S", ".1f"),
     ("paper_auc_add_s", "paper AUC ADD(-S)", ".1f"),
@@ -325,6 +346,7 @@ def comparison(rows: list[dict]) -> str:
         f"AUC ADD(-S) {change['auc_add_s']:+.1f}, CE {change['cardinality_error']:+.2f} (the paper from 16 to 80: "
         f"+7.7, +7.9, -0.19); AUC ADD(-S) {trend}."
     )
+    text += fit_diagnosis(done)
     undetected = [str(r["sequences"]) for r in done if r["missed"] == r["test_instances"]]
     if undetected:
         text += (
@@ -333,6 +355,28 @@ def comparison(rows: list[dict]) -> str:
             "generalizes), so these rows measure the pipeline, not the trade-off."
         )
     return text
+
+
+def fit_diagnosis(rows: list[dict]) -> str:
+    """Why the curve looks as it does: each model on frames it trained on (the first subset's) against held-out."""
+    rows = [r for r in rows if r.get("seen_auc_adds") is not None]
+    if not rows:
+        return ""
+    gaps = [r["seen_auc_adds"] - r["auc_adds"] for r in rows]
+    seen = ", ".join(f"{r['seen_auc_adds']:.1f}" for r in rows)
+    text = (
+        f" On the first subset's {rows[0]['seen_images']} training frames, which every model trained on, AUC ADD-S "
+        f"is {seen} (held-out minus that: {', '.join(f'{-g:+.1f}' for g in gaps)})."
+    )
+    if max(gaps) < UNDERFIT_GAP:
+        return text + (
+            " No model scores its own training frames clearly better than unseen ones: the models underfit, so at "
+            "this training length more data cannot show; train longer per subset."
+        )
+    return text + (
+        " The smaller subsets fit their frames better than they generalize; the gap shows how much the models "
+        "memorise instead of generalize at each data size."
+    )
 
 
 STUDY = Study(NAME, DESCRIPTION, DatasizeConfig, parts, prepare, run_part, aggregate)

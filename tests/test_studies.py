@@ -75,9 +75,13 @@ def test_datasize_full_run_skips_finished_parts_and_writes_the_figure_table_repo
     assert set(large["scene_ids"]) > set(small["scene_ids"]), "the subsets are nested"
     assert small["synthetic_frames"] == large["synthetic_frames"] == 2
     assert all(0 <= m["auc_adds"] <= 100 and m["cardinality_error"] >= 0 for m in metrics.values())
+    # Every model is also scored on the first subset's frames, which both trained on (1 sequence of 1 frame).
+    assert small["seen_images"] == large["seen_images"] == 1
+    assert all(0 <= m["seen_auc_adds"] <= 100 for m in metrics.values())
     rows = (out / "table.csv").read_text().splitlines()
     assert rows[0].startswith("sequences,real_frames,synthetic_frames,auc_adds") and len(rows) == 3
-    assert "Unfinished" not in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "Unfinished" not in report and "On the first subset's 1 training frames" in report
 
 
 def test_datasize_resumes_inside_a_part(datasize_run, capsys):

@@ -129,10 +129,16 @@ def _with_time(det: ImageDetections, time_s: float) -> ImageDetections:
     )
 
 
-def evaluation_data_config(train_data: DataConfig, data_dir: str | Path, max_frames: int | None = None) -> DataConfig:
-    """One dataset directory at the training input size, every instance kept, no augmentation."""
+def evaluation_data_config(
+    train_data: DataConfig,
+    data_dir: str | Path,
+    max_frames: int | None = None,
+    scene_ids: list[int] | None = None,
+) -> DataConfig:
+    """One dataset directory (its `scene_ids` only, when given) at the training input size, every instance kept, no
+    augmentation."""
     return DataConfig(
-        sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames)],
+        sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames, scene_ids=scene_ids)],
         input_size=train_data.input_size,
         keep_all_instances=True,
         augment={"enabled": False},
@@ -148,6 +154,7 @@ def evaluate_checkpoint(
     workers: int = 0,
     score_threshold: float = 0.5,
     max_frames: int | None = None,
+    scene_ids: list[int] | None = None,
     device: str = "auto",
 ) -> PoseEvalResult:
     """Evaluate a checkpoint on a dataset directory and write the tables, curves and BOP CSV into out_dir.
@@ -156,7 +163,7 @@ def evaluate_checkpoint(
     """
     torch_device = select_device(device, 0)
     model, config, meta = load_trained_model(checkpoint, torch_device)
-    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames)
+    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames, scene_ids)
     check_object_set(loader.dataset.objects, meta, str(data_dir))
     # ADD / ADD-S use the data's points (the toolbox's points.xyz where the data carries them), same ids and order.
     scoring = dataclasses.replace(meta, metric_points=loader.dataset.objects.metric_points)
@@ -207,9 +214,14 @@ def evaluate_results_csv(
 
 
 def evaluation_loader(
-    config: TrainConfig, data_dir: str | Path, batch_size: int, workers: int, max_frames: int | None = None
+    config: TrainConfig,
+    data_dir: str | Path,
+    batch_size: int,
+    workers: int,
+    max_frames: int | None = None,
+    scene_ids: list[int] | None = None,
 ) -> DataLoader:
-    data = evaluation_data_config(config.data, data_dir, max_frames)
+    data = evaluation_data_config(config.data, data_dir, max_frames, scene_ids)
     return build_loader(data, keypoints=config.model.keypoints, batch_size=batch_size, workers=workers, train=False)
 
 
