@@ -261,6 +261,24 @@ def test_shadow_maps_are_rendered_once_per_scene(lit_scene, monkeypatch):
         assert len(passes) == 2
 
 
+def test_front_to_back_drawing_gives_pyrenders_image(objects):
+    """Opaque meshes are drawn nearest first (cheaper under llvmpipe); the image must be pyrender's own order's."""
+    import pyrender
+
+    config = SceneConfig(objects_per_scene=(5, 6), distractors_per_scene=(2, 2))
+    rng = np.random.default_rng(4)
+    scene = sample_scene(objects, config, rng)
+    pose = camera_trajectory(scene, config, 2, rng)[1]
+    with Renderer(SMALL.width, SMALL.height) as ours, Renderer(SMALL.width, SMALL.height) as theirs:
+        inner = theirs._offscreen._renderer
+        inner._sorted_mesh_nodes = pyrender.renderer.Renderer._sorted_mesh_nodes.__get__(inner)
+        for renderer in (ours, theirs):
+            renderer.set_scene(scene)
+        order = [n.name for n in ours._offscreen._renderer._sorted_mesh_nodes(ours._pr_scene)]
+        assert order != [n.name for n in inner._sorted_mesh_nodes(theirs._pr_scene)]
+        np.testing.assert_array_equal(ours.render(pose, SMALL.K).color, theirs.render(pose, SMALL.K).color)
+
+
 def test_filmic_tone_mapping_rolls_off_instead_of_clipping(lit_scene, plain):
     scene, pose = lit_scene
     bright = dataclasses.replace(scene, exposure=4.0)
