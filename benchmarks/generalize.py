@@ -59,10 +59,10 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--eval-every", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2, help="generator processes")
-    # On this shared 2-core machine at 72 x 96, batch 8: two threads measured 23 img/s alone but 2 img/s beside
-    # another training process or a test suite (a second thread stalls whenever the other waits); one thread gave
-    # 8 to 12 img/s beside another one-thread training. 2 threads pays only on an idle machine.
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (2 on an idle machine)")
+    # A wall-time benchmark, meant for an idle machine: there two threads train at 17 to 23 img/s (72 x 96, batch 8)
+    # against 11 for one. Beside another training or a test suite a second thread stalls whenever the other waits
+    # (2 img/s measured): pass --threads 1 on a shared machine.
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (1 on a shared machine)")
     parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides of the cpu config")
     args = parser.parse_args()
 
