@@ -67,9 +67,11 @@ def iou(a, b):
 
 def off_edge_disagreements(expected, actual):
     """Pixels where two silhouettes disagree farther than one pixel from `expected`'s edge (rasterisation rules
-    may differ on edge pixels only; a shift or a wrong pose shows up off the edge)."""
+    may differ on edge pixels only; a shift or a wrong pose shows up off the edge). Where the image frame cuts a
+    silhouette, the frame is its edge too (eroded with 0 outside the image)."""
     kernel = np.ones((3, 3), np.uint8)
-    edge = expected ^ cv2.erode(expected.astype(np.uint8), kernel).astype(bool)
+    eroded = cv2.erode(expected.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    edge = expected ^ eroded.astype(bool)
     band = cv2.dilate(edge.astype(np.uint8), kernel).astype(bool)
     return int(((expected ^ actual) & ~band).sum())
 
