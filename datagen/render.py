@@ -205,7 +205,7 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
 
         # pyrender draws opaque meshes back to front, so under llvmpipe every hidden fragment of the room and table
         # is shaded (with every light) before a nearer one overwrites it. Front to back, the depth test rejects them
-        # before shading; the image is the same (opaque meshes, depth test), the color pass about 1.5x cheaper.
+        # before shading; the image is the same (opaque meshes, depth test), the color pass 1.3x cheaper (measured).
         def _sorted_mesh_nodes(self, scene: object) -> list:
             camera = scene.get_pose(scene.main_camera_node)[:3, 3]
             nodes = scene.mesh_nodes  # in name order (_OrderedScene): ties keep it, so the order is deterministic

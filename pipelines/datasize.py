@@ -47,7 +47,7 @@ from pipelines.study import (
 )
 
 NAME = "datasize"
-UNDERFIT_GAP = 5.0  # AUC points: a model that scores its training frames less above held-out ones underfits
+UNDERFIT_GAP = 5.0  # AUC points: a model whose training-frame AUC is less than this above its held-out AUC underfits
 DESCRIPTION = "one model per nested subset of training sequences (+ the same synthetic set): AUC and CE"
 # The paper's figure (tex, fig:video_subset): YOLOPose A trained on 16 .. 80 YCB-V videos + all synthetic images.
 PAPER = {
