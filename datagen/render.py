@@ -206,12 +206,13 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
         # pyrender draws opaque meshes back to front, so under llvmpipe every hidden fragment of the room and table
         # is shaded (with every light) before a nearer one overwrites it. Front to back, the depth test rejects them
         # before shading; the image is the same (opaque meshes, depth test), the color pass 1.3x cheaper (measured).
+        # Transparent meshes stay back to front, after the opaque ones, as pyrender blends them.
         def _sorted_mesh_nodes(self, scene: object) -> list:
             camera = scene.get_pose(scene.main_camera_node)[:3, 3]
             nodes = scene.mesh_nodes  # in name order (_OrderedScene): ties keep it, so the order is deterministic
-            solid = [n for n in nodes if not n.mesh.is_transparent]
-            transparent = super()._sorted_mesh_nodes(scene)[len(solid) :]
-            solid.sort(key=lambda node: float(np.linalg.norm(scene.get_pose(node)[:3, 3] - camera)))
+            distance = {node: float(np.linalg.norm(scene.get_pose(node)[:3, 3] - camera)) for node in nodes}
+            solid = sorted((n for n in nodes if not n.mesh.is_transparent), key=distance.get)
+            transparent = sorted((n for n in nodes if n.mesh.is_transparent), key=distance.get, reverse=True)
             return solid + transparent
 
         # pyrender renders every light's shadow map on every call. The lights and meshes of a sequence never move

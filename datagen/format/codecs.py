@@ -134,6 +134,15 @@ def write_image(path: str | Path, image: np.ndarray, *, quality: int = 90) -> Pa
     return path
 
 
+# ITU-R BT.601 luma weights of RGB (what OpenCV's RGB2GRAY uses): brightness statistics and colour augmentation.
+LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], np.float32)
+
+
+def mean_luma(image: np.ndarray) -> float:
+    """Mean BT.601 luma (0-255) of an (H, W, 3) RGB image: its overall brightness."""
+    return float((np.asarray(image, np.float32) @ LUMA_WEIGHTS).mean())
+
+
 def clipped_fraction(image: np.ndarray) -> float:
     """Fraction of the pixels of an (H, W, 3) uint8 image with at least one channel at 255 (blown-out highlights).
 

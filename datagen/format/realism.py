@@ -27,12 +27,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from datagen.format.codecs import mean_luma
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import DatasetReader, FrameLabels
 
 TABLE_TOLERANCE = 0.01  # metres
 UPRIGHT_DEG = 20.0
-LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], np.float32)  # Rec. 601 luma of RGB
 TOUCH_DISTANCE = 0.006  # metres between sampled surface points
 OCCLUDED_BELOW = 0.9  # visib_fract below this: occluded by more than 10 %
 _SUPPORT_POINTS = 300  # model points used for support heights (of the 1500 stored)
@@ -135,7 +135,7 @@ def realism_summary(root: Path, *, max_frames: int = 1000, max_images: int = 100
         for i in _evenly(len(reader), max_images):
             image = reader[int(i)].image
             clipped.append(float(np.any((image == 0) | (image == 255), axis=-1).mean()))
-            brightness.append(float((image.astype(np.float32) @ LUMA_WEIGHTS).mean()))
+            brightness.append(mean_luma(image))
     counts, edges = np.histogram(visib, bins=10, range=(0.0, 1.0))
     objects_hist = np.bincount(np.asarray(per_frame, int)) if per_frame else np.zeros(0, int)
     return {

@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from datagen.format.codecs import LUMA_WEIGHTS
+
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
-# ITU-R BT.601 luma weights (what OpenCV's RGB2GRAY uses), for contrast and saturation.
-LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
 def _check_range(name: str, low_high: tuple[float, float]) -> None:
@@ -187,8 +187,8 @@ def color_jitter(image: np.ndarray, rng: np.random.Generator, config: Photometri
     """
     b, c, s = (rng.uniform(1.0 - r, 1.0 + r) for r in (config.brightness, config.contrast, config.saturation))
     hue_shift = rng.uniform(-config.hue, config.hue)
-    mean_grey = b * float(np.dot(LUMA, cv2.mean(image)[:3]))
-    blend = s * np.eye(3) + (1.0 - s) * np.outer(np.ones(3), LUMA)
+    mean_grey = b * float(np.dot(LUMA_WEIGHTS, cv2.mean(image)[:3]))
+    blend = s * np.eye(3) + (1.0 - s) * np.outer(np.ones(3), LUMA_WEIGHTS)
     matrix = np.concatenate([c * b * blend, np.full((3, 1), (1.0 - c) * mean_grey)], axis=1)
     out = cv2.transform(image, matrix.astype(np.float32))
     # OpenCV stores 8-bit hue in 0..179 (degrees / 2); a shift that rounds to 0 skips the lossy HSV round trip.
