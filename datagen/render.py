@@ -1,10 +1,13 @@
 """Offscreen rendering of a `Scene` with pyrender (EGL or OSMesa): color, depth, per-object amodal and visible masks.
 
-One frame = one lit color + depth pass of the whole scene, then one cheap depth-only pass per labeled object alone
-(its amodal silhouette), skipped for objects whose bounding sphere lies outside the view frustum. A pixel is visible
-for object k when k's own depth is the nearest of all objects there and matches the scene depth (nothing else, e.g. a
-distractor, is in front). pyrender's 4x MSAA is switched off (see `_LabelRenderer`): it doubles the CPU cost under
-llvmpipe, and its resolved depth would not be the pixel-centre depth the labels compare.
+One frame = one lit color + depth pass of the whole scene, which also writes each pixel's object code (labeled
+object k: k + 1, anything else 0) into a second color attachment: the nearest surface's code is the visible mask.
+Then one flat-colored code pass (pyrender's `RenderFlags.SEG`, a 24-bit code per pixel in RGB8) of the labeled
+objects alone, one bit each, ORed together with no depth test (a color logic op): every object's amodal silhouette
+at once. Under OSMesa (no framebuffer objects) and with 2x supersampling the visible mask takes its own code pass.
+This replaced one depth pass per object (6 objects at 640 x 480: 110 ms of a 480 ms frame). pyrender's 4x MSAA is
+switched off (see `_LabelRenderer`): it doubles the CPU cost under llvmpipe, and its resolved depth would not be the
+pixel-centre depth the labels need.
 
 Image formation (`RenderConfig`) touches only the color image, never a label: spot lights cast shadows from shadow
 maps that are rendered once per scene (lights and objects are static in a sequence), the shader tone-maps linear
@@ -55,7 +58,8 @@ renderer.render(scene)
 renderer.delete()
 """
 ZNEAR, ZFAR = 0.05, 20.0  # metres; the room is at most a few metres across
-VISIBLE_DEPTH_TOLERANCE = 1e-4  # metres; the per-object pass rasterizes the very same depth as the scene pass
+CODE_BITS = 24  # an RGB8 pixel holds a 24-bit code
+_NO_CODE = np.zeros(3, np.float32)  # the code of everything but the labeled objects
 OSMESA_RECREATE_EVERY = 8  # frames; OSMesa leaks ~30-50 MB per color frame until its context is destroyed
 # OpenCV camera axes (x right, y down, z forward) -> OpenGL camera axes (x right, y up, looking down -z).
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -74,6 +78,19 @@ _PYRENDER_SHADOW_LOOKUP = "float shadow = PCF(shadow_map, textureSize(shadow_map
 _CHEAP_SHADOW_LOOKUP = (
     "float shadow = texture2DShadowLerp(shadow_map, textureSize(shadow_map, 0), light_coords.xy, compare);"
 )
+# pyrender's shader loops over its light arrays up to counts passed as uniforms. With the counts compiled in instead
+# (one program per count, `_program_cache_class`) the loops unroll and the array indices are constants: the lit pass
+# costs 1.6x less under llvmpipe (6 objects, 3 lights, 640 x 480: 155 vs 251 ms).
+_LIGHT_LOOPS = tuple(
+    (f"i < n_{kind}_lights", f"i < N_{kind.upper()}_LIGHTS") for kind in ("directional", "spot", "point")
+)
+# The lit pass also writes each pixel's object code (`_LabelRenderer.object_codes`) into a second color attachment,
+# so the visible mask comes with the color image instead of from another pass over every mesh.
+_PYRENDER_OUTPUT_DECLARATION = "out vec4 frag_color;"
+_CODE_OUTPUT_DECLARATION = (
+    "layout(location = 0) out vec4 frag_color;\nlayout(location = 1) out vec4 frag_code;\nuniform vec3 object_code;"
+)
+_CODE_OUTPUT_LINE = "    frag_code = vec4(object_code, 1.0);\n"
 SHADOW_MAP_SIZE = 1024  # texels per side (pyrender's 2048 costs 4x the pass for ~2 mm texels on the table instead of 4)
 EDGE_DEPTH_STEP = 0.02  # relative depth jump between neighbouring pixels that marks a silhouette edge
 
@@ -183,17 +200,48 @@ def _ordered_scene_class(pyrender: ModuleType) -> type:
 
 @functools.cache
 def _label_renderer_class(pyrender: ModuleType) -> type:
-    """pyrender's Renderer, single-sampled and rendering each scene's shadow maps once."""
-    from OpenGL.GL import GL_DEPTH_COMPONENT24, GL_RENDERBUFFER, GL_RGBA, glBindRenderbuffer, glRenderbufferStorage
+    """pyrender's Renderer: single-sampled, object codes beside the color, shadow maps once per scene."""
+    from OpenGL.GL import (
+        GL_COLOR_ATTACHMENT0,
+        GL_COLOR_ATTACHMENT1,
+        GL_COLOR_LOGIC_OP,
+        GL_DEPTH_COMPONENT,
+        GL_DEPTH_COMPONENT24,
+        GL_DEPTH_TEST,
+        GL_DRAW_FRAMEBUFFER,
+        GL_FLOAT,
+        GL_OR,
+        GL_PACK_ALIGNMENT,
+        GL_READ_FRAMEBUFFER,
+        GL_RENDERBUFFER,
+        GL_RGB,
+        GL_RGBA,
+        GL_UNSIGNED_BYTE,
+        glBindFramebuffer,
+        glBindRenderbuffer,
+        glDisable,
+        glDrawBuffers,
+        glEnable,
+        glFramebufferRenderbuffer,
+        glLogicOp,
+        glPixelStorei,
+        glReadBuffer,
+        glRenderbufferStorage,
+    )
 
     flags_enum = pyrender.RenderFlags
 
     class _LabelRenderer(pyrender.renderer.Renderer):
         _shadowed_scene = None  # the pyrender scene whose shadow maps the lights' textures hold
+        # An id pass (SEG) that ORs the colors of every node covering a pixel, with no depth test, instead of
+        # keeping the nearest one's: with one bit per object, one pass gives every object's whole silhouette.
+        or_colors = False
+        object_codes: dict = {}  # pyrender node -> RGB (0-1) code the lit pass writes into its code attachment
+        latest_codes = None  # (H, W, 3) uint8: the code attachment after the latest pass if it was lit (EGL), else None
 
         # pyrender draws into `_main_fb_ms` (4x MSAA renderbuffers) and blits it into `_main_fb`. Re-allocating the
-        # multisampled renderbuffers as ordinary ones right after pyrender creates them keeps its whole code path
-        # (draw, blit, read-back) but makes the draw single-sampled, and the blit a plain copy.
+        # multisampled renderbuffers as ordinary ones right after pyrender creates them keeps its draw code but makes
+        # it single-sampled; `_read_main_framebuffer` then reads them directly.
         def _configure_main_framebuffer(self) -> None:
             size = (self.viewport_width, self.viewport_height)
             creating = self._main_fb is None or self._main_fb_dims != size
@@ -202,6 +250,42 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
                 for buffer, storage in ((self._main_cb_ms, GL_RGBA), (self._main_db_ms, GL_DEPTH_COMPONENT24)):
                     glBindRenderbuffer(GL_RENDERBUFFER, buffer)
                     glRenderbufferStorage(GL_RENDERBUFFER, storage, *size)
+                # pyrender's blit target `_main_cb` (nothing blits any more, see below) becomes the code attachment.
+                glBindFramebuffer(GL_DRAW_FRAMEBUFFER, self._main_fb_ms)
+                glFramebufferRenderbuffer(GL_DRAW_FRAMEBUFFER, GL_COLOR_ATTACHMENT1, GL_RENDERBUFFER, self._main_cb)
+                glDrawBuffers(2, [GL_COLOR_ATTACHMENT0, GL_COLOR_ATTACHMENT1])
+
+        def _configure_forward_pass_viewport(self, flags: int) -> None:
+            super()._configure_forward_pass_viewport(flags)
+            if self.or_colors:
+                glDisable(GL_DEPTH_TEST)
+                glEnable(GL_COLOR_LOGIC_OP)  # on an 8-bit buffer the logic op replaces blending
+                glLogicOp(GL_OR)
+
+        # With single-sampled buffers pyrender's two blits into `_main_fb` are plain copies: read `_main_fb_ms`
+        # itself. An id pass (SEG) reads only the color; depth is linearised as pyrender does (the same float32
+        # operations, so the same values) without its boolean-indexed copies.
+        def _read_main_framebuffer(self, scene: object, flags: int) -> object:
+            width, height = self._main_fb_dims
+            glBindFramebuffer(GL_READ_FRAMEBUFFER, self._main_fb_ms)
+            glPixelStorei(GL_PACK_ALIGNMENT, 1)
+            if flags & flags_enum.SEG:
+                return _read_pixels(GL_RGB, GL_UNSIGNED_BYTE, width, height, np.uint8)
+            window = _read_pixels(GL_DEPTH_COMPONENT, GL_FLOAT, width, height, np.float32)[..., 0]
+            camera = scene.main_camera_node.camera
+            depth = _linear_depth(window, camera.znear, camera.zfar)
+            if flags & flags_enum.DEPTH_ONLY:
+                return depth
+            channels = GL_RGBA if flags & flags_enum.RGBA else GL_RGB
+            color = _read_pixels(channels, GL_UNSIGNED_BYTE, width, height, np.uint8)
+            glReadBuffer(GL_COLOR_ATTACHMENT1)
+            self.latest_codes = _read_pixels(GL_RGB, GL_UNSIGNED_BYTE, width, height, np.uint8)
+            glReadBuffer(GL_COLOR_ATTACHMENT0)
+            return color, depth
+
+        def _bind_lighting(self, scene: object, program: object, node: object, flags: int) -> None:
+            super()._bind_lighting(scene, program, node, flags)  # once per drawn primitive of the lit pass
+            program.set_uniform("object_code", self.object_codes.get(node, _NO_CODE))
 
         # pyrender draws opaque meshes back to front, so under llvmpipe every hidden fragment of the room and table
         # is shaded (with every light) before a nearer one overwrites it. Front to back, the depth test rejects them
@@ -219,13 +303,19 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
         # (`Renderer.set_scene` builds a new pyrender scene for the next one), so one pass per light and scene does.
         def render(self, scene: object, flags: int, seg_node_map: dict | None = None) -> object:
             self._update_context(scene, flags)
+            self.latest_codes = None
             lit = not flags & (flags_enum.DEPTH_ONLY | flags_enum.SEG)
+            if lit:  # the light counts pyrender's `_bind_lighting` binds, compiled into the lit program
+                most = self._compute_max_n_lights(flags)
+                lights = (scene.directional_light_nodes, scene.spot_light_nodes, scene.point_light_nodes)
+                self._program_cache.light_counts = tuple(min(len(n), m) for n, m in zip(lights, most, strict=True))
             if lit and flags & flags_enum.SHADOWS_SPOT and self._shadowed_scene is not scene:
                 for node in scene.light_nodes:
                     if isinstance(node.light, pyrender.SpotLight):
                         self._shadow_mapping_pass(scene, node, flags)
                 self._shadowed_scene = scene
             result = self._forward_pass(scene, flags, seg_node_map=seg_node_map)
+            glDisable(GL_COLOR_LOGIC_OP)
             self._latest_znear = scene.main_camera_node.camera.znear
             self._latest_zfar = scene.main_camera_node.camera.zfar
             return result
@@ -233,13 +323,54 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
     return _LabelRenderer
 
 
+@functools.cache
+def _program_cache_class(pyrender: ModuleType) -> type:
+    """pyrender's ShaderProgramCache, compiling the scene's light counts into the lit shader (see _LIGHT_LOOPS)."""
+
+    class _LightCountProgramCache(pyrender.shader_program.ShaderProgramCache):
+        light_counts = (0, 0, 0)  # directional, spot and point lights of the scene being drawn
+
+        def get_program(
+            self,
+            vertex_shader: str,
+            fragment_shader: str,
+            geometry_shader: str | None = None,
+            defines: dict | None = None,
+        ) -> object:
+            if fragment_shader == "mesh.frag":
+                names = ("N_DIRECTIONAL_LIGHTS", "N_SPOT_LIGHTS", "N_POINT_LIGHTS")
+                defines = {**(defines or {}), **dict(zip(names, self.light_counts, strict=True))}
+            return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+
+    return _LightCountProgramCache
+
+
+def _read_pixels(channels: int, kind: int, width: int, height: int, dtype: type) -> np.ndarray:
+    """The bound read framebuffer as a (height, width, c) array, top row first (OpenGL stores the bottom row first)."""
+    from OpenGL.GL import glReadPixels
+
+    flat = np.frombuffer(glReadPixels(0, 0, width, height, channels, kind), dtype=dtype)
+    return flat.reshape(height, width, -1)[::-1]
+
+
+def _linear_depth(window: np.ndarray, znear: float, zfar: float) -> np.ndarray:
+    """Metric depth from window depth in [0, 1] (1 = nothing drawn -> 0), as pyrender computes it, in float32."""
+    ndc = 2.0 * window - 1.0
+    return np.where(window == 1.0, np.float32(0.0), (2.0 * znear * zfar) / (zfar + znear - ndc * (zfar - znear)))
+
+
 def _shader_dir(pyrender: ModuleType, config: RenderConfig) -> Path:
-    """pyrender's shaders copied with a cheaper shadow lookup and, for 'filmic', the tone curve; caller deletes it."""
+    """pyrender's shaders copied with a cheaper shadow lookup, compiled-in light counts, the object-code output and,
+    for 'filmic', the tone curve; the caller deletes the folder."""
     source = Path(pyrender.__file__).parent / "shaders"
     text = (source / "mesh.frag").read_text()
-    replacements = [(_PYRENDER_SHADOW_LOOKUP, _CHEAP_SHADOW_LOOKUP)]
-    if config.tone_mapping == "filmic":
-        replacements.append((_PYRENDER_OUTPUT_LINE, _FILMIC_SHADER_LINE + _PYRENDER_OUTPUT_LINE))
+    tone_curve = _FILMIC_SHADER_LINE if config.tone_mapping == "filmic" else ""
+    replacements = [
+        (_PYRENDER_SHADOW_LOOKUP, _CHEAP_SHADOW_LOOKUP),
+        *_LIGHT_LOOPS,
+        (_PYRENDER_OUTPUT_DECLARATION, _CODE_OUTPUT_DECLARATION),
+        (_PYRENDER_OUTPUT_LINE, _CODE_OUTPUT_LINE + tone_curve + _PYRENDER_OUTPUT_LINE),
+    ]
     for old, new in replacements:
         if text.count(old) != 1:
             raise RenderBackendError(
@@ -289,8 +420,7 @@ class Renderer:
         self._frames_since_create = 0
         self._pr_scene = None
         self._object_nodes: list = []
-        self._object_centres = np.zeros((0, 3))
-        self._object_radii = np.zeros(0)
+        self._code_uniforms: dict = {}  # object node -> its visible-mask code as the lit shader's RGB uniform
         self._camera_node = None
         # obj_id -> (trimesh mesh, its pyrender.Mesh): converted and uploaded once, reused across sequences.
         self._mesh_cache: dict[int, tuple[object, object]] = {}
@@ -307,7 +437,7 @@ class Renderer:
         # Swap in our renderer before anything is drawn (pyrender allocates GL objects lazily).
         platform.make_current()
         renderer = _label_renderer_class(self._pyrender)(self.width, self.height)
-        renderer._program_cache = self._pyrender.shader_program.ShaderProgramCache(shader_dir=str(self._shader_dir))
+        renderer._program_cache = _program_cache_class(self._pyrender)(shader_dir=str(self._shader_dir))
         self._offscreen._renderer = renderer
         platform.make_uncurrent()
         if self.backend == "egl":
@@ -341,10 +471,6 @@ class Renderer:
         pr = self._pyrender
         ambient = np.full(3, scene.ambient * scene.exposure)
         pr_scene = _ordered_scene_class(pr)(bg_color=np.zeros(4), ambient_light=ambient)
-        hulls = [scene.object_set.by_id(p.obj_id).mesh.convex_hull.vertices for p in scene.objects]
-        # Bounding spheres about each object's origin (its box centre), for the per-frame frustum test.
-        self._object_centres = np.array([p.world_from_obj[:3, 3] for p in scene.objects]).reshape(-1, 3)
-        self._object_radii = np.array([np.linalg.norm(h, axis=1).max() for h in hulls])
         self._object_nodes = [
             pr_scene.add(self._object_mesh(scene.object_set, p.obj_id), name=f"a{k:03d}", pose=p.world_from_obj)
             for k, p in enumerate(scene.objects)
@@ -366,6 +492,7 @@ class Renderer:
         self._camera_node = pr_scene.add(pr.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=ZNEAR, zfar=ZFAR))
         pr_scene.main_camera_node = self._camera_node
         self._pr_scene = pr_scene
+        self._code_uniforms = {n: np.float32(_code_color(c)) / 255.0 for n, c in self._visible_codes().items()}
 
     def _light(self, light: Light, exposure: float) -> object:
         pr, intensity = self._pyrender, light.intensity * exposure
@@ -382,6 +509,11 @@ class Renderer:
         cached = self._mesh_cache.get(obj_id)
         if cached is None or cached[0] is not mesh:  # another object set may reuse the id with another mesh
             cached = (mesh, self._pyrender.Mesh.from_trimesh(mesh))
+            for primitive in cached[1].primitives:
+                # trimesh's visuals come as alphaMode BLEND: at alpha 1 blending changes no pixel, but costs a
+                # read-modify-write per fragment and color attachment under llvmpipe.
+                if not primitive.material.is_transparent:
+                    primitive.material.alphaMode = "OPAQUE"
             self._mesh_cache[obj_id] = cached
         return cached[1]
 
@@ -405,13 +537,17 @@ class Renderer:
     def render(self, world_from_cam: np.ndarray, K: np.ndarray) -> RenderOutput:  # noqa: N803
         """Render the current scene from an OpenCV world-from-camera pose (4x4) with intrinsics K (3x3)."""
         color, depth = self.render_color(world_from_cam, K)
-        object_depths = self._object_depths(self._objects_in_view(world_from_cam, K))
-        amodal = object_depths > 0
-        return RenderOutput(color, depth, visible_object_index(depth, object_depths), amodal)
+        codes = self._offscreen._renderer.latest_codes  # None under OSMesa and after ssaa2's depth pass: draw them
+        if codes is None:
+            visible = self._render_codes({node: 0 for node in self._pr_scene.mesh_nodes} | self._visible_codes())
+        else:
+            visible = _decode_codes(codes)
+        return RenderOutput(color, depth, visible - 1, self._silhouettes())
 
     def render_color(self, world_from_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
         """Only the lit color (H, W, 3) uint8 and depth (H, W) float32 of the whole scene."""
         self._set_camera(world_from_cam, K)
+        self._offscreen._renderer.object_codes = self._code_uniforms
         if self.config.antialias == "ssaa2":
             color, depth = self._supersampled(K)
         else:
@@ -425,7 +561,7 @@ class Renderer:
     def render_silhouettes(self, world_from_cam: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
         """Only each labeled object's amodal silhouette (n_objects, H, W) bool: no color pass (e.g. for real images)."""
         self._set_camera(world_from_cam, K)
-        return self._object_depths(self._objects_in_view(world_from_cam, K)) > 0
+        return self._silhouettes()
 
     def _set_camera(self, world_from_cam: np.ndarray, K: np.ndarray) -> None:  # noqa: N803
         if self._pr_scene is None:
@@ -453,58 +589,45 @@ class Renderer:
         depth = offscreen.render(self._pr_scene, flags=self._pyrender.RenderFlags.DEPTH_ONLY)
         return np.ascontiguousarray(color), np.asarray(depth, np.float32)
 
-    def _objects_in_view(self, world_from_cam: np.ndarray, K: np.ndarray) -> list[int]:  # noqa: N803
-        """Indices of the objects whose bounding sphere meets the view frustum (the others cover no pixel)."""
-        cam_from_world = np.linalg.inv(np.asarray(world_from_cam, np.float64))
-        centres = self._object_centres @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        signed = centres @ _frustum_normals(K, self.width, self.height).T  # (n, 5) distances to the side planes
-        return np.nonzero(np.all(signed >= -self._object_radii[:, None], axis=1))[0].tolist()
+    def _visible_codes(self) -> dict:
+        """Each labeled object's pyrender node -> its code in the visible mask: its index k + 1 (0 is anything else)."""
+        return {node: k + 1 for k, node in enumerate(self._object_nodes)}
 
-    def _object_depths(self, indices: list[int]) -> np.ndarray:
-        """Depth (n, H, W) of each labeled object rendered alone (0 where it covers no pixel); only `indices` drawn."""
-        depths = np.zeros((len(self._object_nodes), self.height, self.width), np.float32)
-        meshes = [node.mesh for node in self._pr_scene.mesh_nodes]
-        for mesh in meshes:
-            mesh.is_visible = False
+    def _render_codes(self, codes: dict, or_codes: bool = False) -> np.ndarray:
+        """(H, W) int32: the code (0 <= code < 2**24) of the nearest of the given pyrender nodes at each pixel, 0
+        where none is; other nodes are not drawn (pyrender's SEG pass skips nodes without a color). With `or_codes`,
+        the bitwise OR of the codes of every given node covering the pixel, whatever is in front."""
+        renderer = self._offscreen._renderer
+        colors = {node: _code_color(code) for node, code in codes.items()}
+        renderer.or_colors = or_codes
         try:
-            for k in indices:
-                node = self._object_nodes[k]
-                node.mesh.is_visible = True
-                depths[k] = self._offscreen.render(self._pr_scene, flags=self._pyrender.RenderFlags.DEPTH_ONLY)
-                node.mesh.is_visible = False
+            result = self._offscreen.render(self._pr_scene, flags=self._pyrender.RenderFlags.SEG, seg_node_map=colors)
         finally:
-            for mesh in meshes:
-                mesh.is_visible = True
-        return depths
+            renderer.or_colors = False
+        # OSMesa has no framebuffer objects: pyrender then reads its window as (RGB, depth) instead.
+        return _decode_codes(result[0] if isinstance(result, tuple) else result)
+
+    def _silhouettes(self) -> np.ndarray:
+        """(n_objects, H, W) bool: each labeled object's whole silhouette, one bit per object, 24 objects per pass."""
+        n = len(self._object_nodes)
+        masks = np.zeros((n, self.height, self.width), bool)
+        for first in range(0, n, CODE_BITS):
+            chunk = range(first, min(first + CODE_BITS, n))
+            bits = self._render_codes({self._object_nodes[k]: 1 << (k - first) for k in chunk}, or_codes=True)
+            for k in chunk:
+                masks[k] = (bits >> (k - first)) & 1
+        return masks
 
 
-def visible_object_index(scene_depth: np.ndarray, object_depths: np.ndarray) -> np.ndarray:
-    """(H, W) int32: the index of the object seen at each pixel, -1 where no labeled object is the nearest surface."""
-    if len(object_depths) == 0:
-        return np.full(scene_depth.shape, -1, np.int32)
-    masked = np.where(object_depths > 0, object_depths, np.inf)
-    nearest = np.argmin(masked, axis=0).astype(np.int32)
-    nearest_depth = np.take_along_axis(masked, nearest[None], axis=0)[0]
-    seen = np.isfinite(nearest_depth) & (np.abs(nearest_depth - scene_depth) <= VISIBLE_DEPTH_TOLERANCE)
-    return np.where(seen, nearest, -1).astype(np.int32)
+def _code_color(code: int) -> tuple[int, int, int]:
+    """The RGB8 color holding a 24-bit code (red the low byte)."""
+    return code & 255, code >> 8 & 255, code >> 16
 
 
-def _frustum_normals(K: np.ndarray, width: int, height: int) -> np.ndarray:  # noqa: N803
-    """Unit inward normals (5, 3), camera frame, of the planes through the camera centre bounding the image's pixels
-    (edges at -0.5 and W - 0.5 in OpenCV pixel coordinates) and of the plane z = 0 (a conservative near plane): a point
-    p is in view when p @ n >= 0 for all five.
-    """
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    normals = np.array(
-        [
-            [fx, 0.0, cx + 0.5],  # left:   (u + 0.5) >= 0
-            [-fx, 0.0, width - 0.5 - cx],  # right:  u <= W - 0.5
-            [0.0, fy, cy + 0.5],  # top
-            [0.0, -fy, height - 0.5 - cy],  # bottom
-        ]
-    )
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.vstack([normals, [0.0, 0.0, 1.0]])
+def _decode_codes(rgb: np.ndarray) -> np.ndarray:
+    """(H, W) int32 codes of an (H, W, 3) uint8 code image."""
+    rgb = rgb.astype(np.int32)
+    return rgb[..., 0] | rgb[..., 1] << 8 | rgb[..., 2] << 16
 
 
 def _light_pose(light: Light) -> np.ndarray:

@@ -18,7 +18,7 @@ from datagen.format.objects import box_corners
 from datagen.labels import compute_labels
 from datagen.objects import load_bop_models
 from datagen.render import RenderBackendError, RenderConfig, Renderer
-from datagen.scene import AppearanceConfig, SceneConfig, camera_trajectory, sample_scene
+from datagen.scene import AppearanceConfig, PlacedObject, Scene, SceneConfig, camera_trajectory, sample_scene
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
 SHARED_FRAME = SHARED_YCBV / "test_sample" / "000048" / "rgb" / "000001.png"
@@ -192,15 +192,68 @@ def test_osmesa_backend_renders(ycbv_models_dir):
     assert result.returncode == 0 and "ok" in result.stdout, result.stderr[-2000:]
 
 
-def test_objects_outside_the_view_are_skipped_without_losing_pixels(objects, renderer, rendered):
-    scene, pose, K, output, _, _ = rendered[0]
+def depths_one_by_one(renderer):
+    """Each labeled object's depth (n, H, W) rendered alone at the current camera, one pass each (the reference)."""
+    pr_scene, nodes = renderer._pr_scene, renderer._object_nodes
+    depths = []
+    for node in nodes:
+        for other in pr_scene.mesh_nodes:
+            other.mesh.is_visible = other is node
+        depths.append(renderer._offscreen.render(pr_scene, flags=renderer._pyrender.RenderFlags.DEPTH_ONLY))
+    for other in pr_scene.mesh_nodes:
+        other.mesh.is_visible = True
+    return np.array(depths)
+
+
+def test_code_passes_equal_objects_rendered_one_by_one(renderer, rendered):
+    most_visible = 0
+    for scene, pose, K, _, _, _ in rendered:
+        renderer.set_scene(scene)
+        output = renderer.render(pose, K)
+        depths = depths_one_by_one(renderer)
+        np.testing.assert_array_equal(output.amodal_masks, depths > 0)
+        # Visible: the object whose own depth is the nearest and is the scene's depth (no distractor in front).
+        masked = np.where(depths > 0, depths, np.inf)
+        nearest = masked.argmin(axis=0)
+        seen = np.abs(masked.min(axis=0) - output.depth) <= 1e-4
+        np.testing.assert_array_equal(output.visible_mask, np.where(seen, nearest, -1))
+        most_visible = max(most_visible, len(np.unique(output.visible_mask)) - 1)
+    assert most_visible >= 4  # the frames hold objects hiding one another
+
+
+def test_read_back_is_pyrenders(renderer, rendered):
+    """Reading the single-sampled buffers directly gives what pyrender's blit-then-read gives."""
+    import pyrender
+
+    scene, pose, K, _, _, _ = rendered[0]
     renderer.set_scene(scene)
-    culled = renderer.render(pose, K).amodal_masks  # also leaves the camera at `pose` for the direct call below
-    np.testing.assert_array_equal(culled, renderer._object_depths(list(range(len(scene.objects)))) > 0)
-    # Looking away from the table, no object is drawn at all.
-    away = pose.copy()
-    away[:3, :3] = away[:3, :3] @ cv2.Rodrigues(np.array([0.0, np.pi, 0.0]))[0]
-    assert renderer._objects_in_view(away, K) == []
+    renderer.render_color(pose, K)  # sets the camera; the buffers then hold the raw lit pass below
+    offscreen, flags = renderer._offscreen, renderer._color_flags | pyrender.RenderFlags.OFFSCREEN
+    color, depth = offscreen.render(renderer._pr_scene, flags=renderer._color_flags)
+    offscreen._platform.make_current()
+    theirs = pyrender.renderer.Renderer._read_main_framebuffer(offscreen._renderer, renderer._pr_scene, flags)
+    np.testing.assert_array_equal(color, theirs[0])
+    np.testing.assert_array_equal(depth, theirs[1])
+    assert depth.dtype == theirs[1].dtype == np.float32
+
+
+def test_more_objects_than_one_code_pass_holds(objects):
+    """26 instances in a grid (more than a pass's 24 bits): each silhouette is its own, unhidden, visible part."""
+    camera = Camera().scaled(320, 240)
+    placed = []
+    for k in range(26):
+        pose = np.eye(4)
+        pose[:3, 3] = [0.25 * (k % 6 - 2.5), 0.25 * (k // 6 - 2), 0.0]
+        placed.append(PlacedObject(OBJ_IDS[k % len(OBJ_IDS)], pose))
+    scene = Scene(tuple(placed), (), (), (), 0.5, np.ones(2), np.zeros(3), objects)
+    look_down = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera 2.5 m above the origin, looking down
+    look_down[2, 3] = 2.5
+    with Renderer(camera.width, camera.height) as renderer:
+        renderer.set_scene(scene)
+        output = renderer.render(look_down, camera.K)
+    for k in range(26):
+        assert output.amodal_masks[k].sum() > 20, f"instance {k}"
+        np.testing.assert_array_equal(output.amodal_masks[k], output.visible_mask == k)
 
 
 # -- image formation: every feature changes the color image only, never a label ------------------------------------
@@ -279,6 +332,34 @@ def test_front_to_back_drawing_gives_pyrenders_image(objects):
         order = [n.name for n in ours._offscreen._renderer._sorted_mesh_nodes(ours._pr_scene)]
         assert order != [n.name for n in inner._sorted_mesh_nodes(theirs._pr_scene)]
         np.testing.assert_array_equal(ours.render(pose, SMALL.K).color, theirs.render(pose, SMALL.K).color)
+
+
+def test_compiled_light_counts_give_pyrenders_image(objects):
+    """The lit shader with each scene's light counts compiled in draws what pyrender's uniform-count loops draw,
+    also when the next scene on the same renderer has other counts."""
+    config = SceneConfig(
+        objects_per_scene=(4, 4), lights_per_scene=(1, 4), appearance=AppearanceConfig(spot_lights=(0, 2))
+    )
+    rng = np.random.default_rng(5)
+    scenes = [sample_scene(objects, config, rng) for _ in range(6)]
+    counts = {
+        (sum(light.cone_deg > 0 for light in s.lights), sum(light.cone_deg == 0 for light in s.lights)) for s in scenes
+    }
+    assert len(counts) >= 3
+    poses = [camera_trajectory(s, config, 1, rng)[0] for s in scenes]
+    with Renderer(SMALL.width, SMALL.height) as ours, Renderer(SMALL.width, SMALL.height) as theirs:
+        shader = theirs._shader_dir / "mesh.frag"  # compiled at the first draw: pyrender's loops put back before it
+        text = shader.read_text()
+        for kind in ("directional", "spot", "point"):
+            text = text.replace(f"i < N_{kind.upper()}_LIGHTS", f"i < n_{kind}_lights")
+        assert "i < n_spot_lights" in text
+        shader.write_text(text)
+        for scene, pose in zip(scenes, poses, strict=True):
+            images = []
+            for renderer in (ours, theirs):
+                renderer.set_scene(scene)
+                images.append(renderer.render_color(pose, SMALL.K)[0])
+            np.testing.assert_array_equal(images[0], images[1])
 
 
 def test_filmic_tone_mapping_rolls_off_instead_of_clipping(lit_scene, plain):
