@@ -34,10 +34,10 @@ def pose_in_camera(world_from_obj: np.ndarray, world_from_cam: np.ndarray) -> tu
 
 def bbox_from_mask(mask: np.ndarray) -> np.ndarray:
     """BOP box x, y, w, h (float32) of a boolean mask's pixels (w = x_max - x_min); [-1, -1, -1, -1] if empty."""
-    ys, xs = np.nonzero(mask)
+    ys, xs = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))  # occupied rows and columns
     if len(xs) == 0:
         return NO_BOX.copy()
-    return np.array([xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min()], np.float32)
+    return np.array([xs[0], ys[0], xs[-1] - xs[0], ys[-1] - ys[0]], np.float32)
 
 
 def bbox_from_points(points_2d: np.ndarray) -> np.ndarray:
@@ -62,7 +62,7 @@ def compute_labels(
     px_count_visib = np.bincount(visible.reshape(-1) + 1, minlength=len(scene.objects) + 1)[1:]
     px_count_all = render_output.amodal_masks.sum(axis=(1, 2))  # (n,), also for a scene without objects
     rows: list[dict[str, np.ndarray]] = []
-    mask_visib = np.zeros(visible.shape, np.uint16)
+    label_of = np.zeros(len(scene.objects) + 1, np.uint16)  # object index + 1 -> its label row + 1, 0 if not kept
     for k, placed in enumerate(scene.objects):
         obj = objects.by_id(placed.obj_id)
         R, t = pose_in_camera(placed.world_from_obj, world_from_cam)  # noqa: N806
@@ -71,21 +71,21 @@ def compute_labels(
         visib_fract = px_count_visib[k] / px_count_all[k]
         if visib_fract < min_visib_fract:
             continue
-        own_pixels = visible == k
-        mask_visib[own_pixels] = len(rows) + 1
+        label_of[k + 1] = len(rows) + 1
         rows.append(
             {
                 "obj_id": np.int32(placed.obj_id),
                 "R": R,
                 "t": t,
                 "bbox_obj": bbox_from_points(project_points(obj.mesh.convex_hull.vertices, R, t, K)),
-                "bbox_visib": bbox_from_mask(own_pixels),
+                "bbox_visib": bbox_from_mask(visible == k),
                 "px_count_all": np.int32(px_count_all[k]),
                 "px_count_visib": np.int32(px_count_visib[k]),
                 "visib_fract": np.float32(visib_fract),
                 "keypoints_2d": project_points(obj.keypoints_ibb, R, t, K),
             }
         )
+    mask_visib = label_of[visible + 1]
     if not rows:
         return FrameLabels.empty(), mask_visib
     return FrameLabels(**{name: np.stack([row[name] for row in rows]) for name in rows[0]}), mask_visib

@@ -539,10 +539,8 @@ class Renderer:
         color, depth = self.render_color(world_from_cam, K)
         codes = self._offscreen._renderer.latest_codes  # None under OSMesa and after ssaa2's depth pass: draw them
         if codes is None:
-            visible = self._render_codes({node: 0 for node in self._pr_scene.mesh_nodes} | self._visible_codes())
-        else:
-            visible = _decode_codes(codes)
-        return RenderOutput(color, depth, visible - 1, self._silhouettes())
+            codes = self._render_codes({node: 0 for node in self._pr_scene.mesh_nodes} | self._visible_codes())
+        return RenderOutput(color, depth, _decode_codes(codes) - 1, self._silhouettes())
 
     def render_color(self, world_from_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
         """Only the lit color (H, W, 3) uint8 and depth (H, W) float32 of the whole scene."""
@@ -594,9 +592,9 @@ class Renderer:
         return {node: k + 1 for k, node in enumerate(self._object_nodes)}
 
     def _render_codes(self, codes: dict, or_codes: bool = False) -> np.ndarray:
-        """(H, W) int32: the code (0 <= code < 2**24) of the nearest of the given pyrender nodes at each pixel, 0
-        where none is; other nodes are not drawn (pyrender's SEG pass skips nodes without a color). With `or_codes`,
-        the bitwise OR of the codes of every given node covering the pixel, whatever is in front."""
+        """(H, W, 3) uint8 code image (`_code_color`): the code (< 2**24) of the nearest of the given pyrender nodes at
+        each pixel, 0 where none is; other nodes are not drawn (pyrender's SEG pass skips nodes without a color).
+        With `or_codes`, the bitwise OR of the codes of every given node covering the pixel, whatever is in front."""
         renderer = self._offscreen._renderer
         colors = {node: _code_color(code) for node, code in codes.items()}
         renderer.or_colors = or_codes
@@ -605,7 +603,7 @@ class Renderer:
         finally:
             renderer.or_colors = False
         # OSMesa has no framebuffer objects: pyrender then reads its window as (RGB, depth) instead.
-        return _decode_codes(result[0] if isinstance(result, tuple) else result)
+        return result[0] if isinstance(result, tuple) else result
 
     def _silhouettes(self) -> np.ndarray:
         """(n_objects, H, W) bool: each labeled object's whole silhouette, one bit per object, 24 objects per pass."""
@@ -613,9 +611,9 @@ class Renderer:
         masks = np.zeros((n, self.height, self.width), bool)
         for first in range(0, n, CODE_BITS):
             chunk = range(first, min(first + CODE_BITS, n))
-            bits = self._render_codes({self._object_nodes[k]: 1 << (k - first) for k in chunk}, or_codes=True)
-            for k in chunk:
-                masks[k] = (bits >> (k - first)) & 1
+            image = self._render_codes({self._object_nodes[k]: 1 << (k - first) for k in chunk}, or_codes=True)
+            bits = np.unpackbits(image, axis=-1, bitorder="little")  # (H, W, 24): code bit b is bits[..., b]
+            masks[chunk.start : chunk.stop] = np.moveaxis(bits[..., : len(chunk)], -1, 0)
         return masks
 
 
