@@ -34,6 +34,9 @@ ROOM_HEIGHT = 2.6  # metres from the floor to the ceiling
 MAX_OBJECT_HEIGHT = 0.35  # metres; bounds the look-at height (YCB objects stand < 0.3 m tall)
 _MAX_PLACEMENT_TRIES = 100
 _CONTACT_TOLERANCE = 2e-4  # metres: how close to the contact position the bisection of a slide ends
+_FLAT_TOP_TOLERANCE = 0.004  # metres: hull vertices this close below a body's highest point form its top face
+_STACK_LIFT = 0.002  # metres above the support's top a stacked object starts, before physics settles it
+_STACK_YAW_TRIES = 4  # yaws tried per support
 _STABLE_POSE_MERGE_DEG = 10.0  # poses whose "down" directions in the object frame differ less are one pose
 _BALANCE_STREAM = 0x0B1EC7  # separates the dataset-level object rotation's RNG stream from the scenes' streams
 
@@ -118,7 +121,10 @@ class PosePrior(BaseModel):
       with no such pose uses its most probable stable pose;
     - stable: one of its stable poses drawn by its probability (trimesh's quasi-static analysis);
     - drop: a uniformly random orientation, dropped from above onto the table and the other objects (with physics
-      only; without it, a drop counts as `stable`).
+      only; without it, a drop counts as `stable`);
+    - stack: upright on the flat top of a standing object (a box, a can) that is at least half its footprint's area,
+      clear of the neighbours, and settled there by physics (with physics only; without it, and when no top holds
+      it, the object stands on the table like an upright one).
     `clutter` is the fraction of the placement square that the standing objects' footprints cover: it sets the
     square's side (within `SceneConfig.placement_area`), so higher values pack objects closer (more occlusion and
     contact). `contact` is the probability that a standing object, once it has a free spot, is slid toward the
@@ -129,17 +135,18 @@ class PosePrior(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    upright: float = Field(0.65, ge=0.0)
-    stable: float = Field(0.15, ge=0.0)
-    drop: float = Field(0.2, ge=0.0)
+    upright: float = Field(0.5, ge=0.0)
+    stable: float = Field(0.1, ge=0.0)
+    drop: float = Field(0.15, ge=0.0)
+    stack: float = Field(0.25, ge=0.0)
     upright_max_tilt_deg: float = Field(20.0, ge=0.0, le=90.0)
     clutter: Range = (0.25, 0.45)
     contact: float = Field(0.8, ge=0.0, le=1.0)
 
     @model_validator(mode="after")
     def _some_weight(self) -> PosePrior:
-        if self.upright + self.stable + self.drop <= 0:
-            raise ValueError("pose_prior weights upright + stable + drop must be positive")
+        if self.upright + self.stable + self.drop + self.stack <= 0:
+            raise ValueError("pose_prior weights upright + stable + drop + stack must be positive")
         if not 0.0 < self.clutter[0] <= self.clutter[1] <= 1.0:
             raise ValueError(f"pose_prior.clutter must be (low, high) with 0 < low <= high <= 1, got {self.clutter}")
         return self
@@ -385,6 +392,12 @@ def convex_hull_2d(points: np.ndarray) -> np.ndarray:
         return unique[[0, -1]]
 
 
+def polygon_area(polygon: np.ndarray) -> float:
+    """Area of a simple polygon (m, 2) (shoelace formula); 0 for fewer than 3 vertices."""
+    x, y = polygon[:, 0], polygon[:, 1]
+    return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+
+
 def polygon_separation(a: np.ndarray, b: np.ndarray) -> float:
     """Separating-axis distance between two convex polygons: > 0 apart (a lower bound of the gap), <= 0 overlapping."""
     best = -math.inf
@@ -408,8 +421,7 @@ class _Resting:
 
     @property
     def area(self) -> float:
-        x, y = self.footprint[:, 0], self.footprint[:, 1]
-        return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+        return polygon_area(self.footprint)
 
 
 def _resting(hull_vertices: np.ndarray, rotation: np.ndarray) -> _Resting:
@@ -502,7 +514,7 @@ def sample_scene(
         candidates = rng.permutation(balanced_objects(len(pool), high, *balance)).tolist()
     chosen = [pool[i] for i in sorted(candidates[:count])]
     table_size = rng.uniform(config.table_size[0], config.table_size[1], size=2)
-    standing, dropped = _draw_orientations(chosen, config, rng)
+    standing, dropped, stacked = _draw_orientations(chosen, config, rng)
     half_area = _placement_half_side(standing, config, rng)
     footprints: list[np.ndarray] = []
     placed: list[PlacedObject] = []
@@ -514,6 +526,17 @@ def sample_scene(
             footprints.append(result[1])
         elif config.physics.enabled:  # no free spot on the table: on top of the others
             dropped.append(obj)
+    tops = [_top_face(objects.by_id(p.obj_id).mesh.convex_hull.vertices, p.world_from_obj) for p in placed]
+    free_tops = list(range(len(tops)))  # one object per support
+    for obj, resting in stacked:
+        found = _stack(resting, tops, free_tops, footprints, config.object_gap, rng)
+        if found is None:  # no top holds it: it stands on the table
+            found = _place(resting, half_area, footprints, config.object_gap, False, rng)
+        if found is None:
+            dropped.append(obj)
+            continue
+        placed.append(PlacedObject(obj.obj_id, found[0]))
+        footprints.append(found[1])  # keeps distractors clear of an overhang
     distractors = _sample_distractors(config, half_area, footprints, rng)
     if config.physics.enabled:
         placed, distractors = _settle(objects, placed, dropped, distractors, table_size, half_area, config, rng)
@@ -554,27 +577,66 @@ def _object_pool(objects: ObjectSet, config: SceneConfig) -> list[ObjectModel]:
 
 def _draw_orientations(
     chosen: list[ObjectModel], config: SceneConfig, rng: np.random.Generator
-) -> tuple[list[tuple[ObjectModel, _Resting]], list[ObjectModel]]:
+) -> tuple[list[tuple[ObjectModel, _Resting]], list[ObjectModel], list[tuple[ObjectModel, _Resting]]]:
     """Each object's way of posing (pose prior): standing ones with their resting rotation, largest footprint first
-    (so large objects find a spot while the table is empty), and the ones to drop."""
-    prior = config.pose_prior
-    weights = np.array([prior.upright, prior.stable, prior.drop if config.physics.enabled else 0.0])
+    (so large objects find a spot while the table is empty), the ones to drop, and the upright ones to stack."""
+    prior, physics = config.pose_prior, config.physics.enabled
+    # Without physics nothing is dropped, and what would be stacked stands upright on the table.
+    weights = np.array([prior.upright + (0.0 if physics else prior.stack), prior.stable, prior.drop, prior.stack])
+    weights[2:] *= physics
     if weights.sum() <= 0:  # only drops were asked for, without physics: stable poses instead
-        weights = np.array([0.0, 1.0, 0.0])
-    standing, dropped = [], []
+        weights = np.array([0.0, 1.0, 0.0, 0.0])
+    standing, dropped, stacked = [], [], []
     for obj in chosen:
-        way = int(rng.choice(3, p=weights / weights.sum()))
+        way = int(rng.choice(4, p=weights / weights.sum()))
         if way == 2:
             dropped.append(obj)
             continue
-        if way == 0:
-            rotation = natural_rotation(obj, prior.upright_max_tilt_deg)
-        else:
+        if way == 1:
             poses = stable_poses(obj)
             rotation = poses.rotations[rng.choice(len(poses.rotations), p=poses.probabilities)]
-        standing.append((obj, _resting(obj.mesh.convex_hull.vertices, rotation)))
+        else:
+            rotation = natural_rotation(obj, prior.upright_max_tilt_deg)
+        resting = _resting(obj.mesh.convex_hull.vertices, rotation)
+        (stacked if way == 3 else standing).append((obj, resting))
     standing.sort(key=lambda item: -item[1].area)
-    return standing, dropped
+    return standing, dropped, stacked
+
+
+def _top_face(hull_vertices: np.ndarray, world_from_obj: np.ndarray) -> tuple[np.ndarray, float]:
+    """A placed body's top face: the world xy hull (m, 2) of its hull vertices near its top, and its height."""
+    world = hull_vertices @ world_from_obj[:3, :3].T + world_from_obj[:3, 3]
+    height = float(world[:, 2].max())
+    return convex_hull_2d(world[world[:, 2] >= height - _FLAT_TOP_TOLERANCE, :2]), height
+
+
+def _stack(
+    resting: _Resting,
+    tops: list[tuple[np.ndarray, float]],
+    free_tops: list[int],
+    footprints: list[np.ndarray],
+    gap: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A pose (4x4) and footprint for `resting` centred on a free support's top face (`tops[i]`, i in `free_tops`,
+    taken from it on success): the face must be at least half the footprint's area, and the footprint clear of every
+    other standing body that reaches above the face. None if no free top holds it."""
+    for i in rng.permutation(free_tops).tolist():
+        face, height = tops[i]
+        if polygon_area(face) < 0.5 * resting.area:
+            continue
+        taller = [footprints[j] for j, (_, top) in enumerate(tops) if j != i and top > height]
+        for _ in range(_STACK_YAW_TRIES):
+            yaw = _yaw(rng.uniform(0.0, 2.0 * math.pi))
+            footprint = resting.footprint @ yaw[:2, :2].T
+            xy = face.mean(axis=0) - footprint.mean(axis=0) + rng.normal(0.0, 0.005, size=2)
+            if all(polygon_separation(footprint + xy, other) >= gap for other in taller):
+                free_tops.remove(i)
+                pose = np.eye(4)
+                pose[:3, :3] = yaw @ resting.rotation
+                pose[:3, 3] = [xy[0], xy[1], height + resting.lift + _STACK_LIFT]
+                return pose, footprint + xy
+    return None
 
 
 def _placement_half_side(

@@ -71,6 +71,27 @@ def test_default_scenes_have_objects_in_contact(objects):
     assert len(touching) / instances >= 0.4, f"{len(touching)} of {instances} instances touch another"
 
 
+def test_stack_prior_sets_objects_on_the_tops_of_others(objects):
+    """pose_prior.stack stands objects on the flat tops of standing ones (the cracker box, the can), and physics
+    leaves them there: resting above the table, on the table's area."""
+    config = SceneConfig(
+        pose_prior={"upright": 0.5, "stable": 0.0, "drop": 0.0, "stack": 0.5}, distractors_per_scene=(0, 0)
+    )
+    on_top, instances = 0, 0
+    for seed in range(8):
+        scene = sample_scene(objects, config, np.random.default_rng(seed))
+        instances += len(scene.objects)
+        for placed in scene.objects:
+            assert np.all(np.abs(placed.world_from_obj[:2, 3]) < scene.table_size / 2)
+            on_top += lowest_point(objects, placed) > 0.02  # on another object, not on the table
+    assert on_top >= 3, f"{on_top} of {instances} instances stacked"
+    # Without it nothing stacks.
+    plain = SceneConfig(pose_prior={"stack": 0.0, "drop": 0.0}, distractors_per_scene=(0, 0))
+    for seed in range(3):
+        for placed in sample_scene(objects, plain, np.random.default_rng(seed)).objects:
+            assert lowest_point(objects, placed) < 0.01
+
+
 def test_settled_scenes_stay_put_when_simulated_again(objects, settled):
     """An independent check of 'at rest': half a second more of simulation moves no object by more than 3 mm."""
     for scene in settled[:2]:
