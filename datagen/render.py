@@ -233,7 +233,7 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
 
     class _LabelRenderer(pyrender.renderer.Renderer):
         _shadowed_scene = None  # the pyrender scene whose shadow maps the lights' textures hold
-        # An id pass (SEG) that ORs the colors of every node covering a pixel, with no depth test, instead of
+        # A code pass (SEG) that ORs the colors of every node covering a pixel, with no depth test, instead of
         # keeping the nearest one's: with one bit per object, one pass gives every object's whole silhouette.
         or_colors = False
         object_codes: dict = {}  # pyrender node -> RGB (0-1) code the lit pass writes into its code attachment
@@ -263,7 +263,7 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
                 glLogicOp(GL_OR)
 
         # With single-sampled buffers pyrender's two blits into `_main_fb` are plain copies: read `_main_fb_ms`
-        # itself. An id pass (SEG) reads only the color; depth is linearised as pyrender does (the same float32
+        # itself. A code pass (SEG) reads only the color; depth is linearised as pyrender does (the same float32
         # operations, so the same values) without its boolean-indexed copies.
         def _read_main_framebuffer(self, scene: object, flags: int) -> object:
             width, height = self._main_fb_dims

@@ -14,7 +14,7 @@ and no world frame is needed:
   1500-point samples plus 2 mm, so surfaces closer than ~5 mm count);
 - **camera**: distance from the camera to the mean of the instances' centres, elevation of the camera above the table
   plane seen from there;
-- **clipped pixels**: pixels with a channel at 0 or 255, over a sample of decoded images;
+- **clipped pixels**: pixels with a channel at 255 (`codecs.clipped_fraction`), over a sample of decoded images;
 - **brightness**: each sampled image's mean luma (Rec. 601 weights, 0-255), p10/p50/p90 over the images.
 Frames are subsampled evenly (`max_frames`, `max_images`), so the cost stays bounded on large datasets.
 """
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from datagen.format.codecs import mean_luma
+from datagen.format.codecs import clipped_fraction, mean_luma
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import DatasetReader, FrameLabels
 
@@ -134,7 +134,7 @@ def realism_summary(root: Path, *, max_frames: int = 1000, max_images: int = 100
         clipped, brightness = [], []
         for i in _evenly(len(reader), max_images):
             image = reader[int(i)].image
-            clipped.append(float(np.any((image == 0) | (image == 255), axis=-1).mean()))
+            clipped.append(clipped_fraction(image))
             brightness.append(mean_luma(image))
     counts, edges = np.histogram(visib, bins=10, range=(0.0, 1.0))
     objects_hist = np.bincount(np.asarray(per_frame, int)) if per_frame else np.zeros(0, int)
