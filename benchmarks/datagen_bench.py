@@ -3,9 +3,10 @@
     python benchmarks/datagen_bench.py [--frames 500] [--backend egl] [--feature-frames 8]
                                        [--contact-sheet docs/figures/datagen_scenes.png]
 
-Prints medians (ms) of a bare color render of the scene (same lights, shadows, tone mapping and anti-aliasing) and
-of one labeled frame (render + per-object depth passes + labels + JPEG encode + ShardWriter.add), measured
-interleaved frame by frame, their ratio (goal <= 2), frames/s, bytes per frame in the shard, the resident-memory
+Prints medians (ms) of a bare color render of the scene (same lights, shadows, tone mapping and anti-aliasing), of
+one labeled frame (render + the silhouette code pass + labels + JPEG encode + ShardWriter.add) and of its floor (a
+bare render + one silhouette code pass + one JPEG encode, each timed alone), measured interleaved frame by frame,
+the ratios labeled / bare (goal <= 2) and labeled / floor, frames/s, bytes per frame in the shard, the resident-memory
 growth over the run (goal < 100 MB), and the clipped-pixel fraction of the frames next to the real YCB-V frame 48/1.
 Then the cost of each image-formation feature on its own: color renders of one scene with every feature off, with
 one feature on, and with the default (all on), interleaved. `--contact-sheet` writes the first frame of each
@@ -27,7 +28,7 @@ import numpy as np
 from PIL import Image
 
 from datagen.format.camera import Camera
-from datagen.format.codecs import clipped_fraction, write_image
+from datagen.format.codecs import clipped_fraction, encode_image, write_image
 from datagen.format.shards import ShardWriter, init_dataset
 from datagen.objects import load_bop_models
 from datagen.preview import tile
@@ -73,7 +74,7 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
     Interleaving the two measurements exposes them to the same machine load (the CPU is shared).
     """
     init_dataset(out_dir, {"benchmark": True})
-    bare, labeled, instances, rss, clipped, firsts = [], [], 0, [], [], []
+    bare, labeled, floor, instances, rss, clipped, firsts = [], [], [], 0, [], [], []
     with ShardWriter(out_dir, 0, objects=objects.meta(), source="generated", seed=0, config={}) as writer:
         scene_id = 0
         while len(labeled) < frames:
@@ -89,8 +90,12 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
                 if i == 0:
                     firsts.append(frame.image)
                 start = time.perf_counter()
-                renderer.render_color(pose, camera.K)
+                color, _ = renderer.render_color(pose, camera.K)
                 bare.append((time.perf_counter() - start) * 1000.0)
+                start = time.perf_counter()
+                renderer.render_silhouettes(pose, camera.K)
+                encode_image(color)
+                floor.append(bare[-1] + (time.perf_counter() - start) * 1000.0)
                 instances += len(frame.labels)
                 rss.append(rss_mb())
             scene_id += 1
@@ -98,6 +103,7 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
     return {
         "bare": bare,
         "labeled": labeled,
+        "floor": floor,
         "instances": instances,
         "rss": rss,
         "bytes": record.bytes,
@@ -191,13 +197,16 @@ def main() -> None:
     with Renderer(camera.width, camera.height, backend=args.backend) as renderer, tempfile.TemporaryDirectory() as tmp:
         result = run(objects, config, camera, renderer, args.frames, args.sequence_length, Path(tmp))
     bare_ms, labeled_ms = float(np.median(result["bare"][3:])), float(np.median(result["labeled"][3:]))
+    floor_ms = float(np.median(result["floor"][3:]))
     n = len(result["labeled"])
     warm = min(10, n - 1)  # after the first frames: buffers, shaders and caches exist
     growth = result["rss"][-1] - result["rss"][warm]
     print(f"objects {list(OBJ_IDS)}  {camera.width}x{camera.height}  backend {args.backend}")
     print(f"bare color render     median {bare_ms:7.1f} ms  ({n} frames)")
     print(f"labeled frame         median {labeled_ms:7.1f} ms  ({n} frames, {result['sequences']} sequences)")
+    print(f"floor                 median {floor_ms:7.1f} ms  (bare + one silhouette code pass + one JPEG encode)")
     print(f"ratio labeled / bare  {labeled_ms / bare_ms:7.2f}  (goal <= 2.0)")
+    print(f"ratio labeled / floor {labeled_ms / floor_ms:7.2f}")
     per_frame = result["instances"] / n
     print(f"throughput            {1000.0 / labeled_ms:7.2f} frames/s (median), {per_frame:.1f} instances/frame")
     print(f"shard bytes / frame   {result['bytes'] / n:9.0f}")
