@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from scipy.spatial import ConvexHull, QhullError
 
 from datagen.cache import cached_arrays, mesh_digest
+from datagen.format.geometry import transform_points
 from datagen.objects import ObjectModel, ObjectSet
 from datagen.physics import CollisionShape, PhysicsConfig, Simulation, convex_collision_shape, object_collision_shape
 
@@ -526,7 +527,8 @@ def sample_scene(
             footprints.append(result[1])
         elif config.physics.enabled:  # no free spot on the table: on top of the others
             dropped.append(obj)
-    tops = [_top_face(objects.by_id(p.obj_id).mesh.convex_hull.vertices, p.world_from_obj) for p in placed]
+    # The supports: the objects standing on the table (only needed when something is to be stacked).
+    tops = [_top_face(objects.by_id(p.obj_id).mesh.convex_hull.vertices, p.world_from_obj) for p in placed if stacked]
     free_tops = list(range(len(tops)))  # one object per support
     for obj, resting in stacked:
         found = _stack(resting, tops, free_tops, footprints, config.object_gap, rng)
@@ -605,7 +607,7 @@ def _draw_orientations(
 
 def _top_face(hull_vertices: np.ndarray, world_from_obj: np.ndarray) -> tuple[np.ndarray, float]:
     """A placed body's top face: the world xy hull (m, 2) of its hull vertices near its top, and its height."""
-    world = hull_vertices @ world_from_obj[:3, :3].T + world_from_obj[:3, 3]
+    world = transform_points(hull_vertices, world_from_obj[:3, :3], world_from_obj[:3, 3])
     height = float(world[:, 2].max())
     return convex_hull_2d(world[world[:, 2] >= height - _FLAT_TOP_TOLERANCE, :2]), height
 
@@ -736,7 +738,7 @@ def _objects_centre(objects: ObjectSet, placed: list[PlacedObject]) -> np.ndarra
     corners = []
     for p in placed:
         vertices = objects.by_id(p.obj_id).mesh.convex_hull.vertices
-        corners.append(vertices @ p.world_from_obj[:3, :3].T + p.world_from_obj[:3, 3])
+        corners.append(transform_points(vertices, p.world_from_obj[:3, :3], p.world_from_obj[:3, 3]))
     points = np.concatenate(corners)
     return (points.min(axis=0) + points.max(axis=0)) / 2
 
