@@ -33,7 +33,8 @@ from datagen.format.shards import ShardWriter, init_dataset
 from datagen.objects import load_bop_models
 from datagen.preview import tile
 from datagen.render import RenderConfig, Renderer
-from datagen.scene import SceneConfig, camera_trajectory, prepare_objects, sample_scene
+from datagen.scene import SceneConfig, camera_trajectory
+from datagen.scene_sampling import prepare_objects, sample_scene
 from datagen.sequence import render_sequence, sequence_rng
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "ycbv"

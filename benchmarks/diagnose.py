@@ -89,6 +89,26 @@ def diagnose(checkpoint: Path, data_dir: Path, max_frames: int | None, threshold
     return np.array(rows, np.float64).reshape(-1, len(COLUMNS)), spread
 
 
+def summarize(rows: np.ndarray, spread: float) -> dict[str, float]:
+    """Shares (%) of instances predicted at all / confidently, medians over the predicted ones, and the spread."""
+    median = dict(zip(COLUMNS[2:], np.nanmedian(rows[:, 2:], axis=0), strict=True)) if len(rows) else {}
+    share = dict(zip(COLUMNS[:2], 100.0 * np.mean(rows[:, :2], axis=0), strict=True)) if len(rows) else {}
+    return {"instances": float(len(rows)), **share, **median, "spread_px": spread}
+
+
+def diagnose_summary(
+    checkpoint: Path, data_dir: Path, max_frames: int | None = None, threshold: float = 0.5
+) -> dict[str, float]:
+    return summarize(*diagnose(checkpoint, data_dir, max_frames, threshold))
+
+
+def summary_text(summary: dict[str, float]) -> str:
+    return (
+        f"keypoints {summary['kp_px']:.1f} px, translation {100 * summary['t_m']:.1f} cm, rotation RotEst "
+        f"{summary['rot_deg']:.1f} deg / EPnP {summary['epnp_rot_deg']:.1f} deg"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", type=Path)
@@ -98,16 +118,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    rows, spread = diagnose(args.checkpoint, args.data_dir, args.max_frames, args.score_threshold)
-    median = dict(zip(COLUMNS, np.nanmedian(rows, axis=0), strict=True))
-    share = dict(zip(COLUMNS[:2], 100.0 * np.mean(rows[:, :2], axis=0), strict=True))
+    summary = diagnose_summary(args.checkpoint, args.data_dir, args.max_frames, args.score_threshold)
     print(
-        f"{args.data_dir}: {len(rows)} instances; object predicted {share['predicted']:.1f} %, at score >= "
-        f"{args.score_threshold:g} {share['confident']:.1f} %; medians: keypoints {median['kp_px']:.1f} px, "
-        f"translation {100 * median['t_m']:.1f} cm, rotation RotEst {median['rot_deg']:.1f} deg / EPnP "
-        f"{median['epnp_rot_deg']:.1f} deg, ADD RotEst {100 * median['add_m']:.1f} cm / EPnP "
-        f"{100 * median['epnp_add_m']:.1f} cm; image dependence (per-query spread of box centres over the images) "
-        f"{spread:.1f} px"
+        f"{args.data_dir}: {summary['instances']:.0f} instances; object predicted {summary['predicted']:.1f} %, at "
+        f"score >= {args.score_threshold:g} {summary['confident']:.1f} %; medians: {summary_text(summary)}, ADD "
+        f"RotEst {100 * summary['add_m']:.1f} cm / EPnP {100 * summary['epnp_add_m']:.1f} cm; image dependence "
+        f"(per-query spread of box centres over the images) {summary['spread_px']:.1f} px"
     )
 
 

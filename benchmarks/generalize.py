@@ -1,17 +1,21 @@
-"""Train on generated sequences of real YCB-V objects and evaluate on held-out sequences along the way (CPU recipe).
+"""Train the CPU recipe on generated sequences of real YCB-V objects; track training- and held-out-frame poses.
 
 The held-out sequences share the objects but not the seed: other arrangements, lights and camera paths. Training
-uses `yolopose/configs/cpu.yaml`; the trainer evaluates on the held-out set every --eval-every epochs (metrics.jsonl),
-and this script turns those records into the curve (minutes since the start, data generation included; epoch;
-loss; held-out class-mean AUC ADD-S and AUC ADD(-S); cardinality error), printed and written as curve.json and
-curve.png. The final checkpoint is evaluated into OUT/eval (tables, accuracy curves, BOP CSV).
+uses `yolopose/configs/cpu.yaml` in chunks of --eval-every epochs (each resumes last.pt, so the run is one run).
+After each chunk it evaluates, on held-out frames and on as many evenly spaced training frames, the class-mean
+AUC ADD-S, AUC ADD(-S), ADD(-S)@0.1d and cardinality error (yolopose.evaluate) and the median keypoint, translation
+and rotation errors, RotEst and EPnP (benchmarks.diagnose), and prints them with the wall minutes since the start
+(data generation and these evaluations included). curve.json and curve.png hold the curves against minutes; the
+last checkpoint's full held-out evaluation goes to OUT/eval.
 
-    python -m benchmarks.generalize --out runs/generalize
+    python -m benchmarks.generalize --out runs/generalize           # the committed defaults, <= 30 minutes here
+    python -m benchmarks.generalize --out runs/generalize_long --long
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 import time
@@ -19,28 +23,87 @@ from pathlib import Path
 
 import torch
 
-from datagen.format.atomic import write_text_atomic
+from benchmarks.diagnose import diagnose_summary
+from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 from pipelines.recipe import HELD_OUT_SEED, TRAIN_SEED, RecipeData, generate_recipe_data
 from yolopose.config import builtin_config, load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
-from yolopose.train.logger import learning_curve, plot_learning_curve
 from yolopose.train.trainer import LAST, train
 
 ROOT = Path(__file__).resolve().parents[1]
 CPU = builtin_config("cpu")
 SHARED = ROOT.parent / "shared"
 MODELS = SHARED / "ycbv" / "models_bop_textured"
+# (training sequences, epochs, lr drop epoch): the 30-minute default and --long (<= 90 minutes).
+SETTINGS = {"default": (200, 7, 6), "long": (500, 9, 8)}
+SPLITS = ("train", "held_out")
+COLUMNS = (
+    ("auc_adds", "ADD-S", "{:5.1f}"),
+    ("auc_add_s", "ADD(-S)", "{:7.1f}"),
+    ("acc_add_s_01d", "@0.1d", "{:5.1f}"),
+    ("cardinality_error", "CE", "{:4.2f}"),
+    ("kp_px", "kp_px", "{:5.1f}"),
+    ("t_m", "t_cm", "{:4.1f}"),
+    ("rot_deg", "RotEst", "{:6.1f}"),
+    ("epnp_rot_deg", "EPnP", "{:5.1f}"),
+)
 
 
-def overrides(train_dir: Path, test_dir: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
+def overrides(train_dir: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
     return [
         f"data.sources.0.path={train_dir}",
-        f"val.data.sources=[{{path: {test_dir}}}]",
-        f"schedule.epochs={args.epochs}",
-        f"schedule.eval_every={args.eval_every}",
+        f"schedule.lr_drop_epochs=[{args.drop_at}]",
+        "schedule.eval_every=0",  # this script evaluates both splits after each chunk
         f"run.dir={run_dir}",
+        "run.progress=false",
         *args.overrides,
     ]
+
+
+def evaluate_split(checkpoint: Path, data_dir: Path, out: Path, frames: int, threshold: float) -> dict[str, float]:
+    """The class-mean AUCs and cardinality error (yolopose.evaluate) and the diagnose medians of one split."""
+    result = evaluate_checkpoint(checkpoint, data_dir, out, score_threshold=threshold, max_frames=frames, device="cpu")
+    poses = diagnose_summary(checkpoint, data_dir, frames, threshold)
+    return {**result.class_mean, "cardinality_error": result.cardinality_error, **poses, "t_m": 100 * poses["t_m"]}
+
+
+def row_text(row: dict) -> str:
+    cells = [f"{row['minutes']:7.1f}  {row['epoch']:5d}  {row['loss']:7.3f}"]
+    for split in SPLITS:
+        cells += [fmt.format(row[split][key]) for key, _, fmt in COLUMNS]
+    return "  ".join(cells)
+
+
+def header() -> str:
+    names = "  ".join(f"{name:>{len(fmt.format(0.0))}}" for _, name, fmt in COLUMNS)
+    return f"{'minutes':>7}  {'epoch':>5}  {'loss':>7}  training frames: {names}  held-out frames: {names}"
+
+
+def plot(curve: list[dict], out_png: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(16, 3.6))
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1, 4)
+    minutes = [row["minutes"] for row in curve]
+    panels = [
+        (("auc_adds", "AUC ADD-S"), ("auc_add_s", "AUC ADD(-S)")),
+        (("rot_deg", "RotEst"), ("epnp_rot_deg", "EPnP")),
+        (("kp_px", "keypoints"),),
+        (("t_m", "translation"),),
+    ]
+    labels = ("class-mean AUC [%]", "median rotation error [deg]", "median keypoint error [px]", "median t error [cm]")
+    for axis, panel, ylabel in zip(axes, panels, labels, strict=True):
+        for split, style in zip(SPLITS, ("--", "-"), strict=True):
+            for key, name in panel:
+                axis.plot(minutes, [row[split][key] for row in curve], style, marker="o", label=f"{name}, {split}")
+        axis.set(xlabel="minutes (generation included)", ylabel=ylabel, ylim=(0, None))
+        axis.legend(fontsize="small")
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=100)
+    write_bytes_atomic(out_png, buffer.getvalue())
 
 
 def main() -> None:
@@ -48,72 +111,68 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "generalize")
     parser.add_argument("--models", type=Path, default=MODELS)
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[2, 3, 5, 10, 12])
-    parser.add_argument("--sequences", type=int, default=40, help="training sequences")
+    parser.add_argument("--long", action="store_true", help=f"{SETTINGS['long'][0]} sequences, up to 90 minutes")
+    parser.add_argument("--sequences", type=int, help="training sequences (default: the setting's)")
     parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
-    recipe = RecipeData()
-    parser.add_argument("--frames", type=int, default=recipe.frames_per_sequence, help="frames per sequence")
-    parser.add_argument("--width", type=int, default=recipe.width, help="render width (the cpu config's input)")
-    parser.add_argument("--height", type=int, default=recipe.height)
-    parser.add_argument("--objects-per-scene", type=int, nargs=2, default=list(recipe.objects_per_scene))
-    parser.add_argument("--camera-distance", type=float, nargs=2, default=list(recipe.camera_distance), help="m")
-    parser.add_argument("--epochs", type=int, default=10)
+    parser.add_argument("--epochs", type=int, help="default: the setting's")
+    parser.add_argument("--drop-at", type=int, help="epoch of the x0.1 learning-rate drop (default: the setting's)")
     parser.add_argument("--eval-every", type=int, default=2)
+    parser.add_argument("--eval-frames", type=int, default=80, help="frames of each split per evaluation")
+    parser.add_argument("--score-threshold", type=float, default=0.5)
     parser.add_argument("--workers", type=int, default=2, help="generator processes")
-    # A wall-time benchmark, meant for an idle machine: there two threads train at 17 to 23 img/s (72 x 96, batch 8)
-    # against 11 for one. Beside another training or a test suite a second thread stalls whenever the other waits
-    # (2 img/s measured): pass --threads 1 on a shared machine.
+    # A wall-time benchmark, meant for an idle machine: a second thread stalls whenever another process holds the
+    # other core; pass --threads 1 on a shared machine.
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (1 on a shared machine)")
     parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides of the cpu config")
     args = parser.parse_args()
+    sequences, epochs, drop_at = SETTINGS["long" if args.long else "default"]
+    args.sequences, args.epochs = args.sequences or sequences, args.epochs or epochs
+    args.drop_at = args.drop_at or drop_at
 
     if not args.models.is_dir():
         print(f"skipped: no YCB-V models at {args.models} (the shared directory is absent)")
         return
     torch.set_num_threads(args.threads)
-    recipe = RecipeData(
-        objects=str(args.models),
-        obj_ids=args.obj_ids,
-        frames_per_sequence=args.frames,
-        width=args.width,
-        height=args.height,
-        objects_per_scene=tuple(args.objects_per_scene),
-        camera_distance=tuple(args.camera_distance),
-    )
-    data_seconds = generate_recipe_data(
-        recipe, args.out / "data" / "train", args.sequences, TRAIN_SEED, workers=args.workers, progress=False
-    )
-    data_seconds += generate_recipe_data(
-        recipe, args.out / "data" / "test", args.test_sequences, HELD_OUT_SEED, workers=args.workers, progress=False
-    )
-    print(f"data generated in {data_seconds / 60:.1f} min", flush=True)
-
-    run_dir = args.out / "run"
+    run_dir, train_dir, test_dir = args.out / "run", args.out / "data" / "train", args.out / "data" / "test"
     if (run_dir / "metrics.jsonl").is_file():
         sys.exit(f"{run_dir} holds a run already: remove it (the data may stay) to measure a fresh one")
-    train_dir, test_dir = args.out / "data" / "train", args.out / "data" / "test"
-    config = load_train_config(CPU, overrides(train_dir, test_dir, run_dir, args))
-    train_start = time.time()  # the clock of the metrics.jsonl records
-    result = train(config)
-    if result.preempted:
-        print(
-            f"preempted at epoch {result.progress.epoch}: a resumed run would not measure one run's wall time; "
-            f"remove {run_dir} and rerun"
-        )
-        return
-
-    curve = learning_curve(run_dir / "metrics.jsonl", start_time=train_start, offset_minutes=data_seconds / 60)
-    print("minutes  epoch  loss      AUC_ADD-S  AUC_ADD(-S)  card_err")
-    for row in curve:
-        print(
-            f"{row['minutes']:7.1f}  {row['epoch']:5d}  {row['loss']:8.3f}  {row['auc_adds']:9.1f}  "
-            f"{row['auc_add_s']:11.1f}  {row['cardinality_error']:8.2f}"
-        )
-    write_text_atomic(args.out / "curve.json", json.dumps(curve, indent=1) + "\n")
-    plot_learning_curve(curve, args.out / "curve.png")
-    final = evaluate_checkpoint(
-        run_dir / LAST, test_dir, args.out / "eval", score_threshold=config.val.score_threshold, device="cpu"
+    start = time.monotonic()
+    recipe = RecipeData(objects=str(args.models), obj_ids=args.obj_ids)
+    data_seconds = generate_recipe_data(
+        recipe, train_dir, args.sequences, TRAIN_SEED, workers=args.workers, progress=False
     )
-    print(f"final (last.pt) on the held-out sequences: {summary_line(final)}", file=sys.stderr)
+    data_seconds += generate_recipe_data(
+        recipe, test_dir, args.test_sequences, HELD_OUT_SEED, workers=args.workers, progress=False
+    )
+    # Data kept from an earlier run counts with the minutes its generation took.
+    start -= data_seconds - (time.monotonic() - start)
+    minutes = data_seconds / 60
+    print(f"data: {args.sequences} + {args.test_sequences} sequences generated in {minutes:.1f} min", flush=True)
+    print(header(), flush=True)
+    curve: list[dict] = []
+    epoch = 0
+    while epoch < args.epochs:
+        epoch = min(epoch + args.eval_every, args.epochs)
+        config = load_train_config(CPU, [*overrides(train_dir, run_dir, args), f"schedule.epochs={epoch}"])
+        if train(config).preempted:
+            print("preempted: a resumed run would not measure one run's wall time; remove the run and rerun")
+            return
+        checkpoint = run_dir / LAST
+        losses = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        loss = [r for r in losses if r["kind"] == "epoch"][-1]["loss"]
+        row = {"epoch": epoch, "loss": loss}
+        for split, data_dir in zip(SPLITS, (train_dir, test_dir), strict=True):
+            out = args.out / "evals" / f"epoch{epoch}_{split}"
+            row[split] = evaluate_split(checkpoint, data_dir, out, args.eval_frames, args.score_threshold)
+        row["minutes"] = (time.monotonic() - start) / 60.0
+        curve.append(row)
+        print(row_text(row), flush=True)
+        write_text_atomic(args.out / "curve.json", json.dumps(curve, indent=1) + "\n")
+        plot(curve, args.out / "curve.png")
+    final = evaluate_checkpoint(
+        run_dir / LAST, test_dir, args.out / "eval", score_threshold=args.score_threshold, device="cpu"
+    )
+    print(f"final (last.pt) on all held-out frames: {summary_line(final)}", flush=True)
 
 
 if __name__ == "__main__":

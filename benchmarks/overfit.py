@@ -1,11 +1,14 @@
-"""Overfit a few dozen rendered images of real YCB-V objects on the CPU until AUC ADD-S on them exceeds a goal.
+"""Overfit a few dozen rendered images of real YCB-V objects on the CPU until their rotations are memorised.
 
-Shows that matcher, losses, RotEst and translation recovery work together: a model that cannot even memorise its
-training images has a broken part. The small config (ResNet18 from scratch, no pretrained weights exist offline),
-no augmentation, no dropout; training continues in chunks of --eval-every epochs (each chunk resumes last.pt) and
-stops when the class-mean AUC ADD-S on the training images passes --goal or after --max-minutes.
+Shows that matcher, losses, RotEst and translation recovery work together: a model that cannot memorise the poses of
+its training images has a broken part. The CPU recipe's model (`yolopose/configs/cpu.yaml`: the packaged ImageNet
+EfficientNet-Lite0) at 120 x 160, no augmentation, no dropout; training continues in chunks of --eval-every epochs
+(each chunk resumes last.pt). After each chunk it prints, on the training images, the class-mean AUC ADD-S,
+AUC ADD(-S) and ADD(-S)@0.1d, and the median keypoint error and rotation error of RotEst and of EPnP on the predicted
+keypoints (benchmarks.diagnose). It stops when the goal holds (AUC ADD(-S) >= --goal-auc and both median rotation
+errors <= --goal-deg) or after --max-minutes.
 
-    python -m benchmarks.overfit --out runs/overfit            # prints epoch, loss, AUC ADD-S, AUC ADD(-S), minutes
+    python -m benchmarks.overfit --out runs/overfit
 """
 
 import argparse
@@ -13,17 +16,19 @@ import json
 import time
 from pathlib import Path
 
+from benchmarks.diagnose import diagnose_summary
 from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.scene import SceneConfig
 from yolopose.config import builtin_config, load_train_config
 from yolopose.train.logger import plot_learning_curve, read_metrics
-from yolopose.train.trainer import train
+from yolopose.train.trainer import LAST, train
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = builtin_config("small")
+CPU = builtin_config("cpu")
 MODELS = ROOT.parent / "shared" / "ycbv" / "models_bop_textured"
+WIDTH, HEIGHT = 160, 120
 
 
 def make_data(out: Path, models: Path, obj_ids: list[int], sequences: int, frames: int) -> Path:
@@ -35,8 +40,12 @@ def make_data(out: Path, models: Path, obj_ids: list[int], sequences: int, frame
             num_sequences=sequences,
             frames_per_sequence=frames,
             sequences_per_shard=sequences,
-            camera=Camera().scaled(160, 120),
-            scene=SceneConfig(objects_per_scene=(len(obj_ids), len(obj_ids)), distractors_per_scene=(0, 1)),
+            camera=Camera().scaled(WIDTH, HEIGHT),
+            scene=SceneConfig(
+                objects_per_scene=(len(obj_ids), len(obj_ids)),
+                distractors_per_scene=(0, 1),
+                camera_distance=(0.45, 0.9),
+            ),
         )
         generate_dataset(config, data, progress=False)
     return data
@@ -45,12 +54,11 @@ def make_data(out: Path, models: Path, obj_ids: list[int], sequences: int, frame
 def overrides(data: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
     return [
         f"data.sources.0.path={data}",
-        "data.input_size=[120,160]",
+        f"data.input_size=[{HEIGHT},{WIDTH}]",
         f"val.data.sources=[{{path: {data}}}]",
-        "val.data.input_size=[120,160]",
+        f"val.data.input_size=[{HEIGHT},{WIDTH}]",
         f"val.score_threshold={args.score_threshold}",
         f"optim.lr={args.lr}",
-        f"optim.backbone_lr={args.lr}",  # from scratch: the backbone must learn as fast as the rest
         f"schedule.lr_drop_epochs=[{args.drop_at or 100000}]",
         f"schedule.eval_every={args.eval_every}",
         f"loader.batch_size={args.batch_size}",
@@ -68,15 +76,19 @@ def main() -> None:
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[2, 3, 5])
     parser.add_argument("--sequences", type=int, default=4)
     parser.add_argument("--frames", type=int, default=8)
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--score-threshold", type=float, default=0.5)
-    parser.add_argument("--eval-every", type=int, default=10)
+    parser.add_argument("--eval-every", type=int, default=25)
     parser.add_argument("--drop-at", type=int, help="epoch at which the learning rate drops x0.1 (default: never)")
-    parser.add_argument("--goal", type=float, default=70.0)
+    parser.add_argument("--goal-auc", type=float, default=80.0, help="class-mean AUC ADD(-S) on the training images")
+    parser.add_argument("--goal-deg", type=float, default=5.0, help="median rotation error, RotEst and EPnP")
     parser.add_argument("--max-minutes", type=float, default=60.0)
     parser.add_argument("overrides", nargs="*", help="extra dotted.key=value overrides, e.g. loss.cross_ratio_weight=0")
     args = parser.parse_args()
+    if not args.models.is_dir():
+        print(f"skipped: no YCB-V models at {args.models} (the shared directory is absent)")
+        return
 
     data = make_data(args.out, args.models, args.obj_ids, args.sequences, args.frames)
     run_dir = args.out / "run"
@@ -84,25 +96,34 @@ def main() -> None:
     curve: list[dict] = json.loads((args.out / "curve.json").read_text()) if (args.out / "curve.json").is_file() else []
     start = time.monotonic() - 60.0 * (curve[-1]["minutes"] if curve else 0.0)
     epochs = curve[-1]["epoch"] if curve else 0
-    print("epoch  loss      AUC_ADD-S  AUC_ADD(-S)  minutes", flush=True)
+    print("epoch  loss     AUC_ADD-S  AUC_ADD(-S)  ADD(-S)@0.1d  kp_px  rot_RotEst  rot_EPnP  minutes", flush=True)
     while True:
         epochs += args.eval_every
-        result = train(load_train_config(SMALL, [*overrides(data, run_dir, args), f"schedule.epochs={epochs}"]))
+        result = train(load_train_config(CPU, [*overrides(data, run_dir, args), f"schedule.epochs={epochs}"]))
         if result.preempted:
             print(f"preempted at epoch {result.progress.epoch}; rerun the same command to continue", flush=True)
             return
         loss = read_metrics(run_dir / "metrics.jsonl", "epoch")[-1]["loss"]
+        poses = diagnose_summary(run_dir / LAST, data, None, args.score_threshold)
         minutes = (time.monotonic() - start) / 60.0
-        row = {"epoch": epochs, "loss": loss, **result.last_eval, "minutes": minutes}
+        row = {"epoch": epochs, "loss": loss, **result.last_eval, **poses, "minutes": minutes}
         curve.append(row)
-        print(f"{epochs:5d}  {loss:8.3f}  {row['auc_adds']:9.1f}  {row['auc_add_s']:11.1f}  {minutes:7.1f}", flush=True)
+        print(
+            f"{epochs:5d}  {loss:7.3f}  {row['auc_adds']:9.1f}  {row['auc_add_s']:11.1f}  {row['acc_add_s_01d']:12.1f}"
+            f"  {row['kp_px']:5.2f}  {row['rot_deg']:10.1f}  {row['epnp_rot_deg']:8.1f}  {minutes:7.1f}",
+            flush=True,
+        )
         write_text_atomic(args.out / "curve.json", json.dumps(curve, indent=1) + "\n")
         plot_learning_curve(curve, args.out / "curve.png", evaluated_on="training-image")
-        if row["auc_adds"] > args.goal or minutes > args.max_minutes:
+        reached = row["auc_add_s"] >= args.goal_auc and max(row["rot_deg"], row["epnp_rot_deg"]) <= args.goal_deg
+        if reached or minutes > args.max_minutes:
             break
-    reached = curve[-1]["auc_adds"] > args.goal
     verdict = "reached" if reached else "did not reach"
-    print(f"{verdict} AUC ADD-S > {args.goal:g} after {epochs} epochs, {curve[-1]['minutes']:.1f} minutes", flush=True)
+    print(
+        f"{verdict} AUC ADD(-S) >= {args.goal_auc:g} with median rotation errors <= {args.goal_deg:g} deg (RotEst "
+        f"and EPnP) on the training images after {epochs} epochs, {curve[-1]['minutes']:.1f} minutes",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

@@ -17,35 +17,26 @@ from typing import NoReturn
 from pydantic import ValidationError
 
 from datagen import cli_bop, cli_ycbv
-from datagen.bop import BopFormatError
 from datagen.format.camera import Camera
 from datagen.format.cli import (
     EXIT_BAD_INPUT,
+    INPUT_ERRORS,
     OneLineParser,
     format_validation_error,
     int_list,
     load_yaml_mapping,
     one_line,
 )
-from datagen.format.objects import ObjectSetError
 from datagen.format.realism import format_realism, realism_summary
-from datagen.format.shards import DatasetError, completed_shards
+from datagen.format.shards import completed_shards
 from datagen.format.summary import dataset_summary, format_summary
 from datagen.format.verify import verify_dataset
 from datagen.generate import GenerationError, GeneratorConfig, generate_dataset
 from datagen.preview import write_contact_sheet
-from datagen.render import RenderBackendError
+from datagen.render_backend import RenderBackendError
 
-# The errors that bad input raises; anything else is a bug and keeps its traceback.
-INPUT_ERRORS = (
-    ObjectSetError,
-    DatasetError,
-    BopFormatError,
-    RenderBackendError,
-    GenerationError,
-    ValueError,
-    OSError,
-)
+# Bad input (`INPUT_ERRORS`) and the generator's own failures end as one line; anything else keeps its traceback.
+ONE_LINE_ERRORS = (*INPUT_ERRORS, RenderBackendError, GenerationError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -197,7 +188,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except ValidationError as err:
         message = format_validation_error(err, "invalid config")
-    except INPUT_ERRORS as err:
+    except ONE_LINE_ERRORS as err:
         message = one_line(err)
     except KeyboardInterrupt:
         sys.stderr.write("datagen: interrupted; run the same command again to resume\n")

@@ -38,7 +38,8 @@ from datagen.format.shards import (
 )
 from datagen.objects import ObjectSet, load_object_set, model_files
 from datagen.render import RenderConfig, Renderer
-from datagen.scene import SceneConfig, prepare_objects
+from datagen.scene import SceneConfig
+from datagen.scene_sampling import prepare_objects
 from datagen.sequence import render_sequence
 
 # A shard is the unit of loss on a kill and of work per job; beyond this it is too coarse to resume cheaply.

@@ -10,6 +10,7 @@ import logging
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from datagen.format.objects import (
     symmetries_from_models_info,
     transform_to_bop,
 )
+from datagen.standins import STANDINS_JSON, standin_entries, standin_mesh
 
 _MAX_PLY_HEADER_LINES = 200  # a PLY header is a few dozen lines; a file without end_header is not read to its end
 _MAX_PLY_HEADER_LINE = 1024
@@ -299,7 +301,33 @@ def load_object_set(
 ) -> ObjectSet:
     """The one entry point for object sets: None or 'builtin' for the built-in stand-ins, else a BOP models dir."""
     if source is None or str(source) == "builtin":
-        from datagen.standins import builtin_object_set
-
         return builtin_object_set(obj_ids, symmetric_ids=symmetric_ids)
     return load_bop_models(source, obj_ids, symmetric_ids=symmetric_ids)
+
+
+def builtin_object_set(
+    obj_ids: Iterable[int] | None = None, symmetric_ids: Iterable[int] = POSECNN_SYMMETRIC_IDS
+) -> ObjectSet:
+    """The built-in stand-in object set (all 21 YCB-V ids by default; meshes from datagen.standins)."""
+    entries = standin_entries()
+    wanted = sorted(entries) if obj_ids is None else sorted(set(int(i) for i in obj_ids))
+    unknown = [i for i in wanted if i not in entries]
+    if unknown:
+        raise ObjectSetError(f"object ids {unknown} are not in the built-in set (ids {min(entries)}-{max(entries)})")
+    symmetric_ids = frozenset(int(i) for i in symmetric_ids)
+    return ObjectSet(tuple(_standin_model(i, i in symmetric_ids) for i in wanted))
+
+
+@lru_cache(maxsize=32)
+def _standin_model(obj_id: int, symmetric: bool) -> ObjectModel:
+    entry = standin_entries()[obj_id]
+    discrete, continuous = symmetries_from_models_info(entry, f"{STANDINS_JSON} object {obj_id}")
+    mesh = standin_mesh(entry["shape"], np.asarray(entry["size_mm"]) / 1000.0, entry["colour"], seed=obj_id)
+    return make_object_model(
+        obj_id,
+        entry["name"],
+        mesh,
+        symmetric=symmetric,
+        symmetries_discrete=discrete,
+        symmetries_continuous=continuous,
+    )

@@ -15,21 +15,16 @@ radiance with a filmic curve instead of clipping it at 1, and silhouette edges a
 (or by 2x supersampling).
 
 The OpenCV -> OpenGL camera conversion lives only in `_opengl_camera` (pose) and `_set_intrinsics` (intrinsics).
+The headless OpenGL platform (EGL | OSMesa) is chosen and probed in `datagen.render_backend`; pyrender's shader text
+is patched in `datagen.render_shaders`.
 """
 
 from __future__ import annotations
 
-import ctypes.util
 import functools
-import os
 import shutil
-import signal
-import subprocess
-import sys
-import tempfile
 import weakref
 from dataclasses import dataclass
-from pathlib import Path
 from types import MethodType, ModuleType
 from typing import Literal
 
@@ -38,59 +33,22 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from datagen.objects import ObjectSet
+from datagen.render_backend import (
+    RenderBackendError,
+    backend_hint,
+    destroy_egl_context,
+    import_pyrender,
+    probe_backend,
+)
+from datagen.render_shaders import patched_shader_dir, program_cache_class
 from datagen.scene import Light, Scene, Surface
 
-# backend -> (shared library name for ctypes.util.find_library, the Debian package that installs it)
-BACKENDS: dict[str, tuple[tuple[str, str], ...]] = {
-    "egl": (("EGL", "libegl1"), ("EGL_mesa", "libegl-mesa0")),
-    "osmesa": (("OSMesa", "libosmesa6"),),
-}
-PROBE_TIMEOUT_S = 120.0  # a child process that starts the backend once; a broken driver may crash it
-# Starts the backend in a child process and draws one empty frame: a driver that segfaults kills only the child.
-_PROBE_SCRIPT = """
-import os, sys
-os.environ["PYOPENGL_PLATFORM"] = sys.argv[1]
-import numpy as np, pyrender
-renderer = pyrender.OffscreenRenderer(8, 8)
-scene = pyrender.Scene()
-scene.add(pyrender.PerspectiveCamera(yfov=1.0))
-renderer.render(scene)
-renderer.delete()
-"""
 ZNEAR, ZFAR = 0.05, 20.0  # metres; the room is at most a few metres across
 CODE_BITS = 24  # an RGB8 pixel holds a 24-bit code
 _NO_CODE = np.zeros(3, np.float32)  # the code of everything but the labeled objects
 OSMESA_RECREATE_EVERY = 8  # frames; OSMesa leaks ~30-50 MB per color frame until its context is destroyed
 # OpenCV camera axes (x right, y down, z forward) -> OpenGL camera axes (x right, y up, looking down -z).
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
-
-
-# Narkowicz's fit of the ACES filmic curve on linear radiance: a toe, a linear middle and a soft shoulder that reaches
-# white at about 7x the radiance that plain clipping maps to white. pyrender's own gamma (1/2.2) follows it.
-_FILMIC_SHADER_LINE = (
-    "    color.xyz = clamp((color.xyz * (2.51 * color.xyz + 0.03)) / "
-    "(color.xyz * (2.43 * color.xyz + 0.59) + 0.14), 0.0, 1.0);\n"
-)
-_PYRENDER_OUTPUT_LINE = "    frag_color = clamp(vec4(pow(color.xyz, vec3(1.0/2.2)), color.a * base_color.a), 0.0, 1.0);"
-# pyrender filters each shadow lookup with 3 x 3 bilinear lookups (36 depth fetches per light per pixel): 3x the cost
-# of the whole lit pass under llvmpipe. One bilinear lookup (4 fetches) keeps the edge soft at a fraction of it.
-_PYRENDER_SHADOW_LOOKUP = "float shadow = PCF(shadow_map, textureSize(shadow_map, 0), light_coords.xy, compare);"
-_CHEAP_SHADOW_LOOKUP = (
-    "float shadow = texture2DShadowLerp(shadow_map, textureSize(shadow_map, 0), light_coords.xy, compare);"
-)
-# pyrender's shader loops over its light arrays up to counts passed as uniforms. With the counts compiled in instead
-# (one program per count, `_program_cache_class`) the loops unroll and the array indices are constants: the lit pass
-# costs 1.6x less under llvmpipe (6 objects, 3 lights, 640 x 480: 155 vs 251 ms).
-_LIGHT_LOOPS = tuple(
-    (f"i < n_{kind}_lights", f"i < N_{kind.upper()}_LIGHTS") for kind in ("directional", "spot", "point")
-)
-# The lit pass also writes each pixel's object code (`_LabelRenderer.object_codes`) into a second color attachment,
-# so the visible mask comes with the color image instead of from another pass over every mesh.
-_PYRENDER_OUTPUT_DECLARATION = "out vec4 frag_color;"
-_CODE_OUTPUT_DECLARATION = (
-    "layout(location = 0) out vec4 frag_color;\nlayout(location = 1) out vec4 frag_code;\nuniform vec3 object_code;"
-)
-_CODE_OUTPUT_LINE = "    frag_code = vec4(object_code, 1.0);\n"
 SHADOW_MAP_SIZE = 1024  # texels per side (pyrender's 2048 costs 4x the pass for ~2 mm texels on the table instead of 4)
 EDGE_DEPTH_STEP = 0.02  # relative depth jump between neighbouring pixels that marks a silhouette edge
 
@@ -109,10 +67,6 @@ class RenderConfig(BaseModel):
     )
 
 
-class RenderBackendError(RuntimeError):
-    """The requested OpenGL backend cannot be started; the message names the Debian packages it needs."""
-
-
 @dataclass(frozen=True)
 class RenderOutput:
     """One rendered frame. Object index k refers to `scene.objects[k]` of the scene given to `set_scene`."""
@@ -121,63 +75,6 @@ class RenderOutput:
     depth: np.ndarray  # (H, W) float32 metres along the optical axis, 0 where nothing was hit
     visible_mask: np.ndarray  # (H, W) int32: -1 background / table / distractor, else the object index k
     amodal_masks: np.ndarray  # (n_objects, H, W) bool: each object's full silhouette, ignoring occluders
-
-
-def _import_pyrender(backend: str) -> ModuleType:
-    """Import pyrender bound to `backend`; PyOpenGL picks its platform once per process, at its first import."""
-    if backend not in BACKENDS:
-        raise RenderBackendError(f"unknown render backend {backend!r}; choose one of {sorted(BACKENDS)}")
-    if "OpenGL" in sys.modules and os.environ.get("PYOPENGL_PLATFORM") != backend:
-        raise RenderBackendError(
-            f"PyOpenGL is already bound to platform {os.environ.get('PYOPENGL_PLATFORM')!r} in this process; "
-            f"backend {backend!r} needs a fresh process"
-        )
-    os.environ["PYOPENGL_PLATFORM"] = backend
-    try:
-        import pyrender
-    except Exception as err:  # PyOpenGL raises ImportError, OSError or its own errors when the library is absent
-        raise RenderBackendError(_backend_hint(backend, err)) from None
-    return pyrender
-
-
-def _backend_hint(backend: str, err: BaseException | str) -> str:
-    """What failed, and the Debian packages of the backend's libraries that are not installed (if any)."""
-    what = err if isinstance(err, str) else f"{type(err).__name__}: {err}"
-    missing = [package for library, package in BACKENDS[backend] if ctypes.util.find_library(library) is None]
-    if missing:
-        return f"cannot start the {backend} render backend ({what}); install {' '.join(missing)}"
-    libraries = ", ".join(f"lib{library}" for library, _ in BACKENDS[backend])
-    return (
-        f"cannot start the {backend} render backend ({what}); its libraries ({libraries}) are installed, so the "
-        f"driver itself fails: try the other backend (--backend {'osmesa' if backend == 'egl' else 'egl'})"
-    )
-
-
-@functools.cache
-def probe_backend(backend: str) -> None:
-    """Start `backend` once in a child process (once per process): a driver that crashes is one clear error here."""
-    try:
-        result = subprocess.run(
-            [sys.executable, "-c", _PROBE_SCRIPT, backend], capture_output=True, text=True, timeout=PROBE_TIMEOUT_S
-        )
-    except subprocess.TimeoutExpired:
-        raise RenderBackendError(_backend_hint(backend, f"a probe did not finish in {PROBE_TIMEOUT_S:.0f} s")) from None
-    if result.returncode < 0:
-        name = signal.Signals(-result.returncode).name
-        raise RenderBackendError(
-            _backend_hint(backend, f"a probe process crashed with signal {-result.returncode}, {name}")
-        )
-    if result.returncode != 0:
-        lines = result.stderr.strip().splitlines() or [f"exit code {result.returncode}"]
-        raise RenderBackendError(_backend_hint(backend, f"a probe failed: {lines[-1]}"))
-
-
-def _destroy_egl_context(platform: object) -> None:
-    from OpenGL.EGL import eglDestroyContext
-
-    if platform._egl_display is not None and platform._egl_context is not None:
-        eglDestroyContext(platform._egl_display, platform._egl_context)
-        platform._egl_context = None
 
 
 @functools.cache
@@ -323,28 +220,6 @@ def _label_renderer_class(pyrender: ModuleType) -> type:
     return _LabelRenderer
 
 
-@functools.cache
-def _program_cache_class(pyrender: ModuleType) -> type:
-    """pyrender's ShaderProgramCache, compiling the scene's light counts into the lit shader (see _LIGHT_LOOPS)."""
-
-    class _LightCountProgramCache(pyrender.shader_program.ShaderProgramCache):
-        light_counts = (0, 0, 0)  # directional, spot and point lights of the scene being drawn
-
-        def get_program(
-            self,
-            vertex_shader: str,
-            fragment_shader: str,
-            geometry_shader: str | None = None,
-            defines: dict | None = None,
-        ) -> object:
-            if fragment_shader == "mesh.frag":
-                names = ("N_DIRECTIONAL_LIGHTS", "N_SPOT_LIGHTS", "N_POINT_LIGHTS")
-                defines = {**(defines or {}), **dict(zip(names, self.light_counts, strict=True))}
-            return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
-
-    return _LightCountProgramCache
-
-
 def _read_pixels(channels: int, kind: int, width: int, height: int, dtype: type) -> np.ndarray:
     """The bound read framebuffer as a (height, width, c) array, top row first (OpenGL stores the bottom row first)."""
     from OpenGL.GL import glReadPixels
@@ -357,30 +232,6 @@ def _linear_depth(window: np.ndarray, znear: float, zfar: float) -> np.ndarray:
     """Metric depth from window depth in [0, 1] (1 = nothing drawn -> 0), as pyrender computes it, in float32."""
     ndc = 2.0 * window - 1.0
     return np.where(window == 1.0, np.float32(0.0), (2.0 * znear * zfar) / (zfar + znear - ndc * (zfar - znear)))
-
-
-def _shader_dir(pyrender: ModuleType, config: RenderConfig) -> Path:
-    """pyrender's shaders copied with a cheaper shadow lookup, compiled-in light counts, the object-code output and,
-    for 'filmic', the tone curve; the caller deletes the folder."""
-    source = Path(pyrender.__file__).parent / "shaders"
-    text = (source / "mesh.frag").read_text()
-    tone_curve = _FILMIC_SHADER_LINE if config.tone_mapping == "filmic" else ""
-    replacements = [
-        (_PYRENDER_SHADOW_LOOKUP, _CHEAP_SHADOW_LOOKUP),
-        *_LIGHT_LOOPS,
-        (_PYRENDER_OUTPUT_DECLARATION, _CODE_OUTPUT_DECLARATION),
-        (_PYRENDER_OUTPUT_LINE, _CODE_OUTPUT_LINE + tone_curve + _PYRENDER_OUTPUT_LINE),
-    ]
-    for old, new in replacements:
-        if text.count(old) != 1:
-            raise RenderBackendError(
-                f"{source / 'mesh.frag'} is not the shader this renderer patches (pyrender changed)"
-            )
-        text = text.replace(old, new)
-    target = Path(tempfile.mkdtemp(prefix="datagen-shaders-"))
-    shutil.copytree(source, target, dirs_exist_ok=True)
-    (target / "mesh.frag").write_text(text)
-    return target
 
 
 def edge_antialias(color: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -409,10 +260,10 @@ class Renderer:
             raise RenderBackendError(
                 "antialias 'ssaa2' needs the egl backend (OSMesa renders into a fixed-size window)"
             )
-        self._pyrender = _import_pyrender(backend)
+        self._pyrender = import_pyrender(backend)
         if backend == "osmesa":
             probe_backend(backend)  # a broken OSMesa driver segfaults (exit 139, no message) in the first render
-        self._shader_dir = _shader_dir(self._pyrender, self.config)
+        self._shader_dir = patched_shader_dir(self._pyrender, self.config.tone_mapping)
         self._remove_shader_dir = weakref.finalize(self, shutil.rmtree, self._shader_dir, True)
         flags = self._pyrender.RenderFlags
         self._color_flags = flags.SHADOWS_SPOT if self.config.shadows else flags.NONE
@@ -432,18 +283,18 @@ class Renderer:
         try:
             self._offscreen = self._pyrender.OffscreenRenderer(self.width, self.height)
         except Exception as err:  # EGL/OSMesa failures surface as many exception types
-            raise RenderBackendError(_backend_hint(self.backend, err)) from None
+            raise RenderBackendError(backend_hint(self.backend, err)) from None
         platform = self._offscreen._platform
         # Swap in our renderer before anything is drawn (pyrender allocates GL objects lazily).
         platform.make_current()
         renderer = _label_renderer_class(self._pyrender)(self.width, self.height)
-        renderer._program_cache = _program_cache_class(self._pyrender)(shader_dir=str(self._shader_dir))
+        renderer._program_cache = program_cache_class(self._pyrender)(shader_dir=str(self._shader_dir))
         self._offscreen._renderer = renderer
         platform.make_uncurrent()
         if self.backend == "egl":
             # pyrender's EGL delete_context also calls eglTerminate on the display, which is shared by every context
             # of the process: closing one Renderer would break all others. Destroy only this renderer's context.
-            platform.delete_context = MethodType(_destroy_egl_context, platform)
+            platform.delete_context = MethodType(destroy_egl_context, platform)
         self._frames_since_create = 0
 
     def _delete_context(self) -> None:

@@ -1,7 +1,8 @@
 """Built-in stand-ins for the 21 YCB-V objects, so everything runs on a fresh machine without downloads.
 
 Each stand-in is a primitive (box, cylinder, ellipsoid, bowl) with the real object's BOP id, name, extents and
-symmetries (datagen/assets/ycbv_standins.json) and a procedural texture, built here from code at load time.
+symmetries (datagen/assets/ycbv_standins.json) and a procedural texture, built here from code at load time (meshes
+and entries only: `datagen.objects.builtin_object_set` makes them an object set).
 Real work uses the BOP YCB-V models: point `--objects` at a BOP models directory instead.
 """
 
@@ -16,8 +17,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from datagen.format.objects import POSECNN_SYMMETRIC_IDS, ObjectSetError, symmetries_from_models_info
-from datagen.objects import ObjectModel, ObjectSet, make_object_model
+from datagen.format.objects import ObjectSetError
 
 STANDINS_JSON = Path(__file__).resolve().parent / "assets" / "ycbv_standins.json"
 TEXTURE_SIZE = 256
@@ -82,35 +82,8 @@ def standin_mesh(shape: str, size_m: np.ndarray, colour: Iterable[int], seed: in
     return mesh
 
 
-@lru_cache(maxsize=32)
-def _standin_model(obj_id: int, symmetric: bool) -> ObjectModel:
-    entry = _standin_entries()[obj_id]
-    discrete, continuous = symmetries_from_models_info(entry, f"{STANDINS_JSON} object {obj_id}")
-    mesh = standin_mesh(entry["shape"], np.asarray(entry["size_mm"]) / 1000.0, entry["colour"], seed=obj_id)
-    return make_object_model(
-        obj_id,
-        entry["name"],
-        mesh,
-        symmetric=symmetric,
-        symmetries_discrete=discrete,
-        symmetries_continuous=continuous,
-    )
-
-
 @lru_cache(maxsize=1)
-def _standin_entries() -> dict[int, dict]:
+def standin_entries() -> dict[int, dict]:
+    """The stand-ins' entries of the asset file by obj_id: name, shape, size_mm, colour and BOP symmetries."""
     raw = json.loads(STANDINS_JSON.read_text())
     return {int(o["obj_id"]): o for o in raw["objects"]}
-
-
-def builtin_object_set(
-    obj_ids: Iterable[int] | None = None, symmetric_ids: Iterable[int] = POSECNN_SYMMETRIC_IDS
-) -> ObjectSet:
-    """The built-in stand-in object set (all 21 YCB-V ids by default)."""
-    entries = _standin_entries()
-    wanted = sorted(entries) if obj_ids is None else sorted(set(int(i) for i in obj_ids))
-    unknown = [i for i in wanted if i not in entries]
-    if unknown:
-        raise ObjectSetError(f"object ids {unknown} are not in the built-in set (ids {min(entries)}-{max(entries)})")
-    symmetric_ids = frozenset(int(i) for i in symmetric_ids)
-    return ObjectSet(tuple(_standin_model(i, i in symmetric_ids) for i in wanted))

@@ -30,9 +30,9 @@ class RecipeData(BaseModel):
     objects: str = Field("builtin", description="'builtin' for the stand-ins, else a BOP models directory")
     obj_ids: list[int] | None = None
     frames_per_sequence: int = Field(20, gt=0)
-    # Rendered at the input size of yolopose/configs/cpu.yaml (72 x 96): no pixels are rendered to be resized away.
-    width: int = Field(96, gt=0)
-    height: int = Field(72, gt=0)
+    # Rendered at the input size of yolopose/configs/cpu.yaml (120 x 160): no pixels are rendered to be resized away.
+    width: int = Field(160, gt=0)
+    height: int = Field(120, gt=0)
     # Fewer, closer objects: larger in the image, so keypoints carry more pixels (docs/training.md, run rA).
     objects_per_scene: tuple[int, int] = (2, 4)
     distractors_per_scene: tuple[int, int] = (0, 2)

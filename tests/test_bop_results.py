@@ -91,3 +91,36 @@ def test_times_within_a_millisecond_are_one_image_time(tmp_path):
     )
     (image,) = read_bop_results_csv(path)
     assert image.time_s == pytest.approx(0.1) and len(image) == 2
+
+
+GOOD_R, GOOD_T = "1 0 0 0 1 0 0 0 1", "0 0 500"
+
+
+@pytest.mark.parametrize(
+    ("score", "R", "t", "time", "message"),
+    [
+        ("0.5", "nan 0 0 0 1 0 0 0 1", GOOD_T, "0.1", "R must be finite"),
+        ("0.5", GOOD_R, "0 nan 500", "0.1", "t must be finite"),
+        ("0.5", GOOD_R, "0 0 inf", "0.1", "t must be finite"),
+        ("0.5", "2 0 0 0 2 0 0 0 2", GOOD_T, "0.1", r"R is not a rotation \(orthonormal with det \+1 within 0\.001\)"),
+        ("0.5", "-1 0 0 0 -1 0 0 0 -1", GOOD_T, "0.1", "R is not a rotation"),  # orthonormal, det -1
+        ("0.5", GOOD_R, GOOD_T, "-5", r"time must be seconds >= 0 or -1 \(unknown\), got '-5'"),
+        ("0.5", GOOD_R, GOOD_T, "nan", "time must be seconds >= 0 or -1"),
+        ("nan", GOOD_R, GOOD_T, "0.1", "score must be a finite number, got 'nan'"),
+    ],
+)
+def test_rows_that_cannot_be_scored_are_refused_with_their_line(tmp_path, score, R, t, time, message):  # noqa: N803
+    path = tmp_path / "bad.csv"
+    path.write_text(f"{BOP19_HEADER}\n1,1,1,0.5,{GOOD_R},{GOOD_T},0.1\n1,1,2,{score},{R},{t},{time}\n")
+    with pytest.raises(BopResultsError, match=rf"bad\.csv:3: {message}"):
+        read_bop_results_csv(path)
+
+
+def test_unknown_time_and_a_rounded_rotation_are_accepted(tmp_path):
+    """BOP's -1 (time unknown) is kept; an R written with 4 decimals is a rotation within the tolerance."""
+    R = Rotation.from_euler("xyz", [0.3, -1.1, 2.0]).as_matrix()  # noqa: N806
+    path = tmp_path / "ok.csv"
+    path.write_text(f"{BOP19_HEADER}\n1,1,1,0.5,{' '.join(f'{v:.4f}' for v in R.reshape(9))},{GOOD_T},-1\n")
+    (image,) = read_bop_results_csv(path)
+    assert image.time_s == -1.0
+    np.testing.assert_allclose(image.R[0], R, atol=1e-4)

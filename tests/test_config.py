@@ -64,7 +64,7 @@ def test_config_round_trips_through_json():
     [
         (["optim.lr=-1"], "optim.lr: Input should be greater than 0 (got -1)"),
         (["optim.learning_rate=1"], "optim.learning_rate: Extra inputs are not permitted"),
-        (["model.backbone=vgg"], "model.backbone: Input should be 'resnet18'"),
+        (["model.backbone=vgg"], "model.backbone: unknown backbone 'vgg'; choose one of"),
         (["schedule.lr_drop_epochs=[5, 3]"], "schedule.lr_drop_epochs: lr_drop_epochs must be positive, ascending"),
         (["model.keypoints=bb32"], "model.keypoints: Input should be 'ibb32', 'bb8' or 'fps8'"),
         (["data.keypoints=bb8"], "data: keypoints is no longer a data setting: set model.keypoints"),

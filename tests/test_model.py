@@ -10,7 +10,7 @@ from torch import nn
 
 from datagen.objects import ObjectSet, make_object_model
 from yolopose.detections import ImageDetections
-from yolopose.model.detector import ModelConfig, build_model
+from yolopose.model.detector import ModelConfig, build_model, peaks_first
 from yolopose.model.geometry import project_points, rot6d_to_matrix
 from yolopose.model.losses import LossConfig, PoseCriterion
 from yolopose.model.position_encoding import PositionEmbeddingSine
@@ -297,3 +297,39 @@ def test_recorded_cross_attention_is_opt_in_and_changes_nothing(meta):
         not model.transformer._forward_pre_hooks
         and not model.transformer.decoder.layers[-1].multihead_attn._forward_hooks
     )
+
+
+def test_reference_points_box_keypoints_and_peak_selection(meta):
+    """With reference points every selected query starts its box centre and centroid on its token's cell; box-frame
+    keypoints are the box centre plus box-size-scaled offsets, and RotEst reads those offsets and the box."""
+    config = ModelConfig(
+        backbone="resnet18", enc_layers=1, dec_layers=2, num_queries=5, dense_class_head=True, query_selection=True,
+        reference_points=True, query_peaks=True, keypoint_frame="box",
+    )  # fmt: skip
+    model = build_model(config, meta)
+    assert model.rotest.layers[0].in_features == 2 * 32 + 4
+    last_box, last_translation = model.bbox_embed.layers[-1], model.translation_embed.layers[-1]
+    with torch.no_grad():  # zero offsets: the predictions are the reference points themselves
+        for layer in (last_box, last_translation):
+            layer.weight.zero_()
+            layer.bias.zero_()
+    seen = {}
+    model.dense_class_embed.register_forward_hook(lambda m, args, out: seen.update(scores=out.amax(-1)))
+    model.keypoint_embed.register_forward_hook(lambda m, args, out: seen.update(offsets=out))
+    outputs = model(torch.rand(2, 3, 96, 128), K)  # a 3 x 4 token grid
+    centres = torch.tensor([[(x + 0.5) / 4, (y + 0.5) / 3] for y in range(3) for x in range(4)])
+    for b in range(2):
+        top = peaks_first(seen["scores"][b : b + 1], torch.Size([3, 4])).topk(5, dim=1).indices[0]
+        torch.testing.assert_close(outputs["pred_boxes"][b, :, :2], centres[top])
+        torch.testing.assert_close(outputs["pred_centroid"][b], centres[top])
+    boxes, offsets = outputs["pred_boxes"], seen["offsets"][-1].unflatten(-1, (32, 2))  # the last decoder layer
+    torch.testing.assert_close(outputs["pred_keypoints"], boxes[..., None, :2] + boxes[..., None, 2:] * offsets)
+    outputs["pred_R"].sum().backward()  # the rotation path reaches the keypoint head through the offsets
+    assert model.keypoint_embed.layers[0].weight.grad is not None
+    with pytest.raises(ValidationError, match="reference_points needs query_selection"):
+        ModelConfig(reference_points=True)
+
+
+def test_peaks_come_first_in_their_own_order():
+    scores = torch.tensor([[0.0, 1.0, 0.5, 0.0, 0.0, 0.0, 0.9, 0.0, 0.95]])  # a 3 x 3 grid
+    assert peaks_first(scores, torch.Size([3, 3])).topk(4).indices.tolist() == [[1, 8, 6, 2]]

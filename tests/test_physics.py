@@ -17,7 +17,9 @@ from datagen.format.realism import realism_summary
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.objects import load_bop_models
 from datagen.physics import PhysicsConfig, Simulation, convex_collision_shape, object_collision_shape
-from datagen.scene import SceneConfig, balanced_objects, sample_scene, stable_poses
+from datagen.placement import stable_poses
+from datagen.scene import SceneConfig
+from datagen.scene_sampling import balanced_objects, sample_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 OBJ_IDS = [1, 2, 10, 14]  # can, cracker box, banana, mug: cheap to decompose, two of them tall
@@ -154,15 +156,15 @@ def test_decompositions_and_stable_poses_are_cached_across_processes(tmp_path: P
 
 
 def test_a_corrupt_cache_entry_is_recomputed(objects, tmp_path: Path, monkeypatch):
-    import datagen.scene as scene
+    import datagen.placement as placement
 
     monkeypatch.setenv(CACHE_DIR_ENV, str(tmp_path))
-    monkeypatch.setattr(scene, "_STABLE_POSES", {})
+    monkeypatch.setattr(placement, "_STABLE_POSES", {})
     box = objects.by_id(2)
     reference = stable_poses(box)
     [entry] = list((tmp_path / "stable_poses").glob("*.npz"))
     entry.write_bytes(b"not an npz")
-    monkeypatch.setattr(scene, "_STABLE_POSES", {})
+    monkeypatch.setattr(placement, "_STABLE_POSES", {})
     again = stable_poses(box)
     np.testing.assert_array_equal(again.rotations, reference.rotations)
     assert entry.stat().st_size > 100

@@ -17,8 +17,10 @@ from datagen.format.geometry import project_points
 from datagen.format.objects import box_corners
 from datagen.labels import compute_labels
 from datagen.objects import load_bop_models
-from datagen.render import RenderBackendError, RenderConfig, Renderer
-from datagen.scene import AppearanceConfig, PlacedObject, Scene, SceneConfig, camera_trajectory, sample_scene
+from datagen.render import RenderConfig, Renderer
+from datagen.render_backend import RenderBackendError
+from datagen.scene import AppearanceConfig, PlacedObject, Scene, SceneConfig, camera_trajectory
+from datagen.scene_sampling import sample_scene
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
 SHARED_FRAME = SHARED_YCBV / "test_sample" / "000048" / "rgb" / "000001.png"
@@ -174,7 +176,8 @@ def test_osmesa_backend_renders(ycbv_models_dir):
         from datagen.objects import load_bop_models
         from datagen.render import Renderer, OSMESA_RECREATE_EVERY
         from datagen.format.camera import Camera
-        from datagen.scene import SceneConfig, camera_trajectory, sample_scene
+        from datagen.scene import SceneConfig, camera_trajectory
+        from datagen.scene_sampling import sample_scene
         objects = load_bop_models({str(ycbv_models_dir)!r}, [2, 5])
         camera, config = Camera(width=160, height=120, fx=266.7, fy=266.9, cx=78.2, cy=60.3), SceneConfig()
         rng = np.random.default_rng(0)
@@ -413,34 +416,34 @@ def test_clipped_fraction_of_the_real_frame():
 
 def test_backend_hint_names_only_missing_libraries(monkeypatch):
     """Was: 'install libegl1 libegl-mesa0' whatever was installed."""
-    import datagen.render as render
+    import datagen.render_backend as render_backend
 
     installed = {"EGL": "libEGL.so.1", "EGL_mesa": "libEGL_mesa.so.0", "OSMesa": "libOSMesa.so.8"}
-    monkeypatch.setattr(render.ctypes.util, "find_library", lambda name: installed.get(name))
-    hint = render._backend_hint("egl", RuntimeError("eglInitialize failed"))
+    monkeypatch.setattr(render_backend.ctypes.util, "find_library", lambda name: installed.get(name))
+    hint = render_backend.backend_hint("egl", RuntimeError("eglInitialize failed"))
     assert "; install" not in hint and "are installed" in hint and "eglInitialize failed" in hint
     del installed["EGL_mesa"]
-    hint = render._backend_hint("egl", RuntimeError("no display"))
+    hint = render_backend.backend_hint("egl", RuntimeError("no display"))
     assert hint.endswith("install libegl-mesa0")
 
 
 def test_a_crashing_backend_probe_is_one_clear_error(monkeypatch):
     """A broken OSMesa driver segfaulted the generator (exit 139, no message); the probe's child takes the crash."""
-    import datagen.render as render
+    import datagen.render_backend as render_backend
 
-    monkeypatch.setattr(render, "_PROBE_SCRIPT", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)")
-    render.probe_backend.cache_clear()
+    monkeypatch.setattr(render_backend, "_PROBE_SCRIPT", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)")
+    render_backend.probe_backend.cache_clear()
     try:
         with pytest.raises(RenderBackendError, match="crashed with signal 11, SIGSEGV") as info:
-            render.probe_backend("osmesa")
+            render_backend.probe_backend("osmesa")
         assert "\n" not in str(info.value)
     finally:
-        render.probe_backend.cache_clear()
+        render_backend.probe_backend.cache_clear()
 
 
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="libosmesa6 is not installed")
 def test_the_real_osmesa_probe_passes():
-    import datagen.render as render
+    import datagen.render_backend as render_backend
 
-    render.probe_backend.cache_clear()
-    render.probe_backend("osmesa")  # raises if the installed driver cannot draw a frame
+    render_backend.probe_backend.cache_clear()
+    render_backend.probe_backend("osmesa")  # raises if the installed driver cannot draw a frame

@@ -7,19 +7,11 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from datagen.appearance import image_texture, random_texture
 from datagen.objects import load_bop_models
-from datagen.scene import (
-    AppearanceConfig,
-    SceneConfig,
-    SceneConfigError,
-    camera_trajectory,
-    convex_hull_2d,
-    image_texture,
-    polygon_separation,
-    random_texture,
-    sample_scene,
-    stable_poses,
-)
+from datagen.placement import convex_hull_2d, polygon_separation, stable_poses
+from datagen.scene import AppearanceConfig, SceneConfig, SceneConfigError, camera_trajectory
+from datagen.scene_sampling import sample_scene
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
 CONFIG = SceneConfig(physics={"enabled": False})  # kinematic placement: disjoint footprints

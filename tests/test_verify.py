@@ -10,10 +10,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from test_shards import CONFIG, make_dataset, make_frames, make_object_set_meta, write_shard
+from test_shards import CONFIG, make_object_set_meta, write_shard
+from test_shards import make_frames as make_random_frames
 
 from datagen.format.atomic import file_sha256
-from datagen.format.label_rules import COVER_RULE, KEYPOINT_RULE
+from datagen.format.label_rules import COVER_RULE, KEYPOINT_RULE, VISIBLE_INSIDE_RULE
 from datagen.format.shards import (
     DatasetError,
     DatasetReader,
@@ -27,6 +28,21 @@ from datagen.format.verify import verify_dataset
 from yolopose.data.dataset import DataConfig, PoseDataset, SourceConfig
 
 BAD = "shard_000001.h5"
+
+
+def make_frames(seed: int, count: int, scene_id: int = 0) -> list:
+    """test_shards' frames, with each visible box inside its amodal box as verify requires (their boxes are random)."""
+    frames = make_random_frames(seed, count, scene_id)
+    for frame in frames:
+        box = frame.labels.bbox_obj
+        frame.labels.bbox_visib = np.column_stack([box[:, :2] + box[:, 2:] / 4, box[:, 2:] / 2]).astype(np.float32)
+    return frames
+
+
+def make_dataset(root: Path, objects, shard_frames: tuple[int, ...]) -> None:
+    init_dataset(root, CONFIG)
+    for s, n in enumerate(shard_frames):
+        write_shard(root, s, make_frames(100 + s, n, scene_id=s), objects)
 
 
 @pytest.fixture(scope="session")
@@ -222,9 +238,26 @@ def test_shifted_keypoints_with_an_updated_checksum_are_found(dataset: Path):
 
 
 def test_a_bbox_obj_outside_the_projected_box_is_found(dataset: Path):
-    edit(dataset, lambda shard: shard["bbox_obj"].__setitem__(3, shard["bbox_obj"][3] + [30.0, 0.0, 0.0, 0.0]))
+    def shift(shard: h5py.File) -> None:  # the visible box moves with it: only the projected 3D box disagrees
+        for name in ("bbox_obj", "bbox_visib"):
+            shard[name][3] = shard[name][3] + [30.0, 0.0, 0.0, 0.0]
+
+    edit(dataset, shift)
     _rehash(dataset)
     assert verify(dataset) == [f"{BAD}: {COVER_RULE}: 1 instances (first: instance 3, frame 3)"]
+
+
+@pytest.mark.parametrize(("grow_px", "found"), [(0.9, False), (1.5, True)])
+def test_a_visible_box_outside_the_amodal_box_is_found(dataset: Path, grow_px: float, found: bool):
+    """bbox_visib may stick out of bbox_obj by at most a pixel (the tolerance of label images drawn elsewhere)."""
+
+    def widen(shard: h5py.File) -> None:
+        shard["bbox_visib"][3] = shard["bbox_obj"][3] + [0.0, 0.0, grow_px, 0.0]
+
+    edit(dataset, widen)
+    _rehash(dataset)
+    problem = f"{BAD}: {VISIBLE_INSIDE_RULE}: 1 instances (first: instance 3, frame 3)"
+    assert verify(dataset) == ([problem] if found else [])
 
 
 def test_the_reader_verifies_checksums_on_open_when_asked(dataset: Path, objects):

@@ -1,6 +1,7 @@
 """Native YCB-Video import on a native-layout fixture built from the real test frame 48/1, against its BOP import."""
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -176,23 +177,121 @@ def test_image_set_lines(tmp_path: Path) -> None:
         read_image_set(path, "data")
 
 
+def _copy_root(native_root: Path, tmp_path: Path) -> Path:
+    root = tmp_path / "root"
+    shutil.copytree(native_root, root, symlinks=True)
+    return root
+
+
+def _edit_meta(root: Path, change, frame: str = "000001") -> None:  # noqa: ANN001
+    """Rewrite a frame of video 48's -meta.mat with change(mat) applied (the arrays as scipy.io.loadmat gives them)."""
+    meta_path = root / "data" / "0048" / f"{frame}-meta.mat"
+    mat = scipy.io.loadmat(meta_path)
+    change(mat)
+    scipy.io.savemat(meta_path, {k: v for k, v in mat.items() if not k.startswith("__")})
+
+
+def _cli_import(root: Path, models: Path, out: Path, *flags: str) -> int:
+    ids = ",".join(map(str, FRAME_OBJ_IDS))
+    return datagen_main(["import-ycbv", str(root), str(out), "--models", str(models), "--obj-ids", ids, "--no-progress",
+                         *flags])  # fmt: skip
+
+
 def test_bad_meta_is_one_line_error_and_writes_nothing(
     native_root: Path, ycbv_models_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
-    root = tmp_path / "root"
-    shutil.copytree(native_root, root, symlinks=True)
-    meta_path = root / "data" / "0048" / "000001-meta.mat"
-    mat = scipy.io.loadmat(meta_path)
-    mat["poses"][:3, :3, 0] *= 2.0  # not a rotation
-    scipy.io.savemat(meta_path, {k: v for k, v in mat.items() if not k.startswith("__")})
+    root = _copy_root(native_root, tmp_path)
+    _edit_meta(root, lambda mat: mat["poses"][:3, :3, 0].__imul__(2.0))  # not a rotation
     out = tmp_path / "out"
-    ids = ",".join(map(str, FRAME_OBJ_IDS))
-    code = datagen_main(
-        ["import-ycbv", str(root), str(out), "--models", str(ycbv_models_dir), "--obj-ids", ids, "--no-progress"]
-    )
+    code = _cli_import(root, ycbv_models_dir, out)
     err = capsys.readouterr().err
     assert code == 2 and "000001-meta.mat: pose 0 (class 1) has no rotation matrix" in err
     assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def _t_in_millimetres(mat: dict) -> None:
+    mat["poses"][:, 3, :] *= 1000.0
+
+
+def _classes_swapped(mat: dict) -> None:
+    mat["cls_indexes"][[0, 1]] = mat["cls_indexes"][[1, 0]]  # poses of 1 and 6 given to 6 and 1
+
+
+def _no_poses(mat: dict) -> None:
+    mat["poses"], mat["cls_indexes"] = np.zeros((3, 4, 0)), np.zeros((0, 1))
+
+
+def _last_class_left_out(mat: dict) -> None:
+    mat["poses"], mat["cls_indexes"] = mat["poses"][:, :, :-1], mat["cls_indexes"][:-1]
+
+
+@pytest.mark.parametrize(
+    ("change", "box_lines", "message"),
+    [
+        (_t_in_millimetres, 5, r"000001-label\.png: 0\.0% of the \d+ pixels labelled 1 lie inside object 1 rendered"),
+        (_classes_swapped, 5, r"000001-label\.png: [0-4]\.\d% of the \d+ pixels labelled 6 lie inside object 6"),
+        (_no_poses, 0, r"000001-meta\.mat has no poses, but 000001-label\.png labels classes \[1, 6, 14, 19, 20\]"),
+        (_last_class_left_out, 4, r"000001-label\.png labels classes \[20\] that 000001-meta\.mat lacks"),
+    ],
+)
+def test_poses_that_disagree_with_the_label_image_are_refused(
+    native_root: Path,
+    ycbv_models_dir: Path,
+    frames_cache: tuple,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture,
+    change,  # noqa: ANN001
+    box_lines: int,
+    message: str,
+) -> None:
+    """Each of these imported with exit 0 (and verify said ok) before the frame was checked against its label image.
+    The -box.txt keeps the meta's objects, so that the label check is what refuses the frame."""
+    root = _copy_root(native_root, tmp_path)
+    _edit_meta(root, change)
+    box = root / "data" / "0048" / "000001-box.txt"
+    box.write_text("".join(f"{line}\n" for line in box.read_text().splitlines()[:box_lines]))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / FRAMES_CACHE).write_text(json.dumps(frames_cache[1]))  # as a resume finds them: no ICP in this test
+    code = _cli_import(root, ycbv_models_dir, out)
+    err = capsys.readouterr().err
+    assert code == 2 and re.search(message, err), err
+    assert len(err.strip().splitlines()) == 1
+    assert [p.name for p in out.iterdir()] == [FRAMES_CACHE]  # no manifest, no shard
+
+
+def test_the_label_check_in_worker_processes_names_the_bad_frame(
+    native_root: Path, ycbv_models_dir: Path, frames_cache: tuple, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """With --workers 2 the frames are checked in spawned processes; the bad one (the second) is still named."""
+    root = _copy_root(native_root, tmp_path)
+    video = root / "data" / "0048"
+    for path in video.glob("000001-*"):
+        shutil.copy(path, video / path.name.replace("000001", "000002"))
+    _edit_meta(root, _t_in_millimetres, frame="000002")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / FRAMES_CACHE).write_text(json.dumps(frames_cache[1]))
+    code = _cli_import(root, ycbv_models_dir, out, "--workers", "2")
+    err = capsys.readouterr().err
+    assert code == 2 and "000002-label.png: 0.0% of the" in err and "000001" not in err, err
+    assert [p.name for p in out.iterdir()] == [FRAMES_CACHE]
+
+
+def test_frames_without_meta_are_counted(
+    native_root: Path, ycbv_models_dir: Path, frames_cache: tuple, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """The default selection (every frame with a -meta.mat) names the frames it cannot import in its summary."""
+    root = _copy_root(native_root, tmp_path)
+    video = root / "data" / "0048"
+    shutil.copy(video / "000001-color.png", video / "000002-color.png")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / FRAMES_CACHE).write_text(json.dumps(frames_cache[1]))
+    assert _cli_import(root, ycbv_models_dir, out) == 0
+    printed = capsys.readouterr().out
+    assert "1 frames from 1 scenes" in printed
+    assert f"1 frames without a -meta.mat skipped (first: {video / '000002-meta.mat'})" in printed
 
 
 def test_box_names_must_match_the_meta(native_root: Path, ycbv_models_dir: Path, tmp_path: Path) -> None:

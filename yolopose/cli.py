@@ -46,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--workers", type=int, default=2)
     evaluate.add_argument("--max-frames", type=int, help="an evenly spaced subset of the frames")
     evaluate.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    evaluate.add_argument("--ignore-unknown-rows", action="store_true",
+                          help="results CSV: skip (and count) rows of images or objects not in the data instead of "
+                               "refusing them")  # fmt: skip
 
     predict = commands.add_parser("predict", help="per-image JSON detections and overlay PNGs")
     predict.add_argument("checkpoint", type=Path)
@@ -79,20 +82,15 @@ def _train(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     _check_positive(batch_size=args.batch_size, max_frames=args.max_frames)
     _check_threshold(args.score_threshold)
+    paths = (args.checkpoint, args.data_dir, args.out)
+    scoring = {"score_threshold": args.score_threshold, "max_frames": args.max_frames}
     if args.checkpoint.suffix.lower() == ".csv":  # another method's poses: nothing to run, only to score
-        result = evaluate_results_csv(
-            args.checkpoint, args.data_dir, args.out, score_threshold=args.score_threshold, max_frames=args.max_frames
-        )
+        result = evaluate_results_csv(*paths, **scoring, ignore_unknown_rows=args.ignore_unknown_rows, report=print)
+    elif args.ignore_unknown_rows:
+        raise ValueError("--ignore-unknown-rows applies to a results CSV, not to a checkpoint")
     else:
         result = evaluate_checkpoint(
-            args.checkpoint,
-            args.data_dir,
-            args.out,
-            batch_size=args.batch_size,
-            workers=args.workers,
-            score_threshold=args.score_threshold,
-            max_frames=args.max_frames,
-            device=args.device,
+            *paths, **scoring, batch_size=args.batch_size, workers=args.workers, device=args.device
         )
     print(summary_line(result))
     print(f"wrote {', '.join(sorted(p.name for p in args.out.iterdir()))} into {args.out}")

@@ -29,11 +29,12 @@ from datagen.bop.io import (
     save_scene_gt_info,
 )
 from datagen.bop.selection import check_split
-from datagen.format.codecs import encode_depth, image_encoding_of, write_image
+from datagen.format.codecs import DEPTH_UNITS_PER_METRE, encode_depth, image_encoding_of, write_image
 from datagen.format.shards import DatasetReader, Frame
 
-# The depth unit this project writes (0.1 mm, as BOP ycbv); import reads whatever scene_camera.json says.
-EXPORT_DEPTH_SCALE = 0.1
+# BOP's depth_scale (millimetres per stored unit) of the depth this project writes (`encode_depth`: 0.1 mm, as BOP
+# ycbv); import reads whatever scene_camera.json says.
+EXPORT_DEPTH_SCALE = 1000.0 / DEPTH_UNITS_PER_METRE
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,10 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 EXIT_BAD_INPUT = 2
+# What bad input raises, in every tool: each project error about input is a ValueError (ConfigError, DatasetError,
+# ObjectSetError, BopFormatError, CheckpointError, ...) and a file that cannot be read or written an OSError. A tool
+# adds its own runtime errors; anything else is a bug and keeps its traceback.
+INPUT_ERRORS: tuple[type[Exception], ...] = (ValueError, OSError)
 
 
 class ConfigError(ValueError):

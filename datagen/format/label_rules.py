@@ -23,6 +23,9 @@ KEYPOINT_RTOL = 1e-5
 # bbox_obj bounds the object's silhouette, which lies inside its projected 3D box; rasterised boxes (BOP's, integer
 # pixels, 0.5 px convention shift) may stick out of the exact projection by up to about a pixel.
 BOX_COVER_TOLERANCE_PX = 2.0
+# The visible pixels are part of the silhouette that bbox_obj bounds. Boxes of pixel centres (the generator's, BOP's)
+# lie inside exactly; a label image drawn by another renderer (YCB-Video's -label.png) strays by under a pixel.
+VISIBLE_INSIDE_TOLERANCE_PX = 1.0
 
 ROTATION_RULE = f"R is not a rotation (orthonormal with det +1 within {ROTATION_TOLERANCE})"
 DEPTH_RULE = "t_z is not positive (object not in front of the camera)"
@@ -31,6 +34,7 @@ PX_COUNT_RULE = "px_count_visib exceeds px_count_all or a count is negative"
 BOX_SIZE_RULE = "a box has negative width or height (and is not the no-box [-1, -1, -1, -1])"
 FINITE_RULE = "values are not finite"
 KEYPOINT_RULE = f"keypoints_2d are not the IBB-32 keypoints projected with R, t, K (off by > {KEYPOINT_ATOL_PX} px)"
+VISIBLE_INSIDE_RULE = f"bbox_visib is not inside bbox_obj (within {VISIBLE_INSIDE_TOLERANCE_PX:g} px)"
 COVER_RULE = f"the projected 3D box does not cover bbox_obj (within {BOX_COVER_TOLERANCE_PX} px, all corners in front)"
 
 
@@ -63,7 +67,21 @@ def value_rules(fields: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     if boxes:
         sized = [np.all(box[:, 2:] >= 0, axis=1) | np.all(box == NO_BOX, axis=1) for box in boxes]
         rules[BOX_SIZE_RULE] = np.all(sized, axis=0)
+    if "bbox_obj" in fields and "bbox_visib" in fields:
+        rules[VISIBLE_INSIDE_RULE] = _visible_inside(*boxes)
     return rules
+
+
+def _visible_inside(bbox_obj: np.ndarray, bbox_visib: np.ndarray) -> np.ndarray:
+    """Per instance: bbox_visib (x, y, w, h) lies inside bbox_obj within the tolerance; an instance without visible
+    pixels (the no-box) passes, one with visible pixels but no amodal box does not."""
+    tol = VISIBLE_INSIDE_TOLERANCE_PX
+    with np.errstate(invalid="ignore"):
+        inside = np.all(bbox_visib[:, :2] >= bbox_obj[:, :2] - tol, axis=1) & np.all(
+            bbox_visib[:, :2] + bbox_visib[:, 2:] <= bbox_obj[:, :2] + bbox_obj[:, 2:] + tol, axis=1
+        )
+    invisible, no_obj_box = np.all(bbox_visib == NO_BOX, axis=1), np.all(bbox_obj == NO_BOX, axis=1)
+    return invisible | (inside & ~no_obj_box)
 
 
 def geometry_rules(

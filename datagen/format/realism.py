@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from datagen.format.codecs import clipped_fraction, mean_luma
+from datagen.format.geometry import transform_points
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import DatasetReader, FrameLabels
 
@@ -49,9 +50,7 @@ def table_normal(labels: FrameLabels, points: list[np.ndarray]) -> tuple[np.ndar
     when no candidate puts the camera above the table. `points[k]` are instance k's model points (object frame)."""
     if len(labels) == 0:
         return None
-    world = [
-        p @ r.T + t for p, r, t in zip(points, labels.R.astype(np.float64), labels.t.astype(np.float64), strict=True)
-    ]
+    world = [transform_points(p, r, t) for p, r, t in zip(points, labels.R, labels.t, strict=True)]
     candidates = np.concatenate([np.concatenate([r.T, -r.T]) for r in labels.R.astype(np.float64)])  # rows: axes
     best, best_key = None, None
     for n in candidates:
@@ -77,7 +76,8 @@ def _frame_geometry(labels: FrameLabels, meta: ObjectSetMeta, index: dict[int, i
     up_axes = labels.R[:, :, 2].astype(np.float64)  # model +z in the camera frame
     upright = np.abs(up_axes @ normal) >= math.cos(math.radians(UPRIGHT_DEG))
     full = [
-        meta.model_points[index[int(i)]] @ r.T + t for i, r, t in zip(labels.obj_id, labels.R, labels.t, strict=True)
+        transform_points(meta.model_points[index[int(i)]], r, t)
+        for i, r, t in zip(labels.obj_id, labels.R, labels.t, strict=True)
     ]
     trees = [cKDTree(p) for p in full]
     touching = np.zeros(len(labels), bool)

@@ -6,19 +6,27 @@ come from: poses from `-meta.mat`, mapped from each object's native frame into i
 derived from `points.xyz` and the BOP mesh (datagen.ycbv.frames); the visible mask from `-label.png`; px_count_all
 from the BOP model's silhouette rendered at the pose (datagen.render), united with the labelled pixels so that
 visib_fract = px_count_visib / px_count_all stays within [0, 1]; bbox_obj and keypoints projected from the model.
+
+Each frame's poses are checked against its own label image before anything is written (`_check_frame`, in worker
+processes like the shards): every labelled class must have a pose, and most of each object's labelled pixels must lie
+inside its model rendered at its pose (MIN_LABEL_INSIDE_SILHOUETTE); then the labels pass the shard label rules.
 """
 
 from __future__ import annotations
 
 import atexit
 import functools
+import itertools
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
+from tqdm import tqdm
 
 from datagen.bop.importer import (
     ImportConfig,
@@ -26,13 +34,14 @@ from datagen.bop.importer import (
     _decode,
     _image_size,
     _selection_digest,
+    check_instance_labels,
     write_import_shards,
 )
 from datagen.format.atomic import write_text_atomic
 from datagen.format.codecs import decode_image, decode_single_channel
 from datagen.format.geometry import project_points
 from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta, read_models_info
-from datagen.format.shards import DatasetReader, Frame, FrameLabels, init_dataset
+from datagen.format.shards import INSTANCE_FIELDS, DatasetReader, Frame, FrameLabels, init_dataset
 from datagen.labels import bbox_from_mask, bbox_from_points
 from datagen.objects import ObjectSet, load_bop_models
 from datagen.render import Renderer
@@ -51,6 +60,12 @@ from datagen.ycbv.native import (
 # Written into the output dataset: the derived native -> BOP transform of each object, its residuals and the SHA-256
 # of both model files, so a resume (or another import into the same directory) does not derive it again.
 FRAMES_CACHE = "ycbv_model_frames.json"
+# The share of an object's labelled pixels (-label.png) that must lie inside its BOP model rendered at the -meta.mat
+# pose. Real YCB-Video frames give 0.9988-0.9998 (the label images were drawn by another renderer from the same
+# models: their outlines differ by a pixel); a translation in millimetres, cls_indexes out of order or another
+# object's pose give almost 0. 0.9 leaves room for a coarser label image and still refuses those.
+MIN_LABEL_INSIDE_SILHOUETTE = 0.9
+CHECK_CHUNK_FRAMES = 16  # frames per task of the label check's worker processes
 
 
 def _field(name: str) -> object:
@@ -114,6 +129,7 @@ class _NativeFrameSource:
     size: tuple[int, int]  # height, width
     K: np.ndarray
     factor_depth: float
+    cls_indexes: tuple[int, ...]  # every class of the -meta.mat (kept or not): the label values it accounts for
     obj_id: np.ndarray  # (n,) = the label value of each instance
     R: np.ndarray  # (n, 3, 3) BOP model frame
     t: np.ndarray  # (n, 3) metres
@@ -123,9 +139,25 @@ class _NativeFrameSource:
     models_dir: Path
     set_ids: tuple[int, ...]  # the object set, for the worker's meshes
     backend: str
+    px_count_all: np.ndarray | None = None  # (n,) set by the label check (_check_frame), before writing
 
 
-def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, progress: bool = True) -> ImportSummary:
+@dataclass(frozen=True)
+class YcbvImportSummary(ImportSummary):
+    """import-bop's summary, plus the frames the default selection skipped (files, but no -meta.mat)."""
+
+    skipped_without_meta: tuple[Path, ...] = ()  # the missing -meta.mat files
+
+    def format(self) -> str:
+        skipped = self.skipped_without_meta
+        if not skipped:
+            return super().format()
+        return f"{super().format()}; {len(skipped)} frames without a -meta.mat skipped (first: {skipped[0]})"
+
+
+def import_ycbv(
+    config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, progress: bool = True
+) -> YcbvImportSummary:
     """Import (or resume importing) the selected native YCB-Video frames into a shard dataset (docs/bop.md)."""
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
@@ -140,7 +172,7 @@ def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, pr
         if not points.is_file():
             raise NativeFormatError(f"{points} is missing: the native model frame is derived from it")
     # Everything cheap is checked before the meshes are loaded, so bad input fails fast.
-    selection = _selection(config, root)
+    selection, skipped = _selection(config, root)
     frames = [_frame_source(config, root, scene_id, im_id, set_ids, all_ids) for scene_id, im_id in selection]
     meshes = _worker_objects(str(config.models_dir), set_ids)
     out_dir = Path(out_dir)
@@ -148,6 +180,7 @@ def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, pr
     model_frames, cache_content = native_frames(sources, {o.obj_id: o.mesh for o in meshes}, cache)
     frames = [_to_bop(frame, model_frames) for frame in frames]
     meta = _object_meta(meshes, model_frames, sources, config.model_points)
+    frames = _check_frames(frames, meta, workers, progress)
 
     source = f"ycbv:{config.dataset_root.absolute().name}/{config.split}"
     stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
@@ -166,7 +199,7 @@ def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, pr
     )
     reader = DatasetReader(out_dir)  # visib_fract is known once the labels are read: count it in the shards' labels
     invisible = sum(int(np.sum(reader.labels(i)[3].visib_fract <= 0.0)) for i in range(len(reader)))
-    return ImportSummary(
+    return YcbvImportSummary(
         out_dir=out_dir,
         source=source,
         scenes=len({f.scene_id for f in frames}),
@@ -178,6 +211,7 @@ def import_ycbv(config: YcbvImportConfig, out_dir: Path, *, workers: int = 1, pr
         shards_written=written,
         shards_skipped=shards - written,
         obj_ids_restricted=config.obj_ids is not None,
+        skipped_without_meta=tuple(skipped),
     )
 
 
@@ -185,17 +219,22 @@ def _ply(config: YcbvImportConfig, obj_id: int) -> Path:
     return config.models_dir / f"obj_{obj_id:06d}.ply"
 
 
-def _selection(config: YcbvImportConfig, root: NativePaths) -> list[tuple[int, int]]:
-    """The selected (scene_id, im_id), sorted: the image set's (default: every frame of the split), by video."""
+def _selection(config: YcbvImportConfig, root: NativePaths) -> tuple[list[tuple[int, int]], list[Path]]:
+    """The selected (scene_id, im_id), sorted: the image set's (default: every frame of the split with a -meta.mat),
+    by video; and the missing -meta.mat files of the frames the default selection skipped."""
     listed = config.image_set_file()
     if listed is not None and not listed.is_file():
         raise NativeFormatError(f"image set {listed} is missing (a name under {root.root / 'image_sets'} or a file)")
-    frames = read_image_set(listed, config.split) if listed is not None else list_frames(root, config.split)
+    if listed is not None:
+        frames, skipped = read_image_set(listed, config.split), []
+    else:
+        frames, skipped = list_frames(root, config.split)
     if config.scene_ids is not None:
         frames = [f for f in frames if f[0] in set(config.scene_ids)]
+        skipped = [f for f in skipped if f[0] in set(config.scene_ids)]
     if not frames:
         raise NativeFormatError(f"the selection names no frames of {root.split_dir(config.split)}")
-    return frames
+    return frames, [root.frame(config.split, *f).meta for f in skipped]
 
 
 def _frame_source(
@@ -234,6 +273,7 @@ def _frame_source(
         size=size,
         K=meta.K,
         factor_depth=meta.factor_depth,
+        cls_indexes=tuple(int(c) for c in meta.cls_indexes),
         obj_id=meta.cls_indexes[kept].astype(np.int32),
         R=meta.R[kept],
         t=meta.t[kept],
@@ -253,7 +293,7 @@ def _to_bop(frame: _NativeFrameSource, model_frames: dict[int, NativeFrame]) -> 
     return _replace(frame, R=R, t=t)
 
 
-def _replace(frame: _NativeFrameSource, **changes: np.ndarray) -> _NativeFrameSource:
+def _replace(frame: _NativeFrameSource, **changes: np.ndarray | None) -> _NativeFrameSource:
     return _NativeFrameSource(**{**frame.__dict__, **changes})
 
 
@@ -303,45 +343,118 @@ def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
     return renderer.render_silhouettes(np.eye(4), src.K)
 
 
-def _read_native_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> Frame:
-    """Decode one checked native frame and label it (see the module docstring)."""
-    image = _decode(src.paths.color, decode_image)
+def _read_label(src: _NativeFrameSource) -> np.ndarray:
     label = _decode(src.paths.label, decode_single_channel)
-    for name, array in (("color", image), ("label", label)):
-        if array.shape[:2] != src.size:
-            raise NativeFormatError(f"{src.paths.prefix}-{name}.png decodes to another size than its header says")
+    if label.shape[:2] != src.size:
+        raise NativeFormatError(f"{src.paths.label} decodes to another size than its header says")
+    return label
+
+
+def _check_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> np.ndarray:
+    """Check one frame's poses against its own label image (see the module docstring) and its labels against the
+    shard label rules; returns px_count_all (n,): each model's rendered silhouette united with its labelled pixels."""
+    label = _read_label(src)
+    unlisted = sorted(set(np.unique(label).tolist()) - {0, *src.cls_indexes})
+    if unlisted and not src.cls_indexes:
+        raise NativeFormatError(f"{src.paths.meta} has no poses, but {src.paths.label.name} labels classes {unlisted}")
+    if unlisted:
+        raise NativeFormatError(
+            f"{src.paths.label} labels classes {unlisted} that {src.paths.meta.name} lacks "
+            f"(its cls_indexes: {list(src.cls_indexes)})"
+        )
     objects = _worker_objects(str(src.models_dir), src.set_ids)
     silhouettes = _silhouettes(src, objects) if len(src.obj_id) else np.zeros((0, *src.size), bool)
-    classes = meta.class_index(src.obj_id)
-    rows = []
-    mask = np.zeros(src.size, np.uint16)
-    for k, (obj_id, c, R, t) in enumerate(zip(src.obj_id, classes, src.R, src.t, strict=True)):  # noqa: N806
+    px_count_all = []
+    for obj_id, silhouette in zip(src.obj_id, silhouettes, strict=True):
         visible = label == obj_id
-        mask[visible] = k + 1
-        px_all, px_visib = int(np.sum(silhouettes[k] | visible)), int(np.sum(visible))
+        labelled = int(np.sum(visible))
+        inside = int(np.sum(visible & silhouette))
+        if labelled and inside < MIN_LABEL_INSIDE_SILHOUETTE * labelled:
+            raise NativeFormatError(
+                f"{src.paths.label}: {inside / labelled:.1%} of the {labelled} pixels labelled {obj_id} lie inside "
+                f"object {obj_id} rendered at its {src.paths.meta.name} pose, at least "
+                f"{MIN_LABEL_INSIDE_SILHOUETTE:.0%} expected (t not in metres? cls_indexes out of order?)"
+            )
+        px_count_all.append(labelled + int(np.sum(silhouette)) - inside)
+    checked = _replace(src, px_count_all=np.array(px_count_all, np.int64))
+    labels = _frame_labels(checked, label, meta, objects)
+    classes = meta.class_index(src.obj_id)
+    check_instance_labels(
+        [f"{src.paths.prefix}: instance {k} (class {int(c)})" for k, c in enumerate(src.obj_id)],
+        {name: getattr(labels, name) for name in INSTANCE_FIELDS},
+        K=np.broadcast_to(src.K, (len(classes), 3, 3)),
+        object_keypoints=meta.keypoints_ibb[classes],
+    )
+    return checked.px_count_all
+
+
+def _check_frames(
+    frames: list[_NativeFrameSource], meta: ObjectSetMeta, workers: int, progress: bool
+) -> list[_NativeFrameSource]:
+    """Every frame checked (_check_frame) before anything is written, in `workers` spawned processes; the frames
+    with their px_count_all. The first bad frame in selection order raises its NativeFormatError."""
+    bar = tqdm(total=len(frames), unit="frame", desc="check labels", disable=not progress)
+    counts = []
+    with bar:
+        if workers == 1 or len(frames) <= 1:
+            for frame in frames:
+                counts.append(_check_frame(frame, meta))
+                bar.update()
+        else:
+            # 'spawn', as the shard writers: the parent may hold threads that a forked child would inherit locked.
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(min(workers, len(frames)), mp_context=context) as pool:
+                try:
+                    for count in pool.map(_check_frame, frames, itertools.repeat(meta), chunksize=CHECK_CHUNK_FRAMES):
+                        counts.append(count)
+                        bar.update()
+                except BaseException:
+                    pool.shutdown(cancel_futures=True)
+                    raise
+    return [_replace(frame, px_count_all=count) for frame, count in zip(frames, counts, strict=True)]
+
+
+def _frame_labels(src: _NativeFrameSource, label: np.ndarray, meta: ObjectSetMeta, objects: ObjectSet) -> FrameLabels:
+    """The instance labels of a frame whose px_count_all is known (see the module docstring)."""
+    rows = []
+    classes = meta.class_index(src.obj_id)
+    for obj_id, c, R, t, px_all in zip(src.obj_id, classes, src.R, src.t, src.px_count_all, strict=True):  # noqa: N806
+        visible = label == obj_id
+        px_visib = int(np.sum(visible))
         hull = objects.by_id(int(obj_id)).mesh.convex_hull.vertices
         rows.append(
             (
                 bbox_from_points(project_points(hull, R, t, src.K)),
                 bbox_from_mask(visible),
-                px_all,
                 px_visib,
                 px_visib / px_all if px_all else 0.0,
                 project_points(meta.keypoints_ibb[c], R, t, src.K),
             )
         )
     n = len(rows)
-    labels = FrameLabels(
+    return FrameLabels(
         obj_id=src.obj_id,
         R=src.R.astype(np.float32),
         t=src.t.astype(np.float32),
         bbox_obj=np.array([r[0] for r in rows], np.float32).reshape(n, 4),
         bbox_visib=np.array([r[1] for r in rows], np.float32).reshape(n, 4),
-        px_count_all=np.array([r[2] for r in rows], np.int32),
-        px_count_visib=np.array([r[3] for r in rows], np.int32),
-        visib_fract=np.array([r[4] for r in rows], np.float32),
-        keypoints_2d=np.array([r[5] for r in rows], np.float32).reshape(n, meta.keypoints_ibb.shape[1], 2),
+        px_count_all=src.px_count_all.astype(np.int32),
+        px_count_visib=np.array([r[2] for r in rows], np.int32),
+        visib_fract=np.array([r[3] for r in rows], np.float32),
+        keypoints_2d=np.array([r[4] for r in rows], np.float32).reshape(n, meta.keypoints_ibb.shape[1], 2),
     )
+
+
+def _read_native_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> Frame:
+    """Decode one checked native frame and label it (see the module docstring)."""
+    image = _decode(src.paths.color, decode_image)
+    if image.shape[:2] != src.size:
+        raise NativeFormatError(f"{src.paths.color} decodes to another size than its header says")
+    label = _read_label(src)
+    labels = _frame_labels(src, label, meta, _worker_objects(str(src.models_dir), src.set_ids))
+    mask = np.zeros(src.size, np.uint16)
+    for k, obj_id in enumerate(src.obj_id):
+        mask[label == obj_id] = k + 1
     depth = None
     if src.with_depth:
         raw = _decode(src.paths.depth, decode_single_channel)

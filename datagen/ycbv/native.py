@@ -84,18 +84,23 @@ class NativePaths:
         return NativeFramePaths(self.split_dir(split) / f"{scene_id:04d}" / f"{im_id:06d}")
 
 
-def list_frames(paths: NativePaths, split: str) -> list[tuple[int, int]]:
-    """Every (scene_id, im_id) of a split that has a `-meta.mat`, sorted."""
+def list_frames(paths: NativePaths, split: str) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """Every (scene_id, im_id) of a split that has a `-meta.mat`, sorted; and, sorted, those with other files of a
+    frame (`<frame:06d>-*`) but no `-meta.mat`, which cannot be imported (the caller reports them)."""
     split_dir = paths.split_dir(split)
     if not split_dir.is_dir():
         raise NativeFormatError(f"{split_dir} is missing: expected the YCB-Video {split}/ folder")
     if split == "data_syn":
-        return sorted((SYN_SCENE_ID, int(p.name[:6])) for p in split_dir.glob("??????-meta.mat"))
-    frames = []
-    for video in split_dir.iterdir():
-        if video.is_dir() and video.name.isdecimal():
-            frames += [(int(video.name), int(p.name[:6])) for p in video.glob("??????-meta.mat")]
-    return sorted(frames)
+        folders = [(SYN_SCENE_ID, split_dir)]
+    else:
+        folders = [(int(p.name), p) for p in split_dir.iterdir() if p.is_dir() and p.name.isdecimal()]
+    frames, without_meta = [], []
+    for scene_id, folder in folders:
+        names = {p.name for p in folder.iterdir()}
+        numbers = {name[:6] for name in names if name[:6].isdecimal() and name[6:7] == "-"}
+        for number in numbers:
+            (frames if f"{number}-meta.mat" in names else without_meta).append((scene_id, int(number)))
+    return sorted(frames), sorted(without_meta)
 
 
 def read_image_set(path: Path, split: str) -> list[tuple[int, int]]:

@@ -8,16 +8,19 @@ on every row of an image, -1 if unknown). Images without detections have no rows
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from datagen.format.atomic import write_text_atomic
+from datagen.format.label_rules import ROTATION_RULE, value_rules
 from yolopose.detections import ImageDetections
 
 BOP19_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 # bop_toolkit accepts rows of one image whose times differ by less than this (its own rounding of per-image times).
 SAME_TIME_TOLERANCE_S = 1e-3
+UNKNOWN_TIME_S = -1.0  # BOP's time of an image whose processing time is not known; other negative times are errors
 
 
 class BopResultsError(ValueError):
@@ -33,7 +36,7 @@ def _fmt(value: float) -> str:
 def format_bop_rows(det: ImageDetections) -> list[str]:
     """The CSV lines (without header) of one image's detections."""
     time_s = float(det.time_s)
-    time = repr(time_s) if np.isfinite(time_s) and time_s >= 0 else "-1"
+    time = repr(time_s) if np.isfinite(time_s) and time_s >= 0 else f"{UNKNOWN_TIME_S:g}"
     t_mm = np.asarray(det.t, np.float64) * 1000.0
     return [
         ",".join(
@@ -67,21 +70,59 @@ def _floats(text: str, count: int, where: str, field: str) -> np.ndarray:
         raise BopResultsError(f"{where}: {field} is not {count} numbers: {text!r}") from None
     if values.size != count:
         raise BopResultsError(f"{where}: {field} must have {count} values, got {values.size}")
+    if not np.all(np.isfinite(values)):
+        raise BopResultsError(f"{where}: {field} must be finite, got {text!r}")
     return values
 
 
-def read_bop_results_csv(path: str | Path) -> list[ImageDetections]:
-    """Read a BOP19 results CSV into one ImageDetections per image, in order of first appearance.
+@dataclass(frozen=True, eq=False)  # rows are compared by identity, not by their arrays
+class BopResultRow:
+    """One checked row of a results CSV, t in metres; `where` is `path:line` for messages."""
 
-    bbox is (n, 4) zeros and keypoints_2d (n, 0, 2): the format has neither. t is converted to metres; time_s is
-    the file's time (-1.0 if unknown), the first row's. Rows of one image whose times differ by 1 ms or more are
-    rejected (BOP requires one time per image; bop_toolkit tolerates less than 1 ms).
+    where: str
+    scene_id: int
+    im_id: int
+    obj_id: int
+    score: float
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,) metres
+    time_s: float
+
+    @property
+    def image(self) -> tuple[int, int]:
+        return self.scene_id, self.im_id
+
+
+def _row(fields: list[str], where: str) -> BopResultRow:
+    try:
+        scene_id, im_id, obj_id = int(fields[0]), int(fields[1]), int(fields[2])
+        score, time_s = float(fields[3]), float(fields[6])
+    except ValueError:
+        raise BopResultsError(f"{where}: scene_id, im_id, obj_id must be integers, score and time numbers") from None
+    if not np.isfinite(score):
+        raise BopResultsError(f"{where}: score must be a finite number, got {fields[3]!r}")
+    if not (time_s >= 0 or time_s == UNKNOWN_TIME_S) or not np.isfinite(time_s):
+        raise BopResultsError(f"{where}: time must be seconds >= 0 or {UNKNOWN_TIME_S:g} (unknown), got {fields[6]!r}")
+    R = _floats(fields[4], 9, where, "R").reshape(3, 3)  # noqa: N806
+    if not value_rules({"R": R[None]})[ROTATION_RULE][0]:
+        raise BopResultsError(f"{where}: {ROTATION_RULE}: {fields[4]!r}")
+    t = _floats(fields[5], 3, where, "t") / 1000.0
+    return BopResultRow(where, scene_id, im_id, obj_id, score, R, t, time_s)
+
+
+def read_bop_results_rows(path: str | Path) -> list[BopResultRow]:
+    """Read and check every row of a BOP19 results CSV, in file order.
+
+    Refused, naming the line: a wrong field count, non-numbers, NaN or infinite R, t or score, an R that is not a
+    rotation (label_rules' tolerance), a negative time other than -1 (BOP's "unknown"), and rows of one image whose
+    times differ by 1 ms or more (BOP requires one time per image; bop_toolkit tolerates less than 1 ms).
     """
     path = Path(path)
     lines = path.read_text().splitlines()
     if not lines or lines[0].strip() != BOP19_HEADER:
         raise BopResultsError(f"{path}: the first line must be the BOP19 header {BOP19_HEADER!r}")
-    images: dict[tuple[int, int], dict] = {}
+    rows: list[BopResultRow] = []
+    first_of_image: dict[tuple[int, int], BopResultRow] = {}
     for number, line in enumerate(lines[1:], start=2):
         if not line.strip():
             continue
@@ -89,30 +130,72 @@ def read_bop_results_csv(path: str | Path) -> list[ImageDetections]:
         fields = line.split(",")
         if len(fields) != 7:
             raise BopResultsError(f"{where}: expected 7 comma-separated fields, got {len(fields)}")
-        try:
-            scene_id, im_id, obj_id = int(fields[0]), int(fields[1]), int(fields[2])
-            score, time_s = float(fields[3]), float(fields[6])
-        except ValueError:
-            msg = "scene_id, im_id, obj_id must be integers, score and time numbers"
-            raise BopResultsError(f"{where}: {msg}") from None
-        image = images.setdefault((scene_id, im_id), {"time": time_s, "obj_id": [], "score": [], "R": [], "t": []})
-        if abs(image["time"] - time_s) > SAME_TIME_TOLERANCE_S:
-            raise BopResultsError(f"{where}: time {time_s} differs from {image['time']} on an earlier row of the image")
-        image["obj_id"].append(obj_id)
-        image["score"].append(score)
-        image["R"].append(_floats(fields[4], 9, where, "R").reshape(3, 3))
-        image["t"].append(_floats(fields[5], 3, where, "t") / 1000.0)
+        row = _row(fields, where)
+        first = first_of_image.setdefault(row.image, row)
+        if abs(first.time_s - row.time_s) > SAME_TIME_TOLERANCE_S:
+            raise BopResultsError(
+                f"{where}: time {row.time_s} differs from {first.time_s} on an earlier row of the image"
+            )
+        rows.append(row)
+    return rows
+
+
+def detections_by_image(rows: Iterable[BopResultRow]) -> list[ImageDetections]:
+    """One ImageDetections per image, in order of first appearance; bbox is (n, 4) zeros and keypoints_2d (n, 0, 2)
+    (the format has neither), time_s the image's first row's."""
+    images: dict[tuple[int, int], list[BopResultRow]] = {}
+    for row in rows:
+        images.setdefault(row.image, []).append(row)
     return [
         ImageDetections(
             scene_id=scene_id,
             im_id=im_id,
-            obj_id=np.array(image["obj_id"], np.int32),
-            score=np.array(image["score"], np.float32),
-            bbox=np.zeros((len(image["obj_id"]), 4), np.float32),
-            R=np.array(image["R"], np.float32).reshape(-1, 3, 3),
-            t=np.array(image["t"], np.float32).reshape(-1, 3),
-            keypoints_2d=np.zeros((len(image["obj_id"]), 0, 2), np.float32),
-            time_s=image["time"],
+            obj_id=np.array([r.obj_id for r in image], np.int32),
+            score=np.array([r.score for r in image], np.float32),
+            bbox=np.zeros((len(image), 4), np.float32),
+            R=np.array([r.R for r in image], np.float32).reshape(-1, 3, 3),
+            t=np.array([r.t for r in image], np.float32).reshape(-1, 3),
+            keypoints_2d=np.zeros((len(image), 0, 2), np.float32),
+            time_s=image[0].time_s,
         )
         for (scene_id, im_id), image in images.items()
     ]
+
+
+def read_bop_results_csv(path: str | Path) -> list[ImageDetections]:
+    """Read a BOP19 results CSV (checked as read_bop_results_rows) into one ImageDetections per image."""
+    return detections_by_image(read_bop_results_rows(path))
+
+
+def rows_of_data(
+    rows: list[BopResultRow],
+    images: set[tuple[int, int]],
+    obj_ids: set[int],
+    data: str | Path,
+    *,
+    ignore_unknown: bool = False,
+) -> tuple[list[BopResultRow], str | None]:
+    """The rows whose image is one of `images` and whose object one of `obj_ids` (the data's), and a report of the
+    others (None if there are none). A row of another image or object is an error naming its line, unless
+    `ignore_unknown`: then such rows are dropped and the report counts them."""
+    other_image = [row for row in rows if row.image not in images]
+    other_object = [row for row in rows if row.image in images and row.obj_id not in obj_ids]
+    if not other_image and not other_object:
+        return rows, None
+    unknown_objects = sorted({row.obj_id for row in other_object})
+    counts = []
+    if other_image:
+        counts.append(f"{len(other_image)} rows of {len({row.image for row in other_image})} images not in {data}")
+    if other_object:
+        counts.append(f"{len(other_object)} rows of object ids {unknown_objects} not in its object set")
+    if ignore_unknown:
+        kept = [row for row in rows if row.image in images and row.obj_id in obj_ids]
+        return kept, f"ignored {len(other_image) + len(other_object)} rows: {'; '.join(counts)}"
+    by_line = [row for row in rows if row.image not in images or row.obj_id not in obj_ids]
+    first = by_line[0]
+    what = (
+        f"scene_id {first.scene_id}, im_id {first.im_id} is not an image of {data}"
+        if first.image not in images
+        else f"object ids {unknown_objects} are not in the object set of {data}"
+    )
+    raise BopResultsError(f"{first.where}: {what} ({'; '.join(counts)}; --ignore-unknown-rows skips them)")

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +27,13 @@ from yolopose.checkpoint import check_object_set, load_trained_model
 from yolopose.config import TrainConfig
 from yolopose.data.dataset import DataConfig, SourceConfig, build_loader, select_frames
 from yolopose.detections import ImageDetections
-from yolopose.evaluate.bop_results import BopResultsError, read_bop_results_csv, write_bop_results_csv
+from yolopose.evaluate.bop_results import (
+    BopResultsError,
+    detections_by_image,
+    read_bop_results_rows,
+    rows_of_data,
+    write_bop_results_csv,
+)
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
 from yolopose.model.detector import YOLOPose, postprocess
 from yolopose.runtime import amp_dtype, autocast, select_device
@@ -193,22 +199,31 @@ def evaluate_results_csv(
     *,
     score_threshold: float = 0.5,
     max_frames: int | None = None,
+    ignore_unknown_rows: bool = False,
+    report: Callable[[str], None] | None = None,
 ) -> PoseEvalResult:
     """Score any method's BOP19 results CSV (poses in mm) against a dataset of shards: the same tables and curve.
 
     The ground truth is every instance of the selected frames (invisible ones included), the object set the data's.
+    Rows of images or objects that are not in the data are an error naming the line; with `ignore_unknown_rows` they
+    are dropped and `report` gets one line counting them. A CSV without a row for any selected frame is an error.
     """
-    detections = read_bop_results_csv(results_csv)
+    rows = read_bop_results_rows(results_csv)
     reader = DatasetReader(Path(data_dir))
+    images = set(zip(reader.scene_ids.tolist(), reader.im_ids.tolist(), strict=True))
+    rows, ignored = rows_of_data(
+        rows, images, set(reader.objects.obj_ids.tolist()), data_dir, ignore_unknown=ignore_unknown_rows
+    )
+    if ignored is not None and report is not None:
+        report(f"{results_csv}: {ignored}")
     frames = select_frames(np.asarray(reader.scene_ids), SourceConfig(path=Path(data_dir), max_frames=max_frames))
     ground_truth = []
     for frame in frames:
         scene_id, im_id, _, labels = reader.labels(int(frame))
         ground_truth.append((scene_id, im_id, GroundTruth(labels.obj_id, labels.R, labels.t)))
-    unknown = sorted({int(i) for det in detections for i in det.obj_id} - set(reader.objects.obj_ids.tolist()))
-    if unknown:
-        raise BopResultsError(f"{results_csv}: object ids {unknown} are not in the object set of {data_dir}")
-    result = evaluate_poses(ground_truth, detections, reader.objects, score_threshold)
+    if not {row.image for row in rows} & {(scene_id, im_id) for scene_id, im_id, _ in ground_truth}:
+        raise BopResultsError(f"{results_csv}: no row is of one of the {len(frames)} evaluated frames of {data_dir}")
+    result = evaluate_poses(ground_truth, detections_by_image(rows), reader.objects, score_threshold)
     result.write(Path(out_dir))
     return result
 

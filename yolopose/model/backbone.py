@@ -1,11 +1,15 @@
-"""ResNet backbone with frozen batch norm, and the Joiner that adds positional encodings (after DETR).
+"""The backbones (torchvision ResNets, timm models), frozen batch norm, and the Joiner that adds positional encodings.
 
-Module names mirror DETR's (`backbone.0.body.layer1.0.conv1.weight`, ...) so a DETR or torchvision ResNet checkpoint
-maps onto them key for key (yolopose.model.pretrained).
+ResNet module names mirror DETR's (`backbone.0.body.layer1.0.conv1.weight`, ...) so a DETR or torchvision ResNet
+checkpoint maps onto them key for key (yolopose.model.pretrained). A timm backbone's body is timm's `features_only`
+model, whose keys are the classifier's without its head (`backbone.0.body.blocks.0.0.conv_dw.weight`), so a timm
+checkpoint of the classifier loads too. `efficientnet_lite0` is the one backbone whose ImageNet weights ship inside a
+pinned PyPI package (yolopose.model.pretrained.backbone_state_dict); any other timm model is `timm:NAME`.
 """
 
 from __future__ import annotations
 
+import re
 from collections import OrderedDict
 
 import torchvision
@@ -15,49 +19,112 @@ from torchvision.ops import FrozenBatchNorm2d
 from yolopose.model.position_encoding import PositionEmbeddingSine
 
 RESNET_CHANNELS: dict[str, int] = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
-# DETR trains layer2..layer4 only: the stem and layer1 keep their ImageNet features (and save memory).
-TRAINABLE_LAYERS = ("layer2", "layer3", "layer4")
+RESNET_STAGES = ("layer1", "layer2", "layer3", "layer4")
+PACKAGED_TIMM_BACKBONES = ("efficientnet_lite0",)
+TIMM_PREFIX = "timm:"
+
+
+def timm_model_name(backbone: str) -> str | None:
+    """The timm model name of a backbone setting ('efficientnet_lite0', 'timm:NAME'); None for a ResNet."""
+    if backbone in RESNET_CHANNELS:
+        return None
+    return backbone.removeprefix(TIMM_PREFIX)
+
+
+def check_backbone_name(backbone: str) -> str:
+    """The setting itself if it names a backbone this module builds; else ValueError with the choices."""
+    if backbone in RESNET_CHANNELS or backbone in PACKAGED_TIMM_BACKBONES:
+        return backbone
+    if backbone.startswith(TIMM_PREFIX):
+        import timm  # here, not at module level: a ResNet run never needs it
+
+        if timm.is_model(backbone.removeprefix(TIMM_PREFIX)):
+            return backbone
+    raise ValueError(
+        f"unknown backbone {backbone!r}; choose one of {sorted(RESNET_CHANNELS) + list(PACKAGED_TIMM_BACKBONES)} "
+        f"or timm:NAME with a model name timm knows (timm.list_models())"
+    )
 
 
 class Backbone(nn.Module):
-    """A torchvision ResNet up to layer4 (stride 32, or 16 with `stride=16`).
+    """A torchvision ResNet up to layer4 or a timm model's feature extractor, at stride 32 (or 16 with `stride=16`).
 
-    DETR's setting (the default) starts from pretrained weights: batch norm frozen everywhere, stem and layer1 frozen.
-    `from_scratch` is for runs without pretrained weights (offline CPU runs): frozen batch norm would then be an
-    identity over random statistics and the frozen stem random filters, so every layer trains, with ordinary batch norm.
-    `stride=16` keeps layer4 at layer3's resolution, 4x the tokens for small inputs (a 72 x 96 image gives 5 x 6
-    features instead of 3 x 3): DETR's DC5 by dilation where torchvision has it (ResNet50/101), else (the
-    BasicBlock ResNets 18/34, which torchvision cannot dilate) by dropping the stride of layer4's first block. The
-    parameters are the same either way, so pretrained checkpoints still load.
+    DETR's setting (the default) starts from pretrained weights: batch norm frozen everywhere, the stem and the first
+    `frozen_stages` stages frozen (DETR: 1, layer1). `from_scratch` is for runs without pretrained weights: frozen
+    batch norm would then be an identity over random statistics and the frozen stem random filters, so every layer
+    trains, with ordinary batch norm. `stride=16` keeps the last stage at the previous stage's resolution, 4x the
+    tokens for small inputs: DETR's DC5 by dilation (ResNet50/101, timm's `output_stride`), or, for the BasicBlock
+    ResNets 18/34 that torchvision cannot dilate, by dropping the stride of layer4's first block. The parameters are
+    the same either way, so pretrained checkpoints still load.
     """
 
-    def __init__(self, name: str, train_backbone: bool = True, from_scratch: bool = False, stride: int = 32) -> None:
+    def __init__(
+        self,
+        name: str,
+        train_backbone: bool = True,
+        from_scratch: bool = False,
+        stride: int = 32,
+        frozen_stages: int = 1,
+    ) -> None:
         super().__init__()
-        if name not in RESNET_CHANNELS:
-            raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(RESNET_CHANNELS)}")
-        # weights=None always: pretrained weights come from a local checkpoint via yolopose.model.pretrained.
-        norm_layer = nn.BatchNorm2d if from_scratch else FrozenBatchNorm2d
+        check_backbone_name(name)
         if stride not in (16, 32):
             raise ValueError(f"backbone stride must be 16 or 32, got {stride}")
-        bottleneck = RESNET_CHANNELS[name] == 2048
-        dilate = [False, False, stride == 16] if bottleneck else None
-        resnet = getattr(torchvision.models, name)(
-            weights=None, norm_layer=norm_layer, replace_stride_with_dilation=dilate
-        )
-        if stride == 16 and not bottleneck:
-            first = resnet.layer4[0]
-            first.conv1.stride = (1, 1)
-            first.downsample[0].stride = (1, 1)
-        names = ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4")
-        self.body = nn.Sequential(OrderedDict((n, getattr(resnet, n)) for n in names))
+        timm_name = timm_model_name(name)
+        if timm_name is None:
+            self.body, self.num_channels, stages = _resnet_body(name, from_scratch, stride)
+        else:
+            self.body, self.num_channels, stages = _timm_body(timm_name, from_scratch, stride)
+        # The stem, then the first `frozen_stages` stages.
+        frozen = () if from_scratch else tuple(prefix for group in stages[: frozen_stages + 1] for prefix in group)
         for param_name, param in self.body.named_parameters():
-            trainable = from_scratch or param_name.startswith(TRAINABLE_LAYERS)
-            if not train_backbone or not trainable:
+            if not train_backbone or param_name.startswith(frozen):
                 param.requires_grad_(False)
-        self.num_channels = RESNET_CHANNELS[name]
 
     def forward(self, images: Tensor) -> Tensor:
-        return self.body(images)
+        features = self.body(images)
+        return features[-1] if isinstance(features, list) else features  # timm's feature extractors return a list
+
+
+# A body, its output channels, and the parameter-name prefixes of its stem and of each stage, in order.
+Body = tuple[nn.Module, int, tuple[tuple[str, ...], ...]]
+
+
+def _resnet_body(name: str, from_scratch: bool, stride: int) -> Body:
+    # weights=None always: pretrained weights come from a local checkpoint via yolopose.model.pretrained.
+    norm_layer = nn.BatchNorm2d if from_scratch else FrozenBatchNorm2d
+    bottleneck = RESNET_CHANNELS[name] == 2048
+    dilate = [False, False, stride == 16] if bottleneck else None
+    resnet = getattr(torchvision.models, name)(weights=None, norm_layer=norm_layer, replace_stride_with_dilation=dilate)
+    if stride == 16 and not bottleneck:
+        first = resnet.layer4[0]
+        first.conv1.stride = (1, 1)
+        first.downsample[0].stride = (1, 1)
+    names = ("conv1", "bn1", "relu", "maxpool", *RESNET_STAGES)
+    body = nn.Sequential(OrderedDict((n, getattr(resnet, n)) for n in names))
+    return body, RESNET_CHANNELS[name], (("conv1.", "bn1."), *((f"{s}.",) for s in RESNET_STAGES))
+
+
+def _timm_body(name: str, from_scratch: bool, stride: int) -> Body:
+    import timm
+    from timm.layers import freeze_batch_norm_2d
+
+    model = timm.create_model(name, pretrained=False, features_only=True, out_indices=(-1,), output_stride=stride)
+    if not from_scratch:
+        model = freeze_batch_norm_2d(model)
+    return model, model.feature_info.channels()[-1], _timm_stages(model)
+
+
+def _timm_stages(model: nn.Module) -> tuple[tuple[str, ...], ...]:
+    """The stem's and the stages' prefixes: the children of a `blocks` / `stages` container (EfficientNet, ConvNeXt,
+    ...) or the children named layerN / stageN (timm's ResNets); the other children are the stem."""
+    children = dict(model.named_children())
+    container = next((n for n in ("blocks", "stages") if n in children), None)
+    if container is not None:
+        stem = tuple(f"{n}." for n in children if n != container)
+        return (stem, *((f"{container}.{i}.",) for i in range(len(children[container]))))
+    stages = [n for n in children if re.fullmatch(r"(layer|stage)\d+", n)]
+    return (tuple(f"{n}." for n in children if n not in stages), *((f"{n}.",) for n in stages))
 
 
 class Joiner(nn.Sequential):
@@ -73,7 +140,12 @@ class Joiner(nn.Sequential):
 
 
 def build_backbone(
-    name: str, hidden_dim: int, train_backbone: bool = True, from_scratch: bool = False, stride: int = 32
+    name: str,
+    hidden_dim: int,
+    train_backbone: bool = True,
+    from_scratch: bool = False,
+    stride: int = 32,
+    frozen_stages: int = 1,
 ) -> Joiner:
-    backbone = Backbone(name, train_backbone, from_scratch, stride)
+    backbone = Backbone(name, train_backbone, from_scratch, stride, frozen_stages)
     return Joiner(backbone, PositionEmbeddingSine(hidden_dim // 2, normalize=True))

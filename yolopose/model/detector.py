@@ -15,13 +15,13 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import Tensor, nn
 from torchvision.ops import box_convert
 
 from datagen.format.objects import DEFAULT_KEYPOINTS, KeypointRepresentation, ObjectSetMeta, keypoint_layout
 from yolopose.detections import ImageDetections
-from yolopose.model.backbone import build_backbone
+from yolopose.model.backbone import build_backbone, check_backbone_name
 from yolopose.model.geometry import translation_from_centroid
 from yolopose.model.heads import MLP, sigmoid_with_margin
 from yolopose.model.rotest import RotEst
@@ -36,10 +36,18 @@ class ModelConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    backbone: Literal["resnet18", "resnet34", "resnet50", "resnet101"] = "resnet50"
+    # resnet18 / 34 / 50 / 101 (torchvision), efficientnet_lite0 (timm, ImageNet weights packaged), or timm:NAME.
+    backbone: str = "resnet50"
+    # The backbone's starting weights for a fresh run (yolopose.model.pretrained.load_backbone_weights): None, the
+    # packaged ImageNet weights where a pinned package ships them (efficientnet_lite0) and none elsewhere (ResNets
+    # start from `pretrained`, a DETR or torchvision checkpoint); 'none', random; else a local weights file.
+    backbone_weights: str | None = None
     train_backbone: bool = True
-    # No pretrained weights (e.g. offline CPU runs): train every backbone layer with ordinary batch norm.
+    # Random weights: train every backbone layer with ordinary batch norm (DETR freezes batch norm and the stem,
+    # which only makes sense over pretrained statistics and filters).
     backbone_from_scratch: bool = False
+    # Pretrained backbones: the stem and this many first stages stay frozen (DETR: 1, ResNet's layer1).
+    backbone_frozen_stages: int = Field(1, ge=0)
     # 16: layer4 at stride 16 (DETR's DC5), 4x the encoder tokens; for small inputs (yolopose.model.backbone).
     backbone_stride: Literal[16, 32] = 32
     hidden_dim: int = Field(256, gt=0)
@@ -59,6 +67,11 @@ class ModelConfig(BaseModel):
     rotest_dropout: float = Field(0.5, ge=0.0, lt=1.0)
     # Keypoints and centroids are predicted in (-margin, 1 + margin) of the image size (truncated objects).
     coordinate_margin: float = Field(0.5, ge=0.0)
+    # 'image': keypoints regressed in normalised image coordinates (the paper's head). 'box': as offsets from the
+    # predicted box's centre in units of its size, so the keypoint head learns the object's projected shape and the
+    # box head, which learns fastest, carries the position; RotEst then reads the offsets and the box (the same
+    # pixel coordinates, re-parametrised: translation- and scale-free inputs). docs/model.md.
+    keypoint_frame: Literal["image", "box"] = "image"
     # True: GroupNorm (32 groups) after the 1x1 input projection, as Deformable DETR: each image's features enter the
     # encoder normalised, so a from-scratch backbone's large image-independent component cannot swamp them.
     input_norm: bool = False
@@ -69,11 +82,27 @@ class ModelConfig(BaseModel):
     # True: the decoder's N queries start from the N encoder tokens the dense class head scores highest, their
     # content and position (two-stage DETR: Deformable DETR, DINO), so every query starts on the image's content.
     query_selection: bool = False
+    # True (needs query_selection): each selected query's box centre and projected centroid are predicted as
+    # offsets from the centre of its token's cell (Deformable DETR's reference points), so localisation starts where
+    # the object's token is instead of being decoded from positional encodings.
+    reference_points: bool = False
+    # True (needs query_selection): tokens that are the maximum of their 3 x 3 neighbourhood on the dense score map
+    # are selected before all others (CenterNet's peak picking), so one object's neighbouring tokens do not fill
+    # several queries with near-copies of one proposal.
+    query_peaks: bool = False
+
+    @field_validator("backbone")
+    @classmethod
+    def _known_backbone(cls, value: str) -> str:
+        return check_backbone_name(value)
 
     @model_validator(mode="after")
     def _check_dims(self) -> ModelConfig:
         if self.hidden_dim % self.nheads:
             raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by nheads {self.nheads}")
+        for option in ("reference_points", "query_peaks"):
+            if getattr(self, option) and not self.query_selection:
+                raise ValueError(f"{option} needs query_selection: it acts on the selected encoder tokens")
         if self.query_selection and not self.dense_class_head:
             raise ValueError("query_selection needs dense_class_head: its scores select the encoder tokens")
         if self.input_norm and self.hidden_dim % 32:
@@ -96,7 +125,12 @@ class YOLOPose(nn.Module):
         self.meta = meta
         d, num_classes = config.hidden_dim, meta.num_objects
         self.backbone = build_backbone(
-            config.backbone, d, config.train_backbone, config.backbone_from_scratch, config.backbone_stride
+            config.backbone,
+            d,
+            config.train_backbone,
+            config.backbone_from_scratch,
+            config.backbone_stride,
+            config.backbone_frozen_stages,
         )
         self.input_proj = nn.Conv2d(self.backbone.num_channels, d, kernel_size=1)
         # A module of its own, not a Sequential with input_proj: DETR checkpoints keep mapping key for key.
@@ -143,8 +177,9 @@ class YOLOPose(nn.Module):
         features, pos = self.backbone((images - self.pixel_mean) / self.pixel_std)
         memory, pos = self.transformer(self.input_norm(self.input_proj(features)), pos)
         dense_logits = self.dense_class_embed(memory) if self.config.dense_class_head else None
-        hs = self.transformer.decode(memory, pos, *self._queries(memory, pos, dense_logits))
-        per_layer = self._heads(hs if with_aux else hs[-1:], K, images.shape[-2:])
+        query_pos, content, reference = self._queries(memory, pos, dense_logits, features.shape[-2:])
+        hs = self.transformer.decode(memory, pos, query_pos, content)
+        per_layer = self._heads(hs if with_aux else hs[-1:], K, images.shape[-2:], reference)
         outputs = {name: value[-1] for name, value in per_layer.items()}
         if with_aux:
             outputs["aux_outputs"] = [{name: value[i] for name, value in per_layer.items()} for i in range(len(hs) - 1)]
@@ -152,13 +187,16 @@ class YOLOPose(nn.Module):
                 outputs["dense_logits"] = dense_logits.unflatten(1, features.shape[-2:])  # (B, h, w, O)
         return outputs
 
-    def _queries(self, memory: Tensor, pos: Tensor, dense_logits: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        """The decoder's query positions (B, N, d) and starting content (None: zeros, DETR's learned queries)."""
+    def _queries(
+        self, memory: Tensor, pos: Tensor, dense_logits: Tensor | None, grid: torch.Size
+    ) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """The decoder's query positions (B, N, d), starting content (None: zeros, DETR's learned queries) and, with
+        `reference_points`, each query's reference point (B, N, 2): the normalised centre of its token's cell."""
         learned = self.query_embed.weight.unsqueeze(0).expand(
             memory.shape[0], -1, -1
         )  # shape[0]: ONNX keeps it dynamic
         if not self.config.query_selection:
-            return learned, None
+            return learned, None, None
         num_queries, tokens = learned.shape[1], memory.shape[1]
         if tokens < num_queries:
             raise ValueError(
@@ -166,24 +204,51 @@ class YOLOPose(nn.Module):
                 f"a larger input or backbone_stride 16"
             )
         # Sorted by score, so query i is the i-th most confident token; its learned embedding tells the ranks apart.
-        top = dense_logits.detach().amax(-1).topk(num_queries, dim=1).indices
-        return gather_tokens(pos, top) + learned, gather_tokens(memory, top)
+        scores = dense_logits.detach().amax(-1)
+        if self.config.query_peaks:
+            scores = peaks_first(scores, grid)
+        top = scores.topk(num_queries, dim=1).indices
+        reference = None
+        if self.config.reference_points:
+            h, w = grid
+            cells = torch.stack([top % w, torch.div(top, w, rounding_mode="floor")], dim=-1)
+            reference = (cells.to(memory.dtype) + 0.5) / torch.tensor([w, h], dtype=memory.dtype, device=top.device)
+        return gather_tokens(pos, top) + learned, gather_tokens(memory, top), reference
 
-    def _heads(self, hs: Tensor, K: Tensor | None, image_hw: torch.Size) -> dict[str, Tensor]:
-        """All heads on all decoder layers at once: hs (L, B, N, d) -> dict of (L, B, N, ...)."""
+    def _heads(
+        self, hs: Tensor, K: Tensor | None, image_hw: torch.Size, reference: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """All heads on all decoder layers at once: hs (L, B, N, d) -> dict of (L, B, N, ...).
+
+        With reference points (B, N, 2), box centres are offsets from them in inverse-sigmoid space (Deformable
+        DETR) and projected centroids offsets in image coordinates: every prediction starts on its token's cell."""
         logits = self.class_embed(hs)
-        out = {"pred_logits": logits, "pred_boxes": self.bbox_embed(hs).sigmoid()}
+        boxes = self.bbox_embed(hs)
+        if reference is not None:
+            boxes = torch.cat([boxes[..., :2] + torch.logit(reference, eps=1e-5), boxes[..., 2:]], dim=-1)
+        out = {"pred_logits": logits, "pred_boxes": boxes.sigmoid()}
         if not self.config.with_pose_heads:
             return out
         if K is None:
             raise ValueError("a model with pose heads needs the camera matrices K (B, 3, 3) to recover translations")
         margin = self.config.coordinate_margin
-        keypoints = sigmoid_with_margin(self.keypoint_embed(hs), margin)
+        raw_keypoints = self.keypoint_embed(hs)
+        if self.config.keypoint_frame == "box":
+            boxes = out["pred_boxes"]
+            shape = (*boxes.shape[:-1], -1, 2)
+            keypoints = (boxes[..., None, :2] + boxes[..., None, 2:] * raw_keypoints.view(shape)).flatten(-2)
+            # RotEst sees the offsets and the box: the same pixel coordinates, without their position and scale.
+            rotest_keypoints = torch.cat([raw_keypoints, boxes], dim=-1)
+        else:
+            keypoints = rotest_keypoints = sigmoid_with_margin(raw_keypoints, margin)
         translation = self.translation_embed(hs)
-        centroid = sigmoid_with_margin(translation[..., :2], margin)
+        if reference is not None:
+            centroid = reference + translation[..., :2]
+        else:
+            centroid = sigmoid_with_margin(translation[..., :2], margin)
         # softplus: positive depths in metres, linear (not exploding like exp) for large raw outputs.
         depth = F.softplus(translation[..., 2:])
-        rot6d, rotation = self.rotest(self._rotest_input(keypoints, hs, logits))
+        rot6d, rotation = self.rotest(self._rotest_input(rotest_keypoints, hs, logits))
         image_size = torch.tensor(tuple(image_hw), device=hs.device)
         # float32 even under autocast: K^-1 and its product in bfloat16 would cost ~0.4% of the depth (4 mm at 1 m).
         with torch.autocast(hs.device.type, enabled=False):
@@ -202,6 +267,7 @@ class YOLOPose(nn.Module):
     def _rotest_input(self, keypoints: Tensor, hs: Tensor, logits: Tensor) -> Tensor:
         """Variant inputs: keypoints; A + embedding; B + embedding + canonical 3D keypoints; C + class probabilities.
 
+        `keypoints` are the normalised image coordinates, or with `keypoint_frame: box` the box offsets and the box.
         Nothing is detached: the paper trains end to end, so the pose loss also shapes keypoints and embeddings.
         B takes the class-probability-weighted mean of the object classes' 3D keypoints (softmax over the O object
         classes only): differentiable, and equal to the predicted class's points once the classifier is confident.
@@ -236,6 +302,14 @@ class YOLOPose(nn.Module):
         return postprocess(outputs, K, sizes, self.meta, score_threshold, scene_ids, im_ids, elapsed / len(images))
 
 
+def peaks_first(scores: Tensor, grid: torch.Size) -> Tensor:
+    """Token scores (B, S) of an h x w grid, lowered by 1e4 where a token is not the maximum of its 3 x 3
+    neighbourhood: sorted, the local peaks come first, in their own order, then the rest in theirs."""
+    grid_scores = scores.unflatten(1, tuple(grid)).unsqueeze(1)
+    peak = grid_scores == F.max_pool2d(grid_scores, 3, stride=1, padding=1)
+    return scores - 1e4 * (~peak).flatten(1).to(scores.dtype)
+
+
 def gather_tokens(tokens: Tensor, index: Tensor) -> Tensor:
     """tokens (B, S, d), index (B, N) -> (B, N, d)."""
     return tokens.gather(1, index.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
@@ -244,7 +318,8 @@ def gather_tokens(tokens: Tensor, index: Tensor) -> Tensor:
 def rotest_input_dim(config: ModelConfig, num_classes: int) -> int:
     k = config.num_keypoints
     extra = {"base": 0, "A": config.hidden_dim, "B": config.hidden_dim + 3 * k, "C": num_classes + 1}
-    return 2 * k + extra[config.variant]
+    box = 4 if config.keypoint_frame == "box" else 0
+    return 2 * k + box + extra[config.variant]
 
 
 def build_model(config: ModelConfig, meta: ObjectSetMeta) -> YOLOPose:

@@ -48,7 +48,7 @@ from yolopose.data.dataset import build_loader
 from yolopose.evaluate.evaluator import evaluate_model, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
-from yolopose.model.pretrained import load_pretrained
+from yolopose.model.pretrained import load_backbone_weights, load_pretrained
 from yolopose.runtime import DistEnv, all_reduce_sum, amp_dtype, cleanup_distributed, init_distributed
 from yolopose.train.engine import StepRecord, StepTotals, train_one_epoch
 from yolopose.train.logger import METRICS_NAME, RunLogger, learning_curve, plot_learning_curve
@@ -276,10 +276,13 @@ class Trainer:
         return last if last.is_file() else None
 
     def _init_fresh(self) -> None:
-        if self.config.pretrained is not None:
-            report = load_pretrained(unwrap_model(self.model), self.config.pretrained)
-            if self.env.is_main:
-                tqdm.write(report.summary(), file=sys.stderr)
+        model, model_config = unwrap_model(self.model), self.config.model
+        reports = [load_backbone_weights(model, model_config.backbone, model_config.backbone_weights)]
+        if self.config.pretrained is not None:  # after the backbone's own: a DETR checkpoint overrides it
+            reports.append(load_pretrained(model, self.config.pretrained))
+        if self.env.is_main:
+            for report in reports:
+                tqdm.write("backbone: random weights" if report is None else report.summary(), file=sys.stderr)
         # Different dropout masks per rank; rank 0's stream is that of a single-process run.
         torch.manual_seed(self.config.run.seed + self.env.rank)
 
