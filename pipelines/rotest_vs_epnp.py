@@ -29,7 +29,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from scipy.spatial.transform import Rotation
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
@@ -48,6 +48,7 @@ from pipelines.study import (
     write_npz,
     write_table,
 )
+from yolopose.config import StrictConfig
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.evaluator import GroundTruth
 from yolopose.evaluate.metrics import add_errors, adds_errors, auc
@@ -68,11 +69,7 @@ PAPER_AUC = {
 METHOD_TITLES = {"rotest": "RotEst", "epnp": "EPnP", "epnp_own_t": "EPnP, own t", "epnp_r_head_t": "EPnP R + head t"}
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class RansacConfig(_Strict):
+class RansacConfig(StrictConfig):
     """cv2.solvePnPRansac parameters; the defaults are OpenCV's."""
 
     iterations: int = Field(100, gt=0)
@@ -80,7 +77,7 @@ class RansacConfig(_Strict):
     confidence: float = Field(0.99, gt=0, lt=1)
 
 
-class NoiseConfig(_Strict):
+class NoiseConfig(StrictConfig):
     """Keypoint corruption at a noise level s drawn uniformly from [0, 1] per instance."""
 
     sigma_max_px: float = Field(16.0, ge=0, description="Gaussian noise of every keypoint: sigma = s * this")
@@ -92,7 +89,7 @@ class NoiseConfig(_Strict):
     )
 
 
-class RotEstTrainConfig(_Strict):
+class RotEstTrainConfig(StrictConfig):
     """The RotEst of the controlled part and its training on freshly sampled noisy keypoints (no epochs)."""
 
     hidden_dim: int = Field(512, gt=0)
@@ -107,7 +104,7 @@ class RotEstTrainConfig(_Strict):
     threads: int | None = Field(None, ge=1, description="torch CPU threads; None: torch's default")
 
 
-class ControlledConfig(_Strict):
+class ControlledConfig(StrictConfig):
     obj_ids: list[int] | None = Field(None, description="default: the non-symmetric objects of models_dir")
     camera: Camera = Field(default_factory=Camera)
     depth_m: tuple[float, float] = (0.5, 1.3)
@@ -126,7 +123,7 @@ class ControlledConfig(_Strict):
         return self
 
 
-class ModelSourceConfig(_Strict):
+class ModelSourceConfig(StrictConfig):
     """A trained checkpoint and test shards (e.g. imported YCB-V test sequences)."""
 
     checkpoint: Path

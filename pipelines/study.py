@@ -34,7 +34,8 @@ import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
-from yolopose.cli import EXIT_BAD_INPUT, EXIT_TRAINING_FAILED, INPUT_ERRORS
+from datagen.format.cli import INPUT_ERRORS
+from yolopose.cli import EXIT_BAD_INPUT, EXIT_TRAINING_FAILED
 from yolopose.config import ConfigError, apply_override, format_validation_error, parse_override
 from yolopose.train import TrainingError
 

@@ -12,20 +12,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from datagen.format.cli import EXIT_BAD_INPUT, OneLineParser, one_line
-from datagen.format.objects import ObjectSetError
-from datagen.format.shards import DatasetError
-from yolopose.checkpoint import CheckpointError
-from yolopose.config import ConfigError, load_train_config
-from yolopose.data.dataset import DataError
+from datagen.format.cli import EXIT_BAD_INPUT, INPUT_ERRORS, OneLineParser, one_line
+from yolopose.config import load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluate_results_csv, summary_line
 from yolopose.export import export_checkpoint
 from yolopose.predict import predict_path
 from yolopose.train.trainer import TrainingError, train
 
 EXIT_TRAINING_FAILED = 1
-# What bad input raises in this package and in datagen; anything else is a bug and keeps its traceback.
-INPUT_ERRORS = (ConfigError, CheckpointError, DataError, DatasetError, ObjectSetError, FileNotFoundError, ValueError)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -25,11 +25,13 @@ from yolopose.model.losses import LossConfig
 BUILTIN_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
-class _Strict(BaseModel):
+class StrictConfig(BaseModel):
+    """The base of every typed config section: unknown keys are errors, values are immutable once validated."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class OptimConfig(_Strict):
+class OptimConfig(StrictConfig):
     """AdamW with the backbone in its own parameter group (the paper: lr 1e-4, backbone 1e-5, weight decay 1e-4)."""
 
     lr: float = Field(1e-4, gt=0)
@@ -39,7 +41,7 @@ class OptimConfig(_Strict):
     grad_clip: float = Field(0.1, ge=0, description="max global gradient norm; 0 disables clipping")
 
 
-class ScheduleConfig(_Strict):
+class ScheduleConfig(StrictConfig):
     """Epoch-based step schedule: the learning rate is multiplied by lr_drop_factor at each drop epoch."""
 
     epochs: int = Field(200, gt=0)
@@ -58,19 +60,19 @@ class ScheduleConfig(_Strict):
         return value
 
 
-class ValConfig(_Strict):
+class ValConfig(StrictConfig):
     """Periodic evaluation during training: a data config (never augmented) and the detection score threshold."""
 
     data: DataConfig
     score_threshold: float = Field(0.5, ge=0, le=1)
 
 
-class LoaderConfig(_Strict):
+class LoaderConfig(StrictConfig):
     batch_size: int = Field(32, gt=0, description="global batch: split evenly over the processes")
     workers: int = Field(4, ge=0, description="DataLoader worker processes per training process")
 
 
-class RunConfig(_Strict):
+class RunConfig(StrictConfig):
     dir: str = Field("runs/train", min_length=1, description="checkpoints, metrics.jsonl, tensorboard/")
     seed: int = Field(0, ge=0)
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -82,7 +84,7 @@ class RunConfig(_Strict):
     progress: bool = Field(True, description="tqdm progress bar on rank 0")
 
 
-class TrainConfig(_Strict):
+class TrainConfig(StrictConfig):
     """The whole run; `model.keypoints` is the one keypoint representation (model, loaders, loss, predict)."""
 
     model: ModelConfig = Field(default_factory=ModelConfig)
