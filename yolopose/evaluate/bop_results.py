@@ -178,21 +178,20 @@ def rows_of_data(
     """The rows whose image is one of `images` and whose object one of `obj_ids` (the data's), and a report of the
     others (None if there are none). A row of another image or object is an error naming its line, unless
     `ignore_unknown`: then such rows are dropped and the report counts them."""
-    other_image = [row for row in rows if row.image not in images]
-    other_object = [row for row in rows if row.image in images and row.obj_id not in obj_ids]
-    if not other_image and not other_object:
+    unknown = [row for row in rows if row.image not in images or row.obj_id not in obj_ids]  # in file order
+    if not unknown:
         return rows, None
-    unknown_objects = sorted({row.obj_id for row in other_object})
+    other_image = [row for row in unknown if row.image not in images]
+    unknown_objects = sorted({row.obj_id for row in unknown if row.image in images})
     counts = []
     if other_image:
         counts.append(f"{len(other_image)} rows of {len({row.image for row in other_image})} images not in {data}")
-    if other_object:
-        counts.append(f"{len(other_object)} rows of object ids {unknown_objects} not in its object set")
+    if unknown_objects:
+        counts.append(f"{len(unknown) - len(other_image)} rows of object ids {unknown_objects} not in its object set")
     if ignore_unknown:
         kept = [row for row in rows if row.image in images and row.obj_id in obj_ids]
-        return kept, f"ignored {len(other_image) + len(other_object)} rows: {'; '.join(counts)}"
-    by_line = [row for row in rows if row.image not in images or row.obj_id not in obj_ids]
-    first = by_line[0]
+        return kept, f"ignored {len(unknown)} rows: {'; '.join(counts)}"
+    first = unknown[0]
     what = (
         f"scene_id {first.scene_id}, im_id {first.im_id} is not an image of {data}"
         if first.image not in images

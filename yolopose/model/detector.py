@@ -232,15 +232,15 @@ class YOLOPose(nn.Module):
         if K is None:
             raise ValueError("a model with pose heads needs the camera matrices K (B, 3, 3) to recover translations")
         margin = self.config.coordinate_margin
-        raw_keypoints = self.keypoint_embed(hs)
+        raw_keypoints = self.keypoint_embed(hs).unflatten(-1, (-1, 2))  # (L, B, N, K, 2)
         if self.config.keypoint_frame == "box":
             boxes = out["pred_boxes"]
-            shape = (*boxes.shape[:-1], -1, 2)
-            keypoints = (boxes[..., None, :2] + boxes[..., None, 2:] * raw_keypoints.view(shape)).flatten(-2)
+            keypoints = boxes[..., None, :2] + boxes[..., None, 2:] * raw_keypoints
             # RotEst sees the offsets and the box: the same pixel coordinates, without their position and scale.
-            rotest_keypoints = torch.cat([raw_keypoints, boxes], dim=-1)
+            rotest_keypoints = torch.cat([raw_keypoints.flatten(-2), boxes], dim=-1)
         else:
-            keypoints = rotest_keypoints = sigmoid_with_margin(raw_keypoints, margin)
+            keypoints = sigmoid_with_margin(raw_keypoints, margin)
+            rotest_keypoints = keypoints.flatten(-2)
         translation = self.translation_embed(hs)
         if reference is not None:
             centroid = reference + translation[..., :2]
@@ -253,9 +253,8 @@ class YOLOPose(nn.Module):
         # float32 even under autocast: K^-1 and its product in bfloat16 would cost ~0.4% of the depth (4 mm at 1 m).
         with torch.autocast(hs.device.type, enabled=False):
             t = translation_from_centroid(centroid.float(), depth.float(), K.float()[:, None], image_size)
-        shape = keypoints.shape[:-1]
         out.update(
-            pred_keypoints=keypoints.view(*shape, -1, 2),
+            pred_keypoints=keypoints,
             pred_centroid=centroid,
             pred_depth=depth,
             pred_rot6d=rot6d,

@@ -282,7 +282,13 @@ class Trainer:
             reports.append(load_pretrained(model, self.config.pretrained))
         if self.env.is_main:
             for report in reports:
-                tqdm.write("backbone: random weights" if report is None else report.summary(), file=sys.stderr)
+                if report is None:  # a ResNet without backbone_weights: random unless `pretrained` follows
+                    report_text = (
+                        "model.backbone_weights: none loaded (the backbone starts random or from `pretrained`)"
+                    )
+                else:
+                    report_text = report.summary()
+                tqdm.write(report_text, file=sys.stderr)
         # Different dropout masks per rank; rank 0's stream is that of a single-process run.
         torch.manual_seed(self.config.run.seed + self.env.rank)
 
