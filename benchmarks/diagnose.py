@@ -16,16 +16,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from datagen.format.objects import ObjectSetMeta
-from yolopose.checkpoint import load_trained_model
 from yolopose.detections import ImageDetections
-from yolopose.evaluate.evaluator import evaluation_loader
+from yolopose.evaluate.evaluator import model_on_data
+from yolopose.evaluate.inference import infer, target_keypoints_px
 from yolopose.evaluate.metrics import add_error
-from yolopose.model.detector import postprocess
+from yolopose.pose_recovery import epnp_poses
 
 # Columns of one instance row; NaN where the image has no prediction of the object.
 COLUMNS = ("predicted", "confident", "kp_px", "t_m", "rot_deg", "epnp_rot_deg", "add_m", "epnp_add_m")
@@ -39,24 +38,21 @@ def instance_row(
     target: dict,
     j: int,
     det: ImageDetections,
-    K: np.ndarray,
     meta: ObjectSetMeta,
     keypoints_3d: np.ndarray,
     threshold: float,
 ) -> list[float]:
-    """The COLUMNS of ground-truth instance j of one image."""
+    """The COLUMNS of ground-truth instance j of one image (detections and target in the model input's pixels)."""
     obj_id = int(target["obj_id"][j])
     candidates = np.flatnonzero(det.obj_id == obj_id)
     if len(candidates) == 0:
         return [0.0, 0.0, *[np.nan] * (len(COLUMNS) - 2)]
     d = candidates[np.argmax(det.score[candidates])]
     c = int(meta.class_index(np.array([obj_id]))[0])
-    h, w = target["image_size"].tolist()
     R, t = target["R"][j].numpy().astype(np.float64), target["t"][j].numpy().astype(np.float64)
     keypoints = det.keypoints_2d[d].astype(np.float64)
-    kp_error = np.linalg.norm(keypoints - target["keypoints"][j].numpy() * [w, h], axis=1)
-    _, rvec, tvec = cv2.solvePnP(keypoints_3d[c], keypoints, K, None, flags=cv2.SOLVEPNP_EPNP)
-    R_epnp = cv2.Rodrigues(rvec)[0]
+    kp_error = np.linalg.norm(keypoints - target_keypoints_px(target)[j], axis=1)
+    R_epnp, t_epnp = epnp_poses(keypoints_3d[c : c + 1], keypoints[None], target["K"].numpy(), ransac=None)
     points = meta.model_points[c]
     return [
         1.0,
@@ -64,27 +60,26 @@ def instance_row(
         float(np.median(kp_error)),
         float(np.linalg.norm(det.t[d] - t)),
         rotation_error_deg(det.R[d].astype(np.float64), R),
-        rotation_error_deg(R_epnp, R),
+        rotation_error_deg(R_epnp[0], R),
         add_error(R, t, det.R[d], det.t[d], points),
-        add_error(R, t, R_epnp, tvec.ravel(), points),
+        add_error(R, t, R_epnp[0], t_epnp[0], points),
     ]
 
 
-@torch.no_grad()
 def diagnose(checkpoint: Path, data_dir: Path, max_frames: int | None, threshold: float) -> tuple[np.ndarray, float]:
     """One row of COLUMNS per ground-truth instance of data_dir (at the model input size), and the image dependence:
     the median over queries of the standard deviation over images of the predicted box centre, in pixels."""
-    model, config, meta = load_trained_model(checkpoint, "cpu")
-    keypoints_3d = meta.keypoints(config.model.keypoints).astype(np.float64)
+    device = torch.device("cpu")
+    setup = model_on_data(checkpoint, data_dir, device, batch_size=8, max_frames=max_frames)
+    meta = setup.model.meta
+    keypoints_3d = meta.keypoints(setup.config.model.keypoints).astype(np.float64)
     rows, centres = [], []
-    for images, K, targets in evaluation_loader(config, data_dir, 8, 0, max_frames):
-        sizes = torch.stack([t["image_size"] for t in targets])
-        outputs = model(images, K)
-        centres.append(outputs["pred_boxes"][..., :2] * sizes.flip(-1)[:, None].float())
-        detections = postprocess(outputs, K, sizes, meta, 0.0)
-        for target, det, camera in zip(targets, detections, K.numpy().astype(np.float64), strict=True):
+    for batch in infer(setup.model, setup.loader, device):
+        sizes = torch.stack([t["image_size"] for t in batch.targets])
+        centres.append(batch.outputs["pred_boxes"][..., :2] * sizes.flip(-1)[:, None].float())
+        for target, det in zip(batch.targets, batch.detections, strict=True):
             for j in range(len(target["obj_id"])):
-                rows.append(instance_row(target, j, det, camera, meta, keypoints_3d, threshold))
+                rows.append(instance_row(target, j, det, meta, keypoints_3d, threshold))
     spread = torch.cat(centres).std(0).norm(dim=-1).median().item()
     return np.array(rows, np.float64).reshape(-1, len(COLUMNS)), spread
 

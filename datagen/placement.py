@@ -189,7 +189,7 @@ class _Resting:
 
 
 def _resting(hull_vertices: np.ndarray, rotation: np.ndarray) -> _Resting:
-    rotated = hull_vertices @ rotation.T
+    rotated = transform_points(hull_vertices, rotation)
     return _Resting(rotation, convex_hull_2d(rotated[:, :2]), float(-rotated[:, 2].min()))
 
 
@@ -371,7 +371,7 @@ def _drop(
     """Add `obj` in a random orientation above everything in the sim: over a body already there (so it lands on it
     or leans against it) or, as often, over a random point of the placement square."""
     rotation = random_rotation(rng)
-    rotated = obj.mesh.convex_hull.vertices @ rotation.T
+    rotated = transform_points(obj.mesh.convex_hull.vertices, rotation)
     xy = rng.uniform(-half_area, half_area, size=2)
     targets = sim.positions()
     if len(targets) and rng.random() < 0.5:

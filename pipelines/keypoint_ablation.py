@@ -5,7 +5,7 @@
 One training per keypoint representation (parts `fps8`, `bb8`, `ibb32`: `model.keypoints`), each with the
 paper's keypoint loss for it: l1 only for the box corners (BB-8) and the FPS points, l1 plus the cross-ratio loss
 for IBB-32 (PoseCriterion applies the cross-ratio term to representations with IBB edges only). Every checkpoint
-is evaluated on the same test frames three ways, from the same predictions:
+is evaluated on the same test frames three ways, from the same predictions (yolopose.pose_recovery):
 - `epnp`: OpenCV's RANSAC EPnP on the predicted 2D keypoints and the class's 3D keypoints gives R and t;
 - `epnp_r_head_t`: EPnP's R with the translation head's t;
 - `heads`: the model's own pose (RotEst for R, the translation head for t).
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import Literal
 
@@ -32,7 +31,6 @@ from pydantic import Field, field_validator
 from datagen.format.atomic import write_text_atomic
 from datagen.format.objects import KeypointRepresentation
 from pipelines.recipe import RecipeData, generate_recipe_data
-from pipelines.rotest_vs_epnp import RansacConfig, epnp_rotations, predicted_frames
 from pipelines.study import (
     Study,
     StudyConfig,
@@ -46,7 +44,7 @@ from pipelines.study import (
     train_model,
     write_table,
 )
-from yolopose.detections import ImageDetections
+from yolopose.pose_recovery import RansacConfig, detection_poses, with_poses
 
 NAME = "keypoint_ablation"
 DESCRIPTION = "one model per keypoint representation; EPnP / EPnP R + head t / heads: ADD(-S) and its AUC"
@@ -135,48 +133,31 @@ def training_overrides(config: KeypointAblationConfig, out: Path, representation
     ]
 
 
-def with_poses(det: ImageDetections, R: np.ndarray, t: np.ndarray) -> ImageDetections:
-    """The detections with other poses; those without a pose (NaN: EPnP failed) are dropped."""
-    keep = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
-    return replace(
-        det,
-        obj_id=det.obj_id[keep],
-        score=det.score[keep],
-        bbox=det.bbox[keep],
-        R=R[keep].astype(np.float32),
-        t=t[keep].astype(np.float32),
-        keypoints_2d=det.keypoints_2d[keep],
-    )
-
-
 def evaluate_methods(config: KeypointAblationConfig, checkpoint: Path, test_dir: Path) -> dict:
     """The three pose recoveries of one checkpoint on the test frames: class-mean metrics per method."""
-    from yolopose.checkpoint import check_object_set, load_trained_model
-    from yolopose.evaluate.evaluator import evaluation_loader
+    from yolopose.evaluate.evaluator import GroundTruth, model_on_data
+    from yolopose.evaluate.inference import infer, per_image, target_keypoints_px
     from yolopose.evaluate.pose_eval import evaluate_poses, match_image
     from yolopose.runtime import select_device
 
     set_torch_threads(config.torch_threads)
     device = select_device(config.eval_device, 0)
-    model, train_config, meta = load_trained_model(checkpoint, device)
-    loader = evaluation_loader(train_config, test_dir, config.eval_batch_size, 0, config.eval_max_frames)
-    check_object_set(loader.dataset.objects, meta, str(test_dir))
-    representation = train_config.model.keypoints
-    keypoints_3d = meta.keypoints(representation).astype(np.float64)
+    setup = model_on_data(
+        checkpoint, test_dir, device, batch_size=config.eval_batch_size, max_frames=config.eval_max_frames
+    )
+    meta, representation = setup.model.meta, setup.config.model.keypoints
     ground_truth, detections = [], {method: [] for method in METHOD_TITLES}
     kp_errors, failures, candidates = [], 0, 0
     # Every query's prediction (threshold 0): PoseCNN's protocol scores the top detection of each object.
-    for target, labels, det in predicted_frames(model, loader, device, 0.0):
+    for target, det in per_image(infer(setup.model, setup.loader, device)):
+        labels = GroundTruth.of_target(target)
         ground_truth.append((det.scene_id, det.im_id, labels))
-        K = target["K"].numpy().astype(np.float64)
-        R, t = epnp_rotations(keypoints_3d[meta.class_index(det.obj_id)], det.keypoints_2d, K, config.ransac)
-        failures += int(np.isnan(R[:, 0, 0]).sum())
+        poses = detection_poses(det, meta, representation, target["K"].numpy(), config.ransac)
+        failures += int(np.isnan(poses["epnp"][0][:, 0, 0]).sum())
         candidates += len(det)
-        detections["heads"].append(det)
-        detections["epnp"].append(with_poses(det, R, t))
-        detections["epnp_r_head_t"].append(with_poses(det, R, det.t.astype(np.float64)))
-        h, w = target["image_size"].tolist()
-        gt_keypoints = target["keypoints"].numpy().astype(np.float64) * (w, h)
+        for method, (R, t) in poses.items():
+            detections[method].append(with_poses(det, R, t))
+        gt_keypoints = target_keypoints_px(target)
         for k, d in enumerate(match_image(labels, det)):
             if d >= 0:
                 kp_errors.append(float(np.linalg.norm(det.keypoints_2d[d] - gt_keypoints[k], axis=-1).mean()))
@@ -191,10 +172,10 @@ def evaluate_methods(config: KeypointAblationConfig, checkpoint: Path, test_dir:
         }
     return {
         "representation": representation,
-        "keypoints": int(keypoints_3d.shape[1]),
+        "keypoints": int(meta.keypoints(representation).shape[1]),
         "test_images": len(ground_truth),
         "test_instances": sum(len(gt.obj_id) for _, _, gt in ground_truth),
-        "input_size_hw": list(train_config.data.input_size),
+        "input_size_hw": list(setup.config.data.input_size),
         "median_keypoint_error_px": float(np.median(kp_errors)) if kp_errors else None,
         "epnp_failures": failures,
         "epnp_candidates": candidates,

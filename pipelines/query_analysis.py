@@ -29,17 +29,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from datagen.format.atomic import write_text_atomic
 from datagen.format.objects import KeypointRepresentation
-from pipelines import keypoint_ablation
 from pipelines.study import (
     Study,
     StudyConfig,
     StudyError,
-    load_study_config,
-    log,
     new_figure,
     part_dir,
+    part_record,
     read_json,
-    run_study,
     save_figure,
     set_torch_threads,
     write_json,
@@ -94,17 +91,8 @@ def prepare(config: QueryAnalysisConfig, out: Path) -> None:
         if config.keypoint_ablation is None:
             return {"checkpoint": str(config.checkpoint), "data_dir": str(config.data_dir)}
         source = config.keypoint_ablation
-        study = keypoint_ablation.STUDY
-        ablation = load_study_config(study.config_cls, source.config, study.name)
-        ablation_out = Path(ablation.out) if source.out is None else source.out
-        names = study.parts(ablation)
-        if source.representation not in names:
-            raise StudyError(f"{source.config} trains no {source.representation} model (its parts: {names})")
-        log(f"the model: part {source.representation} of the keypoint ablation in {ablation_out}")
-        run_study(study, ablation, ablation_out, names.index(source.representation))
-        trained = read_json(part_dir(ablation_out, source.representation) / "trained.json")
-        test_dir = keypoint_ablation.data_dirs(ablation, ablation_out)["test"]
-        return {"checkpoint": trained["checkpoint"], "data_dir": str(test_dir)}
+        part = part_record("keypoint_ablation", source.config, source.out, source.representation)
+        return {"checkpoint": part["checkpoint"], "data_dir": part["test_data"]}
 
     record = out / SOURCE_RECORD
     if not record.is_file():
@@ -114,8 +102,8 @@ def prepare(config: QueryAnalysisConfig, out: Path) -> None:
 def collect(config: QueryAnalysisConfig, checkpoint: Path, data_dir: Path) -> dict[str, np.ndarray]:
     """Every detection (query, class, box centre, score, image), all ground-truth box centres, and the
     cross-attention of the top query of `attention_examples` images spread over the test set."""
-    from yolopose.checkpoint import check_object_set, load_trained_model
-    from yolopose.evaluate.evaluator import evaluation_loader
+    from yolopose.evaluate.evaluator import model_on_data
+    from yolopose.evaluate.inference import infer
     from yolopose.model.transformer import recorded_cross_attention
     from yolopose.runtime import select_device
 
@@ -123,30 +111,28 @@ def collect(config: QueryAnalysisConfig, checkpoint: Path, data_dir: Path) -> di
         raise StudyError(f"no checkpoint at {checkpoint}")
     set_torch_threads(config.torch_threads)
     device = select_device(config.device, 0)
-    model, train_config, meta = load_trained_model(checkpoint, device)
-    loader = evaluation_loader(train_config, data_dir, config.batch_size, 0, config.max_frames)
-    check_object_set(loader.dataset.objects, meta, str(data_dir))
-    model.eval()
+    setup = model_on_data(checkpoint, data_dir, device, batch_size=config.batch_size, max_frames=config.max_frames)
+    model = setup.model
     rows: list[tuple[int, int, float, float, float, int]] = []  # query, class, cx, cy, score, image
     gt_centres, examples = [], {"image": [], "attention": [], "box": [], "query": [], "class": [], "score": []}
     # Examples spread over the test set: consecutive frames of one sequence look alike.
-    frames = len(loader.dataset)
+    frames = len(setup.loader.dataset)
     example_frames = set(np.linspace(0, frames - 1, min(config.attention_examples, frames)).round().astype(int))
     image_index = 0
-    with torch.no_grad(), recorded_cross_attention(model.transformer) as attention:
-        for images, K, targets in loader:
-            outputs = model(images.to(device), K.to(device))
+    with recorded_cross_attention(model.transformer) as attention:
+        for batch in infer(model, setup.loader, device):
             maps = attention.pop()  # (B, N, h, w)
-            scores, labels = outputs["pred_logits"].softmax(-1)[..., :-1].max(-1)
-            boxes = outputs["pred_boxes"]  # normalised cx, cy, w, h
-            for b, target in enumerate(targets):
+            # Per query, not per detection: the queries are what is analysed.
+            scores, labels = batch.outputs["pred_logits"].softmax(-1)[..., :-1].max(-1)
+            boxes = batch.outputs["pred_boxes"]  # normalised cx, cy, w, h
+            for b, target in enumerate(batch.targets):
                 gt_centres.append(target["boxes"][:, :2].numpy())
                 for q in torch.nonzero(scores[b] >= config.score_threshold).flatten().tolist():
                     cx, cy = boxes[b, q, :2].tolist()
                     rows.append((q, int(labels[b, q]), cx, cy, float(scores[b, q]), image_index))
                 if image_index in example_frames:
                     q = int(scores[b].argmax())
-                    examples["image"].append(images[b].permute(1, 2, 0).numpy())
+                    examples["image"].append(batch.images[b].permute(1, 2, 0).numpy())
                     examples["attention"].append(maps[b, q].float().cpu().numpy())
                     examples["box"].append(boxes[b, q].float().cpu().numpy())
                     examples["query"].append(q)
@@ -162,7 +148,7 @@ def collect(config: QueryAnalysisConfig, checkpoint: Path, data_dir: Path) -> di
         "det_image": table[:, 5].astype(np.int64),
         "gt_centre": np.concatenate(gt_centres).reshape(-1, 2),
         "num_queries": np.array(model.config.num_queries),
-        "obj_ids": np.asarray(meta.obj_ids),
+        "obj_ids": np.asarray(model.meta.obj_ids),
         "images": image_index,
         **{f"example_{k}": np.asarray(v) for k, v in examples.items()},
     }

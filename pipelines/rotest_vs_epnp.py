@@ -22,11 +22,10 @@ from __future__ import annotations
 
 import io
 import sys
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 import torch
 from pydantic import Field, model_validator
@@ -49,12 +48,14 @@ from pipelines.study import (
     write_table,
 )
 from yolopose.config import StrictConfig
-from yolopose.detections import ImageDetections
-from yolopose.evaluate.evaluator import GroundTruth
+from yolopose.evaluate.evaluator import GroundTruth, model_on_data
+from yolopose.evaluate.inference import infer, per_image, target_keypoints_px
 from yolopose.evaluate.metrics import add_errors, adds_errors, auc
-from yolopose.model.detector import YOLOPose
+from yolopose.evaluate.pose_eval import match_image
 from yolopose.model.losses import point_matching_loss
 from yolopose.model.rotest import RotEst
+from yolopose.pose_recovery import RansacConfig, epnp_poses, method_poses
+from yolopose.runtime import select_device
 
 NAME = "rotest_vs_epnp"
 DESCRIPTION = "RotEst vs OpenCV EPnP on the same IBB-32 keypoints, by keypoint error (the paper's ablation figure)"
@@ -67,14 +68,6 @@ PAPER_AUC = {
     "rotest_adds": (96.1, 93.8, 92.2, 92.6, 91.8, 91.4, 91.1, 89.4, 84.9, 91.6, 92.0),
 }
 METHOD_TITLES = {"rotest": "RotEst", "epnp": "EPnP", "epnp_own_t": "EPnP, own t", "epnp_r_head_t": "EPnP R + head t"}
-
-
-class RansacConfig(StrictConfig):
-    """cv2.solvePnPRansac parameters; the defaults are OpenCV's."""
-
-    iterations: int = Field(100, gt=0)
-    reprojection_error_px: float = Field(8.0, gt=0)
-    confidence: float = Field(0.99, gt=0, lt=1)
 
 
 class NoiseConfig(StrictConfig):
@@ -150,33 +143,7 @@ class RotEstVsEpnpConfig(StudyConfig):
         return self
 
 
-# ---- shared by both parts: EPnP, pose errors, bins ----
-
-
-def epnp_rotations(
-    object_points: np.ndarray, image_points: np.ndarray, K: np.ndarray, ransac: RansacConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """EPnP + RANSAC per instance: R (n, 3, 3), t (n, 3), NaN where OpenCV finds no pose.
-
-    object_points (n, k, 3) metres, image_points (n, k, 2) pixels, K (3, 3) or (n, 3, 3).
-    """
-    n = len(image_points)
-    cameras = np.broadcast_to(np.asarray(K, np.float64), (n, 3, 3))
-    R, t = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
-    for i in range(n):
-        ok, rvec, tvec, _ = cv2.solvePnPRansac(
-            np.ascontiguousarray(object_points[i], np.float64),
-            np.ascontiguousarray(image_points[i], np.float64),
-            np.ascontiguousarray(cameras[i]),
-            None,
-            iterationsCount=ransac.iterations,
-            reprojectionError=ransac.reprojection_error_px,
-            confidence=ransac.confidence,
-            flags=cv2.SOLVEPNP_EPNP,
-        )
-        if ok:
-            R[i], t[i] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-    return R, t
+# ---- shared by both parts: pose errors, bins ----
 
 
 def pose_errors(
@@ -348,7 +315,7 @@ def run_controlled(config: RotEstVsEpnpConfig, out: Path) -> dict:
         _, R_rotest = model(rotest_features(test["noisy"], test["classes"], meta.num_objects, controlled))
     kp3d = meta.keypoints_ibb[test["classes"]].astype(np.float64)
     log(f"EPnP on {len(kp3d)} held-out instances")
-    R_epnp, t_epnp = epnp_rotations(kp3d, test["noisy"], controlled.camera.K, config.ransac)
+    R_epnp, t_epnp = epnp_poses(kp3d, test["noisy"], controlled.camera.K, config.ransac)
     # RotEst and EPnP with the ground-truth translation: only the rotation differs. "EPnP, own t" is EPnP's whole
     # pose, as a user would take it (a diagnostic: how much of EPnP's error is its translation).
     poses = {
@@ -372,42 +339,24 @@ def run_controlled(config: RotEstVsEpnpConfig, out: Path) -> dict:
 # ---- the model part ----
 
 
-def predicted_frames(
-    model: YOLOPose, loader: Iterable, device: torch.device, score_threshold: float
-) -> Iterator[tuple[dict, GroundTruth, ImageDetections]]:
-    """Per test frame: the loader's target, its ground truth as evaluation reads it, and the model's detections.
-
-    predict() keeps the detections at or above the threshold, in pixels of the model input (target["K"] is its
-    camera).
-    """
-    for images, K, targets in loader:
-        scene_ids = [int(t["scene_id"]) for t in targets]
-        im_ids = [int(t["im_id"]) for t in targets]
-        detections = model.predict(images.to(device), K.to(device), score_threshold, scene_ids, im_ids)
-        for target, det in zip(targets, detections, strict=True):
-            yield target, GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy()), det
-
-
 def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
-    from yolopose.checkpoint import load_trained_model
-    from yolopose.evaluate.evaluator import check_object_set, evaluation_loader
-    from yolopose.evaluate.pose_eval import match_image
-    from yolopose.runtime import select_device
-
     source = config.model
     if not source.checkpoint.is_file():
         raise PartSkipped(f"no checkpoint at {source.checkpoint}")
     device = select_device(source.device, 0)
-    model, train_config, meta = load_trained_model(source.checkpoint, device)
-    loader = evaluation_loader(train_config, source.data_dir, source.batch_size, 0, source.max_frames)
-    check_object_set(loader.dataset.objects, meta, str(source.data_dir))
+    setup = model_on_data(
+        source.checkpoint, source.data_dir, device, batch_size=source.batch_size, max_frames=source.max_frames
+    )
+    train_config, meta = setup.config, setup.model.meta
     if train_config.model.keypoints != "ibb32":
         raise PartSkipped(f"{source.checkpoint} predicts {train_config.model.keypoints} keypoints, not ibb32")
     kp3d_table = meta.keypoints_ibb.astype(np.float64)
     rows: dict[str, list] = {k: [] for k in ("classes", "R_gt", "t_gt", "kp_error", "kp", "K", "R", "t")}
-    for target, labels, det in predicted_frames(model, loader, device, source.score_threshold):
-        h, w = target["image_size"].tolist()
-        gt_keypoints = target["keypoints"].numpy().astype(np.float64) * (w, h)
+    # Detections at or above the threshold, in pixels of the model input (target["K"] is its camera).
+    batches = infer(setup.model, setup.loader, device, score_threshold=source.score_threshold)
+    for target, det in per_image(batches):
+        labels = GroundTruth.of_target(target)
+        gt_keypoints = target_keypoints_px(target)
         classes = meta.class_index(labels.obj_id)
         for k, d in enumerate(match_image(labels, det)):
             if d < 0 or meta.symmetric[classes[k]]:
@@ -425,8 +374,9 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
         raise PartSkipped(f"no non-symmetric instance of {source.data_dir} was detected at the score threshold")
     data = {k: np.asarray(v, np.float64) for k, v in rows.items()}
     classes = data["classes"].astype(np.int64)
-    R_epnp, t_epnp = epnp_rotations(kp3d_table[classes], data["kp"], data["K"], config.ransac)
-    poses = {"rotest": (data["R"], data["t"]), "epnp": (R_epnp, t_epnp), "epnp_r_head_t": (R_epnp, data["t"])}
+    epnp = epnp_poses(kp3d_table[classes], data["kp"], data["K"], config.ransac)
+    recovered = method_poses((data["R"], data["t"]), epnp)
+    poses = {"rotest": recovered["heads"], "epnp": recovered["epnp"], "epnp_r_head_t": recovered["epnp_r_head_t"]}
     errors = method_errors(classes, data["R_gt"], data["t_gt"], poses, meta.model_points)
     directory = part_dir(out, "model")
     write_npz(directory / "instances.npz", {"kp_error_px": data["kp_error"], "classes": classes, **errors})
@@ -436,7 +386,7 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
         "data_dir": str(source.data_dir),
         "input_size_hw": list(train_config.data.input_size),
         "instances": len(classes),
-        "epnp_failures": int(np.isnan(R_epnp[:, 0, 0]).sum()),
+        "epnp_failures": int(np.isnan(epnp[0][:, 0, 0]).sum()),
         "translation": "RotEst: the translation head; EPnP: its own t; EPnP R + head t: the head's",
         "bins": binned_auc(data["kp_error"], errors, config.bin_px, config.max_binned_px),
     }

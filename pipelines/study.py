@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import io
 import json
 import sys
@@ -276,6 +277,23 @@ def run_study(study: Study, config: C, out: Path, part: int | None = None) -> li
     if part is None:
         return aggregate_study(study, config, out)
     return [path for path in [part_dir(out, chosen[0]) / METRICS_NAME] if path.is_file()]
+
+
+def part_record(study_name: str, config: str | Path, out: Path | None, part: str) -> dict:
+    """The metrics record of part `part` of the study pipelines/STUDY_NAME.py, run first unless it has finished.
+
+    `config` is that study's config (a YAML path or a built-in name), `out` its out folder (None: the config's).
+    A study that takes its model from another study's part reaches it by name through here: no study imports another.
+    """
+    study: Study = importlib.import_module(f"pipelines.{study_name}").STUDY
+    study_config = load_study_config(study.config_cls, config, study.name)
+    study_out = Path(study_config.out) if out is None else out
+    names = study.parts(study_config)
+    if part not in names:
+        raise StudyError(f"{config} has no part {part} (its parts: {', '.join(names)})")
+    log(f"part {part} of the {study_name} study in {study_out}")
+    run_study(study, study_config, study_out, names.index(part))
+    return read_json(part_dir(study_out, part) / METRICS_NAME)
 
 
 def aggregate_study(study: Study, config: C, out: Path) -> list[Path]:

@@ -1,6 +1,7 @@
 """BOP import / export on real files: the real YCB-V test frame 48/1 and shards rendered by the generator."""
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -296,6 +297,49 @@ def test_image_size_differs_from_camera(copied_root: Path, tmp_path: Path, ycbv_
     _expect_error(
         copied_root, tmp_path / "out", r"rgb/000001\.png is 640x480 but .*camera\.json says 320x240", ycbv_models_dir
     )
+
+
+def _principal_point_outside(cameras: dict) -> None:
+    cameras["1"]["cam_K"][2] = 700.0  # cx beyond the 640 px wide image (a K of a larger one)
+
+
+def _cam_K_cut_short(cameras: dict) -> None:
+    cameras["1"]["cam_K"] = cameras["1"]["cam_K"][:8]
+
+
+def _cam_K_missing(cameras: dict) -> None:
+    del cameras["1"]["cam_K"]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            _principal_point_outside,
+            r"image 1 cam_K: the principal point \(700\.0, 241\.3109\) lies outside the 640x480 image",
+        ),
+        (_cam_K_cut_short, r"image 1 cam_K: intrinsics need 9 finite values, got \[1066\.778, .*\]"),
+        (_cam_K_missing, r"image 1: a camera entry needs cam_K"),
+    ],
+)
+def test_bad_cam_K_is_one_line_naming_the_file_and_image(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, capfd: pytest.CaptureFixture[str], change, message: str
+) -> None:
+    """cam_K is checked as a Camera of its image (datagen.format.camera: the one check of K)."""
+    path = copied_root / "test" / "000048" / "scene_camera.json"
+    _edit_json(path, change)
+    err = _cli_error(capfd, str(copied_root), "test", str(tmp_path / "out"), "--models", str(ycbv_models_dir))
+    assert re.fullmatch(rf"datagen: error: {re.escape(str(path))}: {message}", err), err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_dataset_camera_json_is_checked_as_a_camera(
+    copied_root: Path, tmp_path: Path, ycbv_models_dir: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    camera = {"cx": 312.9869, "cy": 241.3109, "fx": 0.0, "fy": 1067.487, "width": 640, "height": 480}
+    (copied_root / "camera.json").write_text(json.dumps(camera))
+    err = _cli_error(capfd, str(copied_root), "test", str(tmp_path / "out"), "--models", str(ycbv_models_dir))
+    assert err == f"datagen: error: {copied_root / 'camera.json'}: fx: Input should be greater than 0 (got 0.0)"
 
 
 def test_keyframe_escaping_root(copied_root: Path, tmp_path: Path, ycbv_models_dir: Path) -> None:

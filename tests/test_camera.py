@@ -1,14 +1,20 @@
-"""datagen.format.camera.Camera: defaults, validation, scaling, BOP camera files, projection."""
+"""datagen.format.camera.Camera: defaults, validation (the one check of K, also verify's), scaling, BOP camera files,
+projection."""
 
+import dataclasses
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from test_shards import CONFIG, make_frames, make_object_set_meta, write_shard
 
 from datagen.format.camera import Camera, CameraError
 from datagen.format.geometry import project_points
+from datagen.format.shards import init_dataset
+from datagen.format.verify import verify_dataset
 
 
 def test_camera_config_defaults_and_validation():
@@ -53,6 +59,40 @@ def test_from_K_round_trip_and_rejects_non_pinhole_matrices():
         Camera.from_K(np.diag([-1.0, 1.0, 1.0]), 320, 240, "frame 3")
 
 
+def test_the_principal_point_must_lie_inside_the_image():
+    """A K of another image size (or in other units) puts it outside: refused wherever a K is read."""
+    camera = Camera(width=320, height=240, fx=300.5, fy=301.25, cx=160.1, cy=119.9)
+    with pytest.raises(
+        CameraError, match=r"^frame 3: the principal point \(160\.1, 119\.9\) lies outside the 160x120 image$"
+    ):
+        Camera.from_K(camera.K, 160, 120, "frame 3")
+    with pytest.raises(ValidationError, match="principal point"):
+        Camera(cx=-1.0)
+
+
+def test_from_K_names_values_that_are_no_numbers():
+    with pytest.raises(
+        CameraError, match=r"^frame 3: intrinsics need 9 finite values, got \[\[1\.0, 2\.0\], \[3\.0\]\]$"
+    ):
+        Camera.from_K([[1.0, 2.0], [3.0]], 320, 240, "frame 3")
+    with pytest.raises(CameraError, match=r"^frame 3: intrinsics need 9 finite values, got K$"):
+        Camera.from_K("K", 320, 240, "frame 3")
+
+
+def test_verify_checks_each_stored_K_as_a_camera_of_its_image(tmp_path: Path):
+    frames = make_frames(0, 2)
+    K = frames[1].K.copy()  # noqa: N806
+    K[0, 2] = 1000.0  # beyond the 64 px wide image
+    frames[1] = dataclasses.replace(frames[1], K=K)
+    init_dataset(tmp_path, CONFIG)
+    write_shard(tmp_path, 0, frames, make_object_set_meta())
+    problem = (
+        "K is not a camera of its image in 1 frames "
+        "(first: frame 1 K: the principal point (1000.0, 24.0) lies outside the 64x48 image)"
+    )
+    assert any(p.endswith(problem) for p in verify_dataset(tmp_path, progress=False))
+
+
 def test_bop_scene_camera_entry_round_trip():
     camera = Camera()
     entry = camera.to_bop()
@@ -67,7 +107,7 @@ def test_bop_scene_camera_entry_round_trip():
 def test_bop_camera_json_round_trip():
     camera = Camera().scaled(320, 240)
     content = camera.to_bop_camera_json(depth_scale=0.1)
-    # the keys, order and types of datagen.bop.camera_info
+    # the keys, order and types BOP's camera.json has
     assert list(content) == ["cx", "cy", "depth_scale", "fx", "fy", "height", "width"]
     assert content == {
         "cx": camera.cx,

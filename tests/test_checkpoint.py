@@ -87,15 +87,3 @@ def test_bad_checkpoints_raise_one_line_errors(tmp_path):
     torch.save({"model": {}}, foreign)
     with pytest.raises(CheckpointError, match="not a yolopose checkpoint"):
         load_checkpoint(foreign)
-
-
-def test_object_sets_with_the_same_ids_but_other_geometry_are_refused(ycbv_models_dir):
-    from datagen.objects import load_bop_models, load_object_set
-    from yolopose.checkpoint import check_object_set
-    from yolopose.data.dataset import DataError
-
-    real = load_bop_models(ycbv_models_dir, [2, 3]).meta()
-    standins = load_object_set("builtin", [2, 3]).meta()
-    check_object_set(real, real, "data")  # the same set passes
-    with pytest.raises(DataError, match=r"data: object 2 \(003_cracker_box\) has other diameters .* vs"):
-        check_object_set(standins, real, "data")

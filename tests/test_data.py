@@ -1,6 +1,7 @@
 """yolopose.data.dataset over real HDF5 shards written here from synthetic frames with exactly projected labels."""
 
 import zlib
+from dataclasses import replace
 from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
 from yolopose.data.augment import AugmentConfig, GeometricConfig, PhotometricConfig
 from yolopose.data.dataset import (
+    OBJECT_SET_TOLERANCE_M,
     DataConfig,
     DataError,
     MixedDataset,
@@ -24,6 +26,7 @@ from yolopose.data.dataset import (
     SequentialSampler,
     SourceConfig,
     build_loader,
+    check_object_set,
     collate,
 )
 
@@ -287,6 +290,45 @@ def test_sources_must_share_the_object_set(datasets):
     config = config_for(datasets["a"], datasets["other_objects"])
     with pytest.raises(DataError, match="obj_ids"):
         MixedDataset([PoseDataset(s, config) for s in config.sources])
+
+
+def grown(objects: ObjectSetMeta, by_m: float) -> ObjectSetMeta:
+    """The same ids with every box `by_m` larger along each axis about its centre: other meshes of the objects."""
+    low, size = objects.bbox_min - by_m / 2, objects.bbox_size + by_m
+    return replace(
+        objects,
+        diameters=np.linalg.norm(size, axis=1).astype(np.float32),
+        bbox_min=low,
+        bbox_size=size,
+        keypoints_ibb=np.stack([ibb_keypoints(a, b) for a, b in zip(low, size, strict=True)]).astype(np.float32),
+    )
+
+
+def test_one_object_set_rule_for_mixing_training_and_evaluation(datasets, tmp_path):
+    """Sources that may train together are the sets that may be evaluated together: one rule, one tolerance."""
+    objects = make_objects()
+    near, far = grown(objects, 0.5e-3), grown(objects, 1.5e-3)
+    check_object_set(near, objects, "near")
+    with pytest.raises(DataError, match=r"^far: object 1 \(obj_000001\) has other diameters than the model \(") as info:
+        check_object_set(far, objects, "far")
+    assert "\n" not in str(info.value) and f"more than {OBJECT_SET_TOLERANCE_M * 1000:g} mm" in str(info.value)
+    near_dir = write_dataset(tmp_path / "near", near, [[0]], frames_per_scene=2)
+    far_dir = write_dataset(tmp_path / "far", far, [[0]], frames_per_scene=2)
+    config = config_for(datasets["a"], near_dir, far_dir)
+    a, near_data, far_data = (PoseDataset(s, config) for s in config.sources)
+    assert MixedDataset([a, near_data]).objects is a.objects
+    with pytest.raises(DataError, match=f"^{far_dir}: object 1 .* than the first source {datasets['a']} "):
+        MixedDataset([a, far_data])
+
+
+def test_object_sets_with_the_same_ids_but_other_geometry_are_refused(ycbv_models_dir):
+    from datagen.objects import load_bop_models, load_object_set
+
+    real = load_bop_models(ycbv_models_dir, [2, 3]).meta()
+    standins = load_object_set("builtin", [2, 3]).meta()
+    check_object_set(real, real, "data")  # the same set passes
+    with pytest.raises(DataError, match=r"data: object 2 \(003_cracker_box\) has other diameters .* vs"):
+        check_object_set(standins, real, "data")
 
 
 def test_mixing_follows_the_weights_and_shards_over_ranks():

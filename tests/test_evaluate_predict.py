@@ -16,7 +16,8 @@ from yolopose.checkpoint import load_trained_model
 from yolopose.cli import main
 from yolopose.config import load_train_config
 from yolopose.evaluate.evaluator import evaluation_loader
-from yolopose.predict import predict_image, shard_inputs
+from yolopose.evaluate.inference import infer, per_image
+from yolopose.predict import model_batch, shard_inputs
 from yolopose.train.trainer import LAST, train
 
 
@@ -57,6 +58,7 @@ def test_predict_on_shards_writes_json_and_overlays(trained, tmp_path):
     assert len(jsons) == 2 and len(list(out.glob("*.png"))) == 2
     record = json.loads(jsons[0].read_text())
     assert record["detections"], "a threshold of 0 keeps every query's best class"
+    assert record["time_s"] == -1  # the first images are the inference loop's timing warm-up
     det = record["detections"][0]
     assert det["obj_id"] in (1, 2, 3) and len(det["keypoints_2d"]) == 32
     assert np.allclose(np.asarray(det["R"]) @ np.asarray(det["R"]).T, np.eye(3), atol=1e-4)
@@ -117,14 +119,20 @@ def test_usage_errors_are_one_line_exit_2(capsys):
 def test_predict_feeds_the_model_what_the_evaluation_loader_serves(trained):
     checkpoint, data = trained
     model, config, _ = load_trained_model(checkpoint)
-    seen = []
-    forward = model.forward
-    model.forward = lambda images, K: seen.append((images, K)) or forward(images, K)
-    item = next(shard_inputs(DatasetReader(data), max_frames=None))
-    predict_image(model, item, tuple(config.data.input_size), torch.device("cpu"), 0.5)
-    images, K, targets = next(iter(evaluation_loader(config, data, batch_size=1, workers=0)))
-    assert (int(targets[0]["scene_id"]), int(targets[0]["im_id"])) == (item.scene_id, item.im_id)
-    assert torch.equal(seen[0][0], images) and torch.equal(seen[0][1], K)
+    loader = evaluation_loader(config, data, batch_size=1, workers=0)
+    item = next(shard_inputs(loader.dataset.datasets[0]))
+    images, K, targets = model_batch(item, tuple(config.data.input_size))
+    served_images, served_K, served_targets = next(iter(loader))
+    assert (int(served_targets[0]["scene_id"]), int(served_targets[0]["im_id"])) == (item.scene_id, item.im_id)
+    assert torch.equal(images, served_images) and torch.equal(K, served_K)
+    # The one loop runs both; predict's target is the original image, so its detections are in its pixels.
+    assert targets[0]["image_size"].tolist() == list(item.image.shape[:2])
+    (_, predicted), (_, evaluated) = (
+        next(per_image(infer(model, batches, torch.device("cpu")))) for batches in ([(images, K, targets)], loader)
+    )
+    np.testing.assert_array_equal(predicted.R, evaluated.R)
+    scale = item.image.shape[1] / images.shape[-1]
+    np.testing.assert_allclose(predicted.keypoints_2d, evaluated.keypoints_2d * scale, rtol=1e-5, atol=1e-3)
 
 
 def test_evaluation_and_prediction_never_import_training():

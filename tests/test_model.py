@@ -10,7 +10,8 @@ from torch import nn
 
 from datagen.objects import ObjectSet, make_object_model
 from yolopose.detections import ImageDetections
-from yolopose.model.detector import ModelConfig, build_model, peaks_first
+from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, infer
+from yolopose.model.detector import ModelConfig, build_model, peaks_first, postprocess
 from yolopose.model.geometry import project_points, rot6d_to_matrix
 from yolopose.model.losses import LossConfig, PoseCriterion
 from yolopose.model.position_encoding import PositionEmbeddingSine
@@ -123,24 +124,33 @@ def test_empty_targets_and_too_many_objects(meta):
         PoseCriterion(LossConfig(), meta)(model(images, K), targets_for([1, 4]))
 
 
-def test_predict_gives_image_detections_in_pixels(meta):
+def frame_targets(image_size: tuple[int, int], im_ids: list[int]) -> list[dict]:
+    """What the inference loop reads of a target: the frame of its detections (K, size) and the image's ids."""
+    return [
+        {"K": K[0], "image_size": torch.tensor(image_size), "scene_id": torch.tensor(4), "im_id": torch.tensor(i)}
+        for i in im_ids
+    ]
+
+
+def test_inference_loop_gives_image_detections_in_pixels_and_times_after_warm_up(meta):
     model = build_model(ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=1), meta)
     images = torch.rand(2, 3, 96, 128)
-    detections = model.predict(images, K, score_threshold=0.0, scene_ids=[4, 4], im_ids=[7, 8])
+    batches = [(images, K, frame_targets((96, 128), [7, 8]))] * (TIMING_WARMUP_BATCHES + 1)
+    results = list(infer(model, batches, torch.device("cpu")))
     assert model.training  # the mode is restored
+    times = [batch.detections[0].time_s for batch in results]
+    assert times[:TIMING_WARMUP_BATCHES] == [-1.0] * TIMING_WARMUP_BATCHES and times[-1] > 0
+    detections, out = results[-1].detections, results[-1].outputs
     assert [type(d) for d in detections] == [ImageDetections] * 2 and [d.im_id for d in detections] == [7, 8]
     first = detections[0]
     assert len(first) == 20 and first.keypoints_2d.shape == (20, 32, 2) and first.R.shape == (20, 3, 3)
     assert np.all(np.diff(first.score) <= 0) and set(first.obj_id) <= set(meta.obj_ids)
-    assert first.time_s > 0
-    model.eval()
-    with torch.no_grad():
-        out = model(images, K)
     best = out["pred_logits"][0].softmax(-1)[:, :-1].max(-1).values.argmax()
     cx, cy, w, h = (out["pred_boxes"][0, best] * torch.tensor([128.0, 96.0, 128.0, 96.0])).tolist()
     np.testing.assert_allclose(first.bbox[0], [cx - w / 2, cy - h / 2, w, h], rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(first.t[0], out["pred_t"][0, best].numpy(), rtol=1e-5, atol=1e-6)
-    assert all(len(d) == 0 for d in model.predict(images, K, score_threshold=1.01))
+    strict = next(infer(model, batches, torch.device("cpu"), score_threshold=1.01))
+    assert all(len(d) == 0 for d in strict.detections)
 
 
 def test_plain_detr_has_class_and_box_heads_only(meta):
@@ -148,7 +158,7 @@ def test_plain_detr_has_class_and_box_heads_only(meta):
     out = model(torch.rand(1, 3, 64, 64))
     assert set(out) == {"pred_logits", "pred_boxes", "aux_outputs"}
     with pytest.raises(ValueError, match="pose heads"):
-        model.predict(torch.rand(1, 3, 64, 64), K[:1])
+        postprocess(out, K[:1], torch.tensor([[64, 64]]), meta)
 
 
 def test_resnet50_parameter_counts(meta):

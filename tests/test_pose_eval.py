@@ -194,7 +194,7 @@ def test_invisible_ground_truth_is_evaluated(tmp_path):
     eval_data = evaluation_data_config(train_data, tmp_path)
     target = PoseDataset(eval_data.sources[0], eval_data)[0][1]
     assert target["obj_id"].tolist() == [1, 5]
-    gt = [(0, 0, GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy()))]
+    gt = [(0, 0, GroundTruth.of_target(target))]
     res = evaluate_poses(gt, [dets(0, 0, [1], [T])], meta)
     # Object 1 exact (100), object 5 missed (0): the class mean is 50, not the 100 of dropping the instance.
     assert res.n_missed == 1 and res.class_mean["auc_adds"] == pytest.approx(50.0)

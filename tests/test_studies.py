@@ -6,6 +6,8 @@ study's checkpoint and test shards. Keypoint ablation: BB-8 and IBB-32 models of
 two-frame sequence; the query analysis on its IBB-32 model.
 """
 
+import ast
+import importlib.util
 import json
 from pathlib import Path
 
@@ -17,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from pipelines import datasize, keypoint_ablation, query_analysis, rotest_vs_epnp
 from pipelines.study import PARTS_DIR
 from tests.test_train import TINY
+from yolopose.pose_recovery import RansacConfig, epnp_poses, method_poses
 
 
 def write_config(path: Path, tree: dict) -> Path:
@@ -120,16 +123,31 @@ def test_error_bins_match_the_papers_figure():
     assert rotest_vs_epnp.bin_labels(2.0, 20.0) == list(rotest_vs_epnp.PAPER_BINS)
 
 
-def test_epnp_recovers_the_pose_of_exact_keypoints():
-    config = rotest_vs_epnp.RansacConfig()
+@pytest.mark.parametrize("ransac", [RansacConfig(), None])
+def test_epnp_recovers_the_pose_of_exact_keypoints(ransac):
     K = np.array([[1066.8, 0, 313.0], [0, 1067.5, 241.3], [0, 0, 1]])
     points = np.random.default_rng(0).uniform(-0.05, 0.05, (2, 32, 3))
     R = Rotation.random(2, random_state=1).as_matrix()
     t = np.array([[0.05, -0.02, 0.8], [-0.1, 0.05, 1.1]])
     image = np.einsum("nij,nkj->nki", R, points) + t[:, None]
     image = (image @ K.T)[..., :2] / (image @ K.T)[..., 2:]
-    R_hat, t_hat = rotest_vs_epnp.epnp_rotations(points, image, K, config)
+    R_hat, t_hat = epnp_poses(points, image, K, ransac)
     assert np.allclose(R_hat, R, atol=1e-5) and np.allclose(t_hat, t, atol=1e-5)
+    poses = method_poses((R, t), (R_hat, t_hat))
+    assert list(poses) == ["heads", "epnp", "epnp_r_head_t"] and poses["epnp_r_head_t"] == (R_hat, t)
+
+
+def test_no_study_imports_another():
+    studies = {f"pipelines.{name}" for name in ("datasize", "rotest_vs_epnp", "keypoint_ablation", "query_analysis")}
+    for study in studies:
+        tree = ast.parse(Path(importlib.util.find_spec(study).origin).read_text(encoding="utf-8"))
+        imported = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                imported |= {alias.name for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                imported |= {node.module, *(f"{node.module}.{alias.name}" for alias in node.names)}
+        assert not imported & (studies - {study}), study
 
 
 def test_rotest_vs_epnp_both_parts(datasize_run, ycbv_models_dir, tmp_path, capsys):

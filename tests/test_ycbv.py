@@ -12,6 +12,7 @@ import scipy.io
 
 from datagen.bop import ImportConfig, import_bop, load_scene_camera, load_scene_gt, load_scene_gt_info
 from datagen.cli import main as datagen_main
+from datagen.format.camera import Camera
 from datagen.format.objects import YCBV_NAMES
 from datagen.format.shards import DatasetReader
 from datagen.labels import bbox_from_mask
@@ -57,7 +58,7 @@ def native_root(objects, frames_cache, ycbv_dir: Path, tmp_path_factory: pytest.
     scene_dir = ycbv_dir / "test_sample" / "000048"
     gt = load_scene_gt(scene_dir / "scene_gt.json")[1]
     info = load_scene_gt_info(scene_dir / "scene_gt_info.json")[1]
-    K = load_scene_camera(scene_dir / "scene_camera.json")[1]["cam_K"]  # noqa: N806
+    K = Camera.from_bop(load_scene_camera(scene_dir / "scene_camera.json")[1], 640, 480).K  # noqa: N806
     root = tmp_path_factory.mktemp("ycbv_native")
     placed, rotations, translations = [], [], []
     for inst in gt:
@@ -207,6 +208,42 @@ def test_bad_meta_is_one_line_error_and_writes_nothing(
     err = capsys.readouterr().err
     assert code == 2 and "000001-meta.mat: pose 0 (class 1) has no rotation matrix" in err
     assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def _intrinsics_of_another_size(mat: dict) -> None:
+    mat["intrinsic_matrix"][:2] *= 3.0  # the principal point moves out of the 640x480 image
+
+
+def _intrinsics_not_finite(mat: dict) -> None:
+    mat["intrinsic_matrix"][0, 0] = np.nan
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            _intrinsics_of_another_size,
+            r"-meta\.mat intrinsic_matrix: the principal point \(.*\) lies outside the 640x480 image$",
+        ),
+        (_intrinsics_not_finite, r"000001-meta\.mat intrinsic_matrix: intrinsics need 9 finite values"),
+    ],
+)
+def test_bad_intrinsics_are_one_line_errors_naming_the_meta(
+    native_root: Path,
+    ycbv_models_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture,
+    change,  # noqa: ANN001
+    message: str,
+) -> None:
+    """The -meta.mat's K is checked as a Camera of the color image (datagen.format.camera: the one check of K)."""
+    root = _copy_root(native_root, tmp_path)
+    _edit_meta(root, change)
+    out = tmp_path / "out"
+    code = _cli_import(root, ycbv_models_dir, out)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and re.search(message, err), err
+    assert len(err.splitlines()) == 1 and not out.exists()
 
 
 def _t_in_millimetres(mat: dict) -> None:

@@ -18,7 +18,6 @@ import torch
 from datagen.format.atomic import open_atomic
 from datagen.format.objects import METRIC_POINTS, OBJECT_ARRAYS, ObjectSetMeta
 from yolopose.config import TrainConfig, config_from_json
-from yolopose.data.dataset import DataError
 from yolopose.model.detector import YOLOPose, build_model
 
 CHECKPOINT_FORMAT = "yolopose-checkpoint"
@@ -153,33 +152,3 @@ def load_trained_model(
             f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
         )
     return model.to(device).eval(), config, meta
-
-
-# What makes two object sets the same objects, compared to float32 storage precision (and 0.1 mm absolute).
-GEOMETRY_FIELDS = ("diameters", "bbox_min", "bbox_size", "keypoints_ibb")
-GEOMETRY_RTOL = 1e-4
-GEOMETRY_ATOL_M = 1e-4
-
-
-def check_object_set(data_objects: ObjectSetMeta, model_objects: ObjectSetMeta, where: str) -> None:
-    """Data and model must have the same objects: same ids (the class index is a position) and the same geometry.
-
-    Geometry counts too: the built-in stand-ins share ids with the real YCB-V models but not their sizes, and a model
-    scored on the other set would be measured against the wrong diameters and keypoints.
-    """
-    if not np.array_equal(data_objects.obj_ids, model_objects.obj_ids):
-        raise DataError(
-            f"{where} has objects {data_objects.obj_ids.tolist()} but the model was trained on "
-            f"{model_objects.obj_ids.tolist()}"
-        )
-    for name in GEOMETRY_FIELDS:
-        data_values, model_values = getattr(data_objects, name), getattr(model_objects, name)
-        differs = ~np.isclose(data_values, model_values, rtol=GEOMETRY_RTOL, atol=GEOMETRY_ATOL_M)
-        differs = differs.reshape(len(differs), -1).any(axis=1)
-        if differs.any():
-            k = int(np.argmax(differs))
-            raise DataError(
-                f"{where}: object {int(data_objects.obj_ids[k])} ({data_objects.names[k]}) has other {name} than "
-                f"the model's object set (e.g. diameter {float(data_objects.diameters[k]):.4f} m vs "
-                f"{float(model_objects.diameters[k]):.4f} m): not the objects the model was trained on"
-            )

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from datagen.format.cli import ConfigError, format_validation_error, load_yaml_mapping, one_line, yaml_problem
 from datagen.format.objects import POSECNN_SYMMETRIC_IDS
@@ -70,6 +70,9 @@ class ValConfig(StrictConfig):
 class LoaderConfig(StrictConfig):
     batch_size: int = Field(32, gt=0, description="global batch: split evenly over the processes")
     workers: int = Field(4, ge=0, description="DataLoader worker processes per training process")
+    cache_backbone_features: bool = Field(
+        False, description="a frozen backbone's features computed once per frame (yolopose.train.feature_cache)"
+    )
 
 
 class RunConfig(StrictConfig):
@@ -96,6 +99,19 @@ class TrainConfig(StrictConfig):
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     run: RunConfig = Field(default_factory=RunConfig)
+
+    @model_validator(mode="after")
+    def _cacheable(self) -> TrainConfig:
+        if self.loader.cache_backbone_features:
+            reasons = [
+                ("optim.backbone_lr is not 0 (the backbone trains)", self.optim.backbone_lr != 0),
+                ("data.augment.enabled (every draw is another image)", self.data.augment.enabled),
+                ("model.backbone_from_scratch (batch-norm statistics of each batch)", self.model.backbone_from_scratch),
+            ]
+            failing = [reason for reason, fails in reasons if fails]
+            if failing:
+                raise ValueError(f"loader.cache_backbone_features needs fixed features, but {'; '.join(failing)}")
+        return self
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -4,14 +4,15 @@ Overlays follow the paper's figures: ground truth (shards only) in green, predic
 as the contour (convex hull) of its model points projected with the pose, plus its 3D box: for a prediction the box
 edges run through the predicted 2D keypoints (IBB-32: the 4 collinear points of every edge; BB-8: the corners; FPS-8:
 points only, they lie on no edge), for the ground truth through the projected corners. The representation is the
-checkpoint's `model.keypoints`. The model sees the image resized to its input size; detections and
-drawings are in the pixels of the original image.
+checkpoint's `model.keypoints`. The model sees the image resized to its input size (as the loader resizes);
+detections and drawings are in the pixels of the original image. The model runs in the one inference loop
+(yolopose.evaluate.inference), which also gives each image's `time_s` (-1 for the first two, its warm-up).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
-import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,15 +23,16 @@ import torch
 
 from datagen.format.atomic import write_bytes_atomic
 from datagen.format.camera import Camera
-from datagen.format.codecs import decode_image, write_image
+from datagen.format.codecs import write_image
 from datagen.format.geometry import all_in_front, project_points
 from datagen.format.objects import KEYPOINT_LAYOUTS, KeypointRepresentation, ObjectSetMeta
-from datagen.format.shards import MANIFEST_NAME, DatasetReader, FrameLabels
-from yolopose.checkpoint import check_object_set, load_trained_model
+from datagen.format.shards import MANIFEST_NAME, FrameLabels
+from yolopose.checkpoint import load_trained_model
 from yolopose.data.augment import to_model_input
-from yolopose.data.dataset import image_tensor
+from yolopose.data.dataset import PoseDataset, check_object_set, image_tensor
 from yolopose.detections import ImageDetections
-from yolopose.model.detector import YOLOPose, postprocess
+from yolopose.evaluate.evaluator import evaluation_data_config
+from yolopose.evaluate.inference import infer, per_image
 from yolopose.runtime import select_device
 
 GT_COLOUR = (40, 200, 40)  # RGB
@@ -133,36 +135,29 @@ def detections_json(det: ImageDetections, meta: ObjectSetMeta, name: str, K: np.
     }
 
 
-@torch.no_grad()
-def predict_image(
-    model: YOLOPose, item: InputImage, input_hw: tuple[int, int], device: torch.device, score_threshold: float
-) -> ImageDetections:
-    """Preprocess as the loader does (K follows), run the model, and express the detections in the original image."""
+def model_batch(item: InputImage, input_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, list[dict]]:
+    """One image as the inference loop takes it: resized as the loader resizes (K follows), with a target of the
+    original image's camera and size, so that the detections come out in the original image's pixels."""
     resized, K_resized, _ = to_model_input(item.image, item.K, input_hw)
-    images = image_tensor(resized)[None].to(device)
-    K_input = torch.as_tensor(K_resized, dtype=torch.float32)[None].to(device)
-    start = time.perf_counter()
-    outputs = model(images, K_input)
-    elapsed = time.perf_counter() - start
-    # postprocess scales boxes and keypoints to the size given and redoes t with the camera given: the original's.
-    size = torch.tensor([item.image.shape[:2]], device=device)
-    K_orig = torch.as_tensor(item.K, dtype=torch.float32)[None].to(device)
-    return postprocess(outputs, K_orig, size, model.meta, score_threshold, [item.scene_id], [item.im_id], elapsed)[0]
+    target = {
+        "K": torch.as_tensor(item.K, dtype=torch.float32),
+        "image_size": torch.tensor(item.image.shape[:2]),
+        "scene_id": torch.tensor(item.scene_id),
+        "im_id": torch.tensor(item.im_id),
+    }
+    return image_tensor(resized)[None], torch.as_tensor(K_resized, dtype=torch.float32)[None], [target]
 
 
-def shard_inputs(reader: DatasetReader, max_frames: int | None) -> Iterator[InputImage]:
-    indices = np.arange(len(reader))
-    if max_frames is not None and max_frames < len(indices):
-        indices = indices[np.linspace(0, len(indices) - 1, max_frames).round().astype(int)]
-    for i in indices.tolist():
-        scene_id, im_id, K, labels = reader.labels(i)
-        image = decode_image(reader.image_bytes(i))
+def shard_inputs(dataset: PoseDataset) -> Iterator[InputImage]:
+    """The selected frames of a shard dataset as they are stored (PoseDataset.read), labels kept for the overlay."""
+    for frame in dataset.frames.tolist():
+        scene_id, im_id, K, labels, image = dataset.read(frame)
         yield InputImage(f"{scene_id:06d}_{im_id:06d}", image, K, scene_id, im_id, labels)
 
 
 def file_inputs(paths: list[Path], intrinsics: Sequence[float]) -> Iterator[InputImage]:
     """The image files with the camera of `--camera FX FY CX CY` at each image's own size."""
-    fx, fy, cx, cy = check_intrinsics(intrinsics)
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
     for im_id, path in enumerate(paths):
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
@@ -181,14 +176,6 @@ def image_files(path: Path) -> list[Path]:
     if unreadable:
         raise ValueError(f"{unreadable[0]} cannot be read as an image")
     return files
-
-
-def check_intrinsics(intrinsics: Sequence[float]) -> tuple[float, float, float, float]:
-    """`--camera FX FY CX CY` as floats, checked before anything is written (the size comes from each image)."""
-    fx, fy, cx, cy = (float(v) for v in intrinsics)
-    if fx <= 0 or fy <= 0:
-        raise ValueError(f"--camera focal lengths must be positive, got fx={fx}, fy={fy}")
-    return fx, fy, cx, cy
 
 
 def predict_path(
@@ -211,20 +198,25 @@ def predict_path(
     torch_device = select_device(device, 0)
     model, config, meta = load_trained_model(checkpoint, torch_device)
     if (input_path / MANIFEST_NAME).is_file():
-        reader = DatasetReader(input_path)
-        check_object_set(reader.objects, meta, str(input_path))
-        inputs = shard_inputs(reader, max_frames)
+        data = evaluation_data_config(config.data, input_path, max_frames)
+        dataset = PoseDataset(data.sources[0], data, config.model.keypoints)
+        check_object_set(dataset.objects, meta, str(input_path))
+        inputs = shard_inputs(dataset)
     else:
         files = image_files(input_path)
         if camera is None:
             raise ValueError("image files carry no intrinsics: pass --camera FX FY CX CY")
-        check_intrinsics(camera)
+        # The first image is read and its camera checked (Camera.validated) before out_dir exists.
         inputs = file_inputs(files, camera)
+        inputs = itertools.chain([next(inputs)], inputs)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # Two passes over the inputs, one for the model and one for the files: tee holds the item between them.
+    to_model, to_files = itertools.tee(inputs)
+    batches = (model_batch(item, tuple(config.data.input_size)) for item in to_model)
+    detections = per_image(infer(model, batches, torch_device, score_threshold=score_threshold))
     count = 0
-    for item in inputs:
-        det = predict_image(model, item, tuple(config.data.input_size), torch_device, score_threshold)
+    for item, (_, det) in zip(to_files, detections, strict=True):
         record = detections_json(det, meta, item.name, item.K)
         write_bytes_atomic(out_dir / f"{item.name}.json", (json.dumps(record, indent=1) + "\n").encode())
         overlay = draw_overlay(item.image, item.K, meta, det, item.labels, config.model.keypoints)

@@ -3,21 +3,24 @@
 - `datagen.bop.io`: the BOP layout (every path template once: `ScenePaths`, `DatasetPaths`) and the JSON files
   (scene_gt, scene_gt_info, scene_camera, camera.json, models_info.json), in the spirit of bop_toolkit's inout.py.
 - `datagen.bop.selection`: split names, YCB-V keyframe lists, BOP test targets.
-- `datagen.bop.importer`: `ImportConfig` (the one spelling of the import options), `import_bop` (BOP -> shards) and
-  `check_instance_labels` (the label rules of `datagen verify`, applied before writing; other importers reuse it).
+- `datagen.bop.import_pipeline`: what every importer (this one and datagen.ycbv) shares: header checks,
+  `check_instance_labels` (the label rules of `datagen verify`, applied before writing), `write_import_shards` and
+  `map_in_workers` (the one process pool), `ImportSummary`.
+- `datagen.bop.importer`: `ImportConfig` (the one spelling of the import options) and `import_bop` (BOP -> shards).
 - `datagen.bop.exporter`: `export_bop` (shards -> a BOP split).
 
+Camera intrinsics are read and written through `datagen.format.camera.Camera` (its BOP forms), which checks them.
 Millimetres exist only in this package: everything it returns to the rest of the project is in metres
 (docs/architecture.md). docs/bop.md describes the mapping.
 """
 
 from datagen.bop.exporter import EXPORT_DEPTH_SCALE, ExportSummary, export_bop
-from datagen.bop.importer import ImportConfig, ImportSummary, import_bop
+from datagen.bop.import_pipeline import ImportSummary
+from datagen.bop.importer import ImportConfig, import_bop
 from datagen.bop.io import (
     BopFormatError,
     DatasetPaths,
     ScenePaths,
-    camera_info,
     load_camera,
     load_json,
     load_scene_camera,
@@ -40,7 +43,6 @@ __all__ = [
     "ImportConfig",
     "ImportSummary",
     "ScenePaths",
-    "camera_info",
     "check_split",
     "export_bop",
     "import_bop",

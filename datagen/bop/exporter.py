@@ -18,7 +18,6 @@ from datagen.bop.io import (
     DatasetPaths,
     ScenePaths,
     boxes_to_bop,
-    camera_info,
     load_json,
     models_info_json,
     models_info_path,
@@ -29,6 +28,7 @@ from datagen.bop.io import (
     save_scene_gt_info,
 )
 from datagen.bop.selection import check_split
+from datagen.format.camera import Camera
 from datagen.format.codecs import DEPTH_UNITS_PER_METRE, encode_depth, image_encoding_of, write_image
 from datagen.format.shards import DatasetReader, Frame
 
@@ -113,8 +113,7 @@ def _resolve_optional(name: str, wanted: bool | None, present: bool, shards_dir:
 
 def _write_dataset_files(reader: DatasetReader, first: Frame, paths: DatasetPaths) -> None:
     """`<root>/camera.json` and `<root>/models/models_info.json`, after checking any existing ones match."""
-    height, width = first.image.shape[:2]
-    camera = camera_info(first.K, width, height, EXPORT_DEPTH_SCALE)
+    camera = _frame_camera(reader, 0, first.K).to_bop_camera_json(EXPORT_DEPTH_SCALE)
     models_info = models_info_json(reader.objects.models_info)
     models_info_file = models_info_path(paths.models_dir())
     # Several splits may share a root (train_synt and test), but not with another camera or object set.
@@ -173,11 +172,17 @@ def _export_scene(
             }
             for k in range(len(labels))
         ]
-        cameras[im_id] = {"cam_K": K, "depth_scale": EXPORT_DEPTH_SCALE}
+        cameras[im_id] = _frame_camera(reader, i, K)
         bar.update(1)
     save_scene_gt(scene.scene_gt, scene_gt)
     save_scene_gt_info(scene.scene_gt_info, gt_info)
-    save_scene_camera(scene.scene_camera, cameras)
+    save_scene_camera(scene.scene_camera, cameras, EXPORT_DEPTH_SCALE)
+
+
+def _frame_camera(reader: DatasetReader, i: int, K: np.ndarray) -> Camera:  # noqa: N803
+    """The camera of frame i (its K, stored or read already, with its image size)."""
+    height, width = (int(v) for v in reader.image_sizes[i])
+    return Camera.from_K(K, width, height, f"{reader.root}: frame {i} K")
 
 
 def _image_suffix(data: bytes) -> str:

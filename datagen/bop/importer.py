@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
-import hashlib
-import multiprocessing
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
-from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
-from tqdm import tqdm
 
+from datagen.bop.import_pipeline import (
+    ImportSummary,
+    check_inside,
+    check_instance_labels,
+    decode,
+    image_size,
+    read_bytes,
+    selection_digest,
+    write_import_shards,
+)
 from datagen.bop.io import (
     MODELS_DIRS,
     BopFormatError,
@@ -29,18 +33,11 @@ from datagen.bop.io import (
     scene_folders,
 )
 from datagen.bop.selection import check_split, listed_frames
-from datagen.format.codecs import PNG_END, decode_image, decode_single_channel, image_encoding_of
+from datagen.format.camera import Camera
+from datagen.format.codecs import decode_image, decode_single_channel
 from datagen.format.geometry import project_points
-from datagen.format.label_rules import first_failure, geometry_rules, value_rules
 from datagen.format.objects import ObjectSetMeta, read_models_info
-from datagen.format.shards import (
-    Frame,
-    FrameLabels,
-    ShardRecord,
-    ShardWriter,
-    completed_shards,
-    init_dataset,
-)
+from datagen.format.shards import Frame, FrameLabels
 from datagen.objects import load_bop_models
 
 
@@ -103,39 +100,13 @@ class ImportConfig(BaseModel):
 
 
 @dataclass(frozen=True)
-class ImportSummary:
-    """What import_bop did: counts over the whole selection (also the part an earlier run already imported)."""
-
-    out_dir: Path
-    source: str
-    scenes: int
-    frames: int
-    instances: int
-    invisible_instances: int  # visib_fract == 0: kept (see docs/bop.md)
-    dropped_instances: int  # objects outside a restricted obj_ids
-    shards: int
-    shards_written: int
-    shards_skipped: int  # already in the manifest (resume)
-    obj_ids_restricted: bool = False  # whether obj_ids selected objects (only then can instances be dropped)
-
-    def format(self) -> str:
-        dropped = f"; {self.dropped_instances} of objects outside --obj-ids dropped" if self.obj_ids_restricted else ""
-        return (
-            f"{self.out_dir}: {self.frames} frames from {self.scenes} scenes of {self.source}, "
-            f"{self.instances} instances ({self.invisible_instances} with visib_fract 0, kept{dropped}); "
-            f"{self.shards} shards ({self.shards_written} written, {self.shards_skipped} already complete)"
-        )
-
-
-@dataclass(frozen=True)
 class _FrameSource:
     """One BOP image and its kept instances, validated and in shard units (metres), ready for a worker."""
 
     scene_id: int
     im_id: int
     rgb: Path
-    size: tuple[int, int]  # height, width
-    K: np.ndarray
+    camera: Camera  # cam_K with the rgb file's size
     depth: Path | None
     depth_scale: float | None
     masks: tuple[Path, ...] | None  # mask_visib file of each kept instance
@@ -150,6 +121,11 @@ class _FrameSource:
     dropped: int  # instances of objects outside a restricted obj_ids
     where: tuple[str, ...]  # each kept instance named for errors: "<scene dir>: image 1 instance 2"
 
+    @property
+    def size(self) -> tuple[int, int]:
+        """(height, width) of the rgb file."""
+        return self.camera.height, self.camera.width
+
     def label_fields(self) -> dict[str, np.ndarray]:
         """The instance labels known before decoding (shard units), by FrameLabels name."""
         names = ("R", "t", "bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "visib_fract")
@@ -162,7 +138,7 @@ class _Checks:
 
     config: ImportConfig  # with models_dir filled in
     all_ids: set[int]  # every object id of models_info.json
-    camera_size: tuple[int, int] | None  # (height, width) from the root's camera.json, if it has one
+    camera: Camera | None  # the root's camera.json, if it has one
 
     @property
     def camera_json(self) -> Path:
@@ -174,7 +150,8 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
 
     Shard s holds frames s*k .. s*k+k-1 of the sorted (scene_id, im_id) selection (k = frames_per_shard), so a rerun
     gives the same shards and skips those already in the manifest. Every selected scene, list file, image header,
-    depth and mask file is checked before anything is written: bad input raises BopFormatError and leaves no files.
+    depth and mask file is checked before anything is written: bad input raises BopFormatError (CameraError for
+    intrinsics, from datagen.format.camera's one check of them) and leaves no files.
     `workers` and `progress` do not change the dataset, so they are not part of the config.
     """
     if workers < 1:
@@ -187,16 +164,24 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
         raise BopFormatError(
             f"obj_ids {unknown} are not in {models_info_path(config.models_dir)} (it has {sorted(all_ids)})"
         )
-    frames = _collect_frames(_Checks(config, all_ids, _camera_size(config.dataset_root)))
+    frames = _collect_frames(_Checks(config, all_ids, _dataset_camera(config.dataset_root)))
     meta = load_bop_models(config.models_dir, config.obj_ids).meta()
     for frame in frames:
         classes = meta.class_index(frame.obj_id)
-        K = np.broadcast_to(frame.K, (len(classes), 3, 3))
+        K = np.broadcast_to(frame.camera.K, (len(classes), 3, 3))
         check_instance_labels(frame.where, frame.label_fields(), K=K, object_keypoints=meta.keypoints_ibb[classes])
     source = f"bop:{config.dataset_root.absolute().name}/{config.split}"
-    stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
+    stored = {**config.model_dump(mode="json"), "selection_sha256": selection_digest(frames)}
     shards, written = write_import_shards(
-        Path(out_dir), frames, meta, source, stored, config.frames_per_shard, workers=workers, progress=progress
+        Path(out_dir),
+        frames,
+        meta,
+        source,
+        stored,
+        config.frames_per_shard,
+        _read_frame,
+        workers=workers,
+        progress=progress,
     )
     return ImportSummary(
         out_dir=Path(out_dir),
@@ -211,79 +196,6 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
         shards_skipped=shards - written,
         obj_ids_restricted=config.obj_ids is not None,
     )
-
-
-def write_import_shards(
-    out_dir: Path,
-    frames: list[Any],
-    meta: ObjectSetMeta,
-    source: str,
-    stored: dict,
-    frames_per_shard: int,
-    *,
-    workers: int,
-    progress: bool,
-    read_frame: Callable[[Any, ObjectSetMeta], Frame] | None = None,
-) -> tuple[int, int]:
-    """Write the checked frames as shards of `frames_per_shard` (resuming: shards in the manifest are skipped), one
-    worker process per shard; returns (shards, shards written now). `read_frame` as in _write_import_shard."""
-    k = frames_per_shard
-    chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
-    init_dataset(out_dir, stored)
-    done = completed_shards(out_dir)
-    todo = [s for s in range(len(chunks)) if s not in done]
-    tasks = [(out_dir, s, chunks[s], meta, source, stored, read_frame) for s in todo]
-    bar = tqdm(
-        total=len(frames),
-        initial=len(frames) - sum(len(chunks[s]) for s in todo),
-        unit="frame",
-        desc=f"import {source}",
-        disable=not progress,
-    )
-    with bar:
-        _run_import_tasks(tasks, workers, bar)
-    return len(chunks), len(todo)
-
-
-def check_instance_labels(
-    where: Sequence[str],
-    labels: Mapping[str, np.ndarray],
-    *,
-    K: np.ndarray | None = None,
-    object_keypoints: np.ndarray | None = None,
-) -> None:
-    """Raise BopFormatError for the first instance that breaks a shard label rule (the rules `datagen verify`
-    applies, datagen.format.label_rules): one line, `where[k]` (the instance's name) and the rule.
-
-    `labels`: FrameLabels fields in shard units (t in metres), any subset. With K (n, 3, 3) and object_keypoints
-    (n, 32, 3), also the geometry rule: the projected 3D box must cover bbox_obj (it does on every real instance).
-    """
-    if not len(where):
-        return
-    rules = value_rules(labels)
-    failure = first_failure(rules)
-    if failure is None and K is not None and object_keypoints is not None:
-        rules = geometry_rules(object_keypoints, labels["R"], labels["t"], K, labels["bbox_obj"])
-        failure = first_failure(rules)
-        if failure is not None:
-            k = failure[0]
-            in_mm = geometry_rules(
-                object_keypoints[k : k + 1],
-                labels["R"][k : k + 1],
-                labels["t"][k : k + 1] * 1000.0,
-                K[k : k + 1],
-                labels["bbox_obj"][k : k + 1],
-            )
-            if first_failure(in_mm) is None:
-                raise BopFormatError(f"{where[k]}: {failure[1]}; t looks like metres, BOP uses mm")
-    if failure is not None:
-        raise BopFormatError(f"{where[failure[0]]}: {failure[1]}")
-
-
-def _selection_digest(frames: list[_FrameSource]) -> str:
-    # The frame list decides the shard boundaries: a resume with another list (e.g. an edited keyframe file) must fail.
-    text = ";".join(f"{f.scene_id}/{f.im_id}" for f in frames)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _collect_frames(checks: _Checks) -> list[_FrameSource]:
@@ -311,18 +223,15 @@ def _collect_frames(checks: _Checks) -> list[_FrameSource]:
     return frames
 
 
-def _camera_size(dataset_root: Path) -> tuple[int, int] | None:
-    """(height, width) from the dataset's camera.json, if it has one (YCB-V ships camera_uw.json / camera_cmu.json)."""
+def _dataset_camera(dataset_root: Path) -> Camera | None:
+    """The dataset's camera.json, if it has one (YCB-V ships camera_uw.json / camera_cmu.json instead)."""
     path = DatasetPaths(dataset_root).camera
-    if not path.is_file():
-        return None
-    camera = load_camera(path)
-    return int(camera["height"]), int(camera["width"])
+    return load_camera(path) if path.is_file() else None
 
 
 def _scene_frames(checks: _Checks, scene: ScenePaths, scene_id: int, wanted: list[int] | None) -> list[_FrameSource]:
     gt_path, info_path, cam_path = (
-        _check_inside(path, scene.dir) for path in (scene.scene_gt, scene.scene_gt_info, scene.scene_camera)
+        check_inside(path, scene.dir) for path in (scene.scene_gt, scene.scene_gt_info, scene.scene_camera)
     )
     scene_gt, gt_info, cameras = load_scene_gt(gt_path), load_scene_gt_info(info_path), load_scene_camera(cam_path)
     if not scene_gt:
@@ -360,26 +269,21 @@ def _frame_source(
     kept: list[int],
 ) -> _FrameSource:
     """Check the files of one image (headers only) and gather its kept instances; annotations = (gt, info, camera)."""
-    gt, info, camera = annotations
+    gt, info, camera_entry = annotations
     scene_dir = scene.dir
     rgb = scene.find_rgb(im_id)
     if rgb is None:
         raise BopFormatError(f"{scene.rgb(im_id)} (or .jpg) is missing (image {im_id} of {scene.scene_gt.name})")
-    size = _image_size(rgb, scene_dir)
-    camera_size = checks.camera_size
-    if camera_size is not None and size != camera_size:
+    size = image_size(rgb, scene_dir)
+    dataset_camera = checks.camera
+    if dataset_camera is not None and size != (dataset_camera.height, dataset_camera.width):
         raise BopFormatError(
-            f"{rgb} is {size[1]}x{size[0]} but {checks.camera_json} says {camera_size[1]}x{camera_size[0]}"
+            f"{rgb} is {size[1]}x{size[0]} but {checks.camera_json} says {dataset_camera.width}x{dataset_camera.height}"
         )
-    K = camera["cam_K"]
-    if not (0.0 < K[0, 2] < size[1] and 0.0 < K[1, 2] < size[0]):
-        raise BopFormatError(
-            f"{scene.scene_camera}: image {im_id} has its principal point "
-            f"({K[0, 2]}, {K[1, 2]}) outside the {size[1]}x{size[0]} image {_in_scene(rgb, scene_dir)}"
-        )
+    camera = Camera.from_bop(camera_entry, size[1], size[0], f"{scene.scene_camera}: image {im_id}")
     depth = None
     if checks.config.with_depth:
-        if camera["depth_scale"] is None:
+        if camera_entry["depth_scale"] is None:
             raise BopFormatError(f"{scene.scene_camera}: image {im_id} has no depth_scale (needed for depth)")
         depth = scene.depth(im_id)
         _check_same_size(depth, size, rgb, scene_dir)
@@ -390,15 +294,14 @@ def _frame_source(
         for mask in masks:
             if not mask.is_file():
                 raise BopFormatError(f"{mask} is missing (instance of image {im_id} in {scene.scene_gt.name})")
-            _check_inside(mask, scene_dir)
+            check_inside(mask, scene_dir)
     source = _FrameSource(
         scene_id=scene_id,
         im_id=im_id,
         rgb=rgb,
-        size=size,
-        K=K,
+        camera=camera,
         depth=depth,
-        depth_scale=camera["depth_scale"],
+        depth_scale=camera_entry["depth_scale"],
         masks=masks,
         obj_id=np.array([gt[k]["obj_id"] for k in kept], np.int32),
         R=np.array([gt[k]["cam_R_m2c"] for k in kept], np.float32).reshape(-1, 3, 3),
@@ -415,106 +318,28 @@ def _frame_source(
     return source
 
 
-def _check_inside(path: Path, scene_dir: Path) -> Path:
-    """A scene folder may itself be a symlink (e.g. onto shared storage), but its files must not lead out of it."""
-    if path.is_symlink() and not path.resolve().is_relative_to(scene_dir.resolve()):
-        raise BopFormatError(f"{path} is a symlink to {path.resolve()}, outside its scene folder")
-    return path
-
-
 def _in_scene(path: Path, scene_dir: Path) -> str:
     """A file of a scene named within it (rgb/000001.png), for messages that already name the scene's folder."""
     return str(path.relative_to(scene_dir)) if path.is_relative_to(scene_dir) else str(path)
 
 
-def _image_size(path: Path, scene_dir: Path) -> tuple[int, int]:
-    """(height, width) from the file header only; a PNG cut short (no IEND chunk at the end) is an error too."""
-    if not path.is_file():
-        raise BopFormatError(f"{path} is missing")
-    _check_inside(path, scene_dir)
-    try:
-        with Image.open(path) as image:
-            size, is_png = (image.height, image.width), image.format == "PNG"
-        with path.open("rb") as file:
-            file.seek(max(path.stat().st_size - len(PNG_END), 0))
-            ending = file.read()
-    except (OSError, ValueError) as err:
-        raise BopFormatError(f"{path} is not a readable image: {err}") from None
-    if is_png and ending != PNG_END:
-        raise BopFormatError(f"{path} is a truncated PNG (no IEND chunk at the end)")
-    return size
-
-
 def _check_same_size(path: Path, size: tuple[int, int], rgb: Path, scene_dir: Path) -> None:
-    other = _image_size(path, scene_dir)
+    other = image_size(path, scene_dir)
     if other != size:
         raise BopFormatError(f"{path} is {other[1]}x{other[0]} but {_in_scene(rgb, scene_dir)} is {size[1]}x{size[0]}")
 
 
-def _run_import_tasks(tasks: list[tuple], workers: int, bar: tqdm) -> None:
-    if workers == 1 or len(tasks) <= 1:
-        for task in tasks:
-            _write_import_shard(*task)
-            bar.update(len(task[2]))
-        return
-    # 'spawn': the parent may hold threads (torch, BLAS) that a forked child would inherit in a locked state.
-    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=multiprocessing.get_context("spawn")) as pool:
-        pending = {pool.submit(_write_import_shard, *task): len(task[2]) for task in tasks}
-        while pending:
-            finished, _ = wait(pending, return_when=FIRST_EXCEPTION)
-            for future in finished:
-                if future.exception() is not None:
-                    # Shards already running finish and stay valid (a rerun skips them); queued ones are dropped.
-                    pool.shutdown(cancel_futures=True)
-                    raise future.exception()
-                bar.update(pending.pop(future))
-
-
-def _write_import_shard(
-    out_dir: Path,
-    shard_index: int,
-    frames: list[Any],
-    meta: ObjectSetMeta,
-    source: str,
-    config: dict,
-    read_frame: Callable[[Any, ObjectSetMeta], Frame] | None = None,
-) -> ShardRecord:
-    """Read and label the frames of one shard and commit it; the writer removes its temp file on any error.
-
-    `read_frame` turns one frame source into a Frame (default: a BOP frame, its JPEG bytes passed through;
-    datagen.ycbv passes its native reader).
-    """
-    with ShardWriter(
-        out_dir,
-        shard_index,
-        objects=meta,
-        source=source,
-        seed=-1,
-        config=config,
-        image_encoding=config["image_encoding"],
-        jpeg_quality=config["jpeg_quality"],
-        jpeg_subsampling=config["jpeg_subsampling"],
-    ) as writer:
-        for frame in frames:
-            if read_frame is not None:
-                writer.add(read_frame(frame, meta))
-                continue
-            data = _read_bytes(frame.rgb)
-            # A JPEG source into JPEG shards is stored byte for byte: re-encoding would only lose quality.
-            passthrough = data if config["image_encoding"] == "jpeg" == image_encoding_of(data) else None
-            writer.add(_read_frame(frame, meta, data), image_bytes=passthrough)
-        return writer.commit()
-
-
-def _read_frame(src: _FrameSource, meta: ObjectSetMeta, rgb_bytes: bytes) -> Frame:
-    """Decode one validated BOP frame (its rgb file's bytes given) and label it: IBB-32 keypoints are projected from
-    the pose and the 3D box."""
-    image = _decode(src.rgb, decode_image, rgb_bytes)
+def _read_frame(src: _FrameSource, meta: ObjectSetMeta) -> tuple[Frame, bytes]:
+    """Decode one validated BOP frame and label it (IBB-32 keypoints projected from the pose and the 3D box); the
+    Frame and its rgb file's bytes."""
+    rgb_bytes = read_bytes(src.rgb)
+    image = decode(src.rgb, decode_image, rgb_bytes)
     if image.shape[:2] != src.size:
         raise BopFormatError(f"{src.rgb} decodes to {image.shape[1]}x{image.shape[0]}, its header says otherwise")
+    K = src.camera.K  # noqa: N806
     classes = meta.class_index(src.obj_id)
     keypoints = np.array(
-        [project_points(meta.keypoints_ibb[c], R, t, src.K) for c, R, t in zip(classes, src.R, src.t, strict=True)],
+        [project_points(meta.keypoints_ibb[c], R, t, K) for c, R, t in zip(classes, src.R, src.t, strict=True)],
         np.float32,
     ).reshape(-1, meta.keypoints_ibb.shape[1], 2)
     labels = FrameLabels(
@@ -530,33 +355,18 @@ def _read_frame(src: _FrameSource, meta: ObjectSetMeta, rgb_bytes: bytes) -> Fra
     )
     depth = None
     if src.depth is not None:
-        raw = _decode(src.depth, decode_single_channel)
+        raw = decode(src.depth, decode_single_channel)
         depth = (raw.astype(np.float64) * (src.depth_scale / 1000.0)).astype(np.float32)
     mask = None
     if src.masks is not None:
         mask = np.zeros(src.size, np.uint16)
         # BOP's visible masks do not overlap; if a dataset's do, the later instance wins the pixel.
         for k, path in enumerate(src.masks):
-            instance = _decode(path, decode_single_channel)
+            instance = decode(path, decode_single_channel)
             if instance.shape != src.size:
                 raise BopFormatError(
                     f"{path} is {instance.shape[1]}x{instance.shape[0]}, its image {src.rgb.name} is not"
                 )
             mask[instance > 0] = k + 1
-    return Frame(
-        image=image, K=src.K, scene_id=src.scene_id, im_id=src.im_id, labels=labels, depth=depth, mask_visib=mask
-    )
-
-
-def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except OSError as err:
-        raise BopFormatError(f"{path} cannot be read: {err.strerror}") from None
-
-
-def _decode(path: Path, decoder: Any, data: bytes | None = None) -> np.ndarray:
-    try:
-        return decoder(_read_bytes(path) if data is None else data)
-    except ValueError as err:  # CodecError
-        raise BopFormatError(f"{path} cannot be decoded: {err}") from None
+    frame = Frame(image=image, K=K, scene_id=src.scene_id, im_id=src.im_id, labels=labels, depth=depth, mask_visib=mask)
+    return frame, rgb_bytes

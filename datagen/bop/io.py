@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from datagen.format.atomic import write_text_atomic
+from datagen.format.camera import Camera
 from datagen.format.label_rules import NO_BOX
 
 RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -296,12 +297,14 @@ def boxes_to_bop(boxes: np.ndarray) -> np.ndarray:
 
 
 def load_scene_camera(path: Path) -> dict[int, dict]:
-    """scene_camera.json -> {im_id: {'cam_K': (3, 3), 'depth_scale': float | None}} (cam_R_w2c etc. are not used)."""
+    """scene_camera.json -> {im_id: {'cam_K': as stored, 'depth_scale': float | None}} (cam_R_w2c etc. are not used).
+
+    cam_K stays as stored: it describes a camera only with its image's size, where Camera.from_bop checks it.
+    """
     cameras = _image_keyed(load_json(path), path)
     for im_id, cam in cameras.items():
-        if not isinstance(cam, dict) or "cam_K" not in cam:
-            raise BopFormatError(f"{path}: image {im_id} needs cam_K")
-        cam["cam_K"] = _array(cam["cam_K"], 9, path, f"image {im_id} cam_K").reshape(3, 3)
+        if not isinstance(cam, dict):
+            raise BopFormatError(f"{path}: image {im_id} must map to a camera entry (cam_K, depth_scale)")
         if "depth_scale" in cam:
             cam["depth_scale"] = _scalar(cam["depth_scale"], float, path, f"image {im_id} depth_scale")
         else:
@@ -309,46 +312,22 @@ def load_scene_camera(path: Path) -> dict[int, dict]:
     return cameras
 
 
-def save_scene_camera(path: Path, cameras: dict[int, dict]) -> None:
-    """Write scene_camera.json from the load_scene_camera form (cam_K row-major, depth_scale)."""
+def save_scene_camera(path: Path, cameras: dict[int, Camera], depth_scale: float) -> None:
+    """Write scene_camera.json: each image's Camera.to_bop entry (cam_K row-major) and the depth_scale of all."""
     content = {
-        str(im_id): {
-            "cam_K": np.asarray(cam["cam_K"], np.float64).reshape(-1).tolist(),
-            "depth_scale": float(cam["depth_scale"]),
-        }
-        for im_id, cam in sorted(cameras.items())
+        str(im_id): {**camera.to_bop(), "depth_scale": float(depth_scale)} for im_id, camera in sorted(cameras.items())
     }
     save_json(path, content)
 
 
-def load_camera(path: Path) -> dict:
-    """camera.json (dataset level): {'cx', 'cy', 'fx', 'fy', 'width', 'height', 'depth_scale'}."""
-    camera = load_json(path)
-    keys = ("cx", "cy", "fx", "fy", "width", "height")
-    if not isinstance(camera, dict) or any(k not in camera for k in keys):
-        raise BopFormatError(f"{path} needs the keys {list(keys)}")
-    for key in keys:
-        camera[key] = _scalar(camera[key], int if key in ("width", "height") else float, path, key)
-    return camera
+def load_camera(path: Path) -> Camera:
+    """The camera of a dataset-level camera.json (cx, cy, fx, fy, width, height; its depth_scale is not used)."""
+    return Camera.from_bop_camera_json(load_json(path), str(path))
 
 
-def camera_info(K: np.ndarray, width: int, height: int, depth_scale: float) -> dict:
-    """The camera.json content (dataset level) for one intrinsic matrix and image size."""
-    K = np.asarray(K, np.float64)
-    return {
-        "cx": float(K[0, 2]),
-        "cy": float(K[1, 2]),
-        "depth_scale": float(depth_scale),
-        "fx": float(K[0, 0]),
-        "fy": float(K[1, 1]),
-        "height": int(height),
-        "width": int(width),
-    }
-
-
-def save_camera(path: Path, camera: dict) -> None:
-    """Write camera.json (the camera_info form)."""
-    write_text_atomic(Path(path), json.dumps(camera, indent=2, sort_keys=True) + "\n")
+def save_camera(path: Path, content: dict) -> None:
+    """Write camera.json (Camera.to_bop_camera_json's content)."""
+    write_text_atomic(Path(path), json.dumps(content, indent=2, sort_keys=True) + "\n")
 
 
 def models_info_json(models_info: dict) -> dict:

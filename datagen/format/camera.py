@@ -4,6 +4,11 @@
 predict --camera` builds for plain images. Pixel conventions are OpenCV's (docs/shard-format.md; integer
 coordinates are pixel centres); K has no skew. Per-frame intrinsics inside shards and batches stay plain (3, 3)
 arrays (`Frame.K`).
+
+This is the one sanity check of intrinsics: every K read from a file (BOP's camera files, YCB-Video's `-meta.mat`, a
+shard that `datagen verify` checks) becomes a Camera of its image, so a K with non-finite values, skew, a focal
+length that is not positive or a principal point outside the image (K in other units, or of another image size) is
+refused by the same rules, with one line naming where it came from.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from datagen.format.geometry import project_points
 
@@ -35,6 +40,15 @@ class Camera(BaseModel):
     cx: float = 312.9869
     cy: float = 241.3109
 
+    @model_validator(mode="after")
+    def _principal_point_inside(self) -> Camera:
+        # Real cameras have theirs near the image centre: one outside is a K of another image size or in other units.
+        if not (0.0 < self.cx < self.width and 0.0 < self.cy < self.height):
+            raise ValueError(
+                f"the principal point ({self.cx}, {self.cy}) lies outside the {self.width}x{self.height} image"
+            )
+        return self
+
     @property
     def K(self) -> np.ndarray:  # noqa: N802 (the standard name)
         """The (3, 3) float64 intrinsic matrix."""
@@ -43,9 +57,12 @@ class Camera(BaseModel):
     @classmethod
     def from_K(cls, K: np.ndarray | Sequence[float], width: int, height: int, where: str = "K") -> Camera:  # noqa: N802, N803
         """The camera of a (3, 3) intrinsic matrix (or its 9 values, row-major) and an image size."""
-        matrix = np.asarray(K, np.float64)
+        try:
+            matrix = np.asarray(K, np.float64)
+        except (TypeError, ValueError):  # ragged lists, strings: as unusable as a wrong count
+            matrix = np.zeros(0)
         if matrix.size != 9 or not np.all(np.isfinite(matrix)):
-            raise CameraError(f"{where}: intrinsics need 9 finite values, got {matrix.reshape(-1).tolist()}")
+            raise CameraError(f"{where}: intrinsics need 9 finite values, got {np.asarray(K, object).tolist()}")
         matrix = matrix.reshape(3, 3)
         if matrix[0, 1] != 0.0 or np.any(matrix[1:, 0] != 0.0) or matrix[2, 1] != 0.0 or matrix[2, 2] != 1.0:
             raise CameraError(f"{where}: {matrix.tolist()} is not a pinhole K [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
@@ -59,7 +76,9 @@ class Camera(BaseModel):
             return cls.model_validate(dict(values))
         except ValidationError as err:
             first = err.errors(include_url=False)[0]
-            field = ".".join(str(part) for part in first["loc"]) or "camera"
+            if not first["loc"]:  # a rule over several fields (the principal point): its message names the values
+                raise CameraError(f"{where}: {first['ctx']['error']}") from None
+            field = ".".join(str(part) for part in first["loc"])
             raise CameraError(f"{where}: {field}: {first['msg']} (got {first.get('input')!r})") from None
 
     def scaled(self, width: int, height: int) -> Camera:
@@ -84,7 +103,7 @@ class Camera(BaseModel):
         """The camera of one image's scene_camera.json entry (`cam_K`, row-major; BOP gives no size there)."""
         if not isinstance(entry, Mapping) or "cam_K" not in entry:
             raise CameraError(f"{where}: a camera entry needs cam_K")
-        return cls.from_K(np.asarray(entry["cam_K"], np.float64), width, height, f"{where} cam_K")
+        return cls.from_K(entry["cam_K"], width, height, f"{where} cam_K")
 
     def to_bop(self) -> dict[str, list[float]]:
         """The scene_camera.json entry of an image: {'cam_K': 9 values, row-major} (callers add depth_scale)."""

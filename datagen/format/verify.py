@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
+from datagen.format.camera import Camera, CameraError
 from datagen.format.codecs import IMAGE_ENCODINGS, CodecError, decode_image, decode_png16
 from datagen.format.label_rules import geometry_rules, value_rules
 from datagen.format.objects import ObjectSetMeta
@@ -183,13 +184,18 @@ def _rule_problem(rule: str, ok: np.ndarray, frame_of_instance: np.ndarray) -> s
 
 def _check_frame_values(shard: h5py.File) -> list[str]:
     problems = []
-    K = shard["K"][()]
-    bad_K = ~(np.isfinite(K).all(axis=(1, 2)) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0))
-    if np.any(bad_K):
-        problems.append(f"K is not a camera matrix (finite, fx, fy > 0) in {int(bad_K.sum())} frames")
     sizes = shard["image_size"][()]
     if np.any(sizes <= 0):
         problems.append(f"image_size is not positive in {int(np.any(sizes <= 0, axis=1).sum())} frames")
+    # Each K must be a camera of its frame's image by the rules every importer applies (datagen.format.camera).
+    bad_K = []
+    for i, (K, (height, width)) in enumerate(zip(shard["K"][()], sizes.tolist(), strict=True)):
+        try:
+            Camera.from_K(K, width, height, f"frame {i} K")
+        except CameraError as err:
+            bad_K.append(str(err))
+    if bad_K:
+        problems.append(f"K is not a camera of its image in {len(bad_K)} frames (first: {bad_K[0]})")
     return problems
 
 

@@ -22,6 +22,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from datagen.format.geometry import transform_points
+
 SURFACE_SAMPLES = 30_000  # points of the BOP mesh surface (plus its vertices) that ICP matches against
 START_ITERATIONS = 8  # ICP steps per starting rotation before the best start is refined to convergence
 MAX_ITERATIONS = 200
@@ -47,7 +49,7 @@ class NativeFrame:
 
     def points_to_bop(self, points: np.ndarray) -> np.ndarray:
         """Native-frame points (P, 3) in metres -> the BOP model frame (metres)."""
-        return np.asarray(points, np.float64) @ self.R.T + self.t
+        return transform_points(points, self.R, self.t)
 
     def pose_to_bop(self, R_native: np.ndarray, t_native: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
         """A native object-to-camera pose (R, t metres) -> the pose of the BOP model: x_cam = R p_bop + t."""
@@ -120,12 +122,12 @@ def _icp(
     """Up to `steps` point-to-point ICP steps from (R, t); returns R, t and the final nearest distances."""
     previous = np.inf
     for _ in range(steps):
-        dist, nearest = tree.query(points @ R.T + t)
+        dist, nearest = tree.query(transform_points(points, R, t))
         if previous - dist.mean() < CONVERGED_M:
             break
         previous = dist.mean()
         R, t = _kabsch(points, surface[nearest])  # noqa: N806
-    dist, _ = tree.query(points @ R.T + t)
+    dist, _ = tree.query(transform_points(points, R, t))
     return R, t, dist
 
 

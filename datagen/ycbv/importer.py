@@ -1,25 +1,24 @@
 """Import: native YCB-Video frames (PoseCNN's layout, datagen.ycbv.native) -> shards, poses in the BOP model frames.
 
 The shard contract is the BOP import's (docs/bop.md): same fields and units, same checks before anything is written,
-resume by manifest, one worker process per shard (datagen.bop.importer's machinery). What differs is where the labels
-come from: poses from `-meta.mat`, mapped from each object's native frame into its BOP frame with the transform
-derived from `points.xyz` and the BOP mesh (datagen.ycbv.frames); the visible mask from `-label.png`; px_count_all
-from the BOP model's silhouette rendered at the pose (datagen.render), united with the labelled pixels so that
-visib_fract = px_count_visib / px_count_all stays within [0, 1]; bbox_obj and keypoints projected from the model.
+resume by manifest, one worker process per shard (the import pipeline both share, datagen.bop.import_pipeline). What
+differs is where the labels come from: poses from `-meta.mat`, mapped from each object's native frame into its BOP
+frame with the transform derived from `points.xyz` and the BOP mesh (datagen.ycbv.frames); the visible mask from
+`-label.png`; px_count_all from the BOP model's silhouette rendered at the pose (datagen.render), united with the
+labelled pixels so that visib_fract = px_count_visib / px_count_all stays within [0, 1]; bbox_obj and keypoints
+projected from the model; K is the `-meta.mat` intrinsic_matrix, checked as a Camera of the color image.
 
 Each frame's poses are checked against its own label image before anything is written (`_check_frame`, in worker
-processes like the shards): every labelled class must have a pose, and most of each object's labelled pixels must lie
-inside its model rendered at its pose (MIN_LABEL_INSIDE_SILHOUETTE); then the labels pass the shard label rules.
+processes like the shards: the pipeline's map_in_workers): every labelled class must have a pose, and most of each
+object's labelled pixels must lie inside its model rendered at its pose (MIN_LABEL_INSIDE_SILHOUETTE); then the
+labels pass the shard label rules.
 """
 
 from __future__ import annotations
 
 import atexit
 import functools
-import itertools
 import json
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -28,16 +27,19 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
 from tqdm import tqdm
 
-from datagen.bop.importer import (
-    ImportConfig,
+from datagen.bop.import_pipeline import (
     ImportSummary,
-    _decode,
-    _image_size,
-    _selection_digest,
     check_instance_labels,
+    decode,
+    image_size,
+    map_in_workers,
+    read_bytes,
+    selection_digest,
     write_import_shards,
 )
+from datagen.bop.importer import ImportConfig
 from datagen.format.atomic import write_text_atomic
+from datagen.format.camera import Camera
 from datagen.format.codecs import decode_image, decode_single_channel
 from datagen.format.geometry import project_points
 from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta, read_models_info
@@ -126,8 +128,7 @@ class _NativeFrameSource:
     scene_id: int
     im_id: int
     paths: NativeFramePaths
-    size: tuple[int, int]  # height, width
-    K: np.ndarray
+    camera: Camera  # the -meta.mat's intrinsic_matrix with the color image's size
     factor_depth: float
     cls_indexes: tuple[int, ...]  # every class of the -meta.mat (kept or not): the label values it accounts for
     obj_id: np.ndarray  # (n,) = the label value of each instance
@@ -140,6 +141,11 @@ class _NativeFrameSource:
     set_ids: tuple[int, ...]  # the object set, for the worker's meshes
     backend: str
     px_count_all: np.ndarray | None = None  # (n,) set by the label check (_check_frame), before writing
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(height, width) of the color image."""
+        return self.camera.height, self.camera.width
 
 
 @dataclass(frozen=True)
@@ -183,7 +189,7 @@ def import_ycbv(
     frames = _check_frames(frames, meta, workers, progress)
 
     source = f"ycbv:{config.dataset_root.absolute().name}/{config.split}"
-    stored = {**config.model_dump(mode="json"), "selection_sha256": _selection_digest(frames)}
+    stored = {**config.model_dump(mode="json"), "selection_sha256": selection_digest(frames)}
     init_dataset(out_dir, stored)
     write_text_atomic(cache, json.dumps(cache_content, indent=1) + "\n")
     shards, written = write_import_shards(
@@ -193,9 +199,9 @@ def import_ycbv(
         source,
         stored,
         config.frames_per_shard,
+        _read_native_frame,
         workers=workers,
         progress=progress,
-        read_frame=_read_native_frame,
     )
     reader = DatasetReader(out_dir)  # visib_fract is known once the labels are read: count it in the shards' labels
     invisible = sum(int(np.sum(reader.labels(i)[3].visib_fract <= 0.0)) for i in range(len(reader)))
@@ -250,16 +256,15 @@ def _frame_source(
     split_dir = root.split_dir(config.split)
     if not paths.meta.is_file():
         raise NativeFormatError(f"{paths.meta} is missing (frame {scene_id}/{im_id} of the selection)")
-    size = _image_size(paths.color, split_dir)
+    size = image_size(paths.color, split_dir)
     for other in [paths.label] + ([paths.depth] if config.with_depth else []):
-        if _image_size(other, split_dir) != size:
+        if image_size(other, split_dir) != size:
             raise NativeFormatError(f"{other} is not {size[1]}x{size[0]} like {paths.color}")
     meta = read_meta(paths.meta)
     unknown = sorted(set(meta.cls_indexes.tolist()) - all_ids)
     if unknown:
         raise NativeFormatError(f"{paths.meta}: classes {unknown} are not in {config.models_dir / 'models_info.json'}")
-    if not (0.0 < meta.K[0, 2] < size[1] and 0.0 < meta.K[1, 2] < size[0]):
-        raise NativeFormatError(f"{paths.meta}: the principal point lies outside the {size[1]}x{size[0]} image")
+    camera = Camera.from_K(meta.K, size[1], size[0], f"{paths.meta} intrinsic_matrix")
     if config.split == "data":
         names = sorted(read_box_names(paths.box)) if paths.box.is_file() else None
         expected = sorted(YCBV_NAMES.get(int(c), "?") for c in meta.cls_indexes)
@@ -270,8 +275,7 @@ def _frame_source(
         scene_id=scene_id,
         im_id=im_id,
         paths=paths,
-        size=size,
-        K=meta.K,
+        camera=camera,
         factor_depth=meta.factor_depth,
         cls_indexes=tuple(int(c) for c in meta.cls_indexes),
         obj_id=meta.cls_indexes[kept].astype(np.int32),
@@ -338,13 +342,13 @@ def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
         pose[:3, :3], pose[:3, 3] = R, t
         placed.append(PlacedObject(int(obj_id), pose))
     scene = Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3), objects)
-    renderer = _worker_renderer(src.size[1], src.size[0], src.backend)
+    renderer = _worker_renderer(src.camera.width, src.camera.height, src.backend)
     renderer.set_scene(scene)
-    return renderer.render_silhouettes(np.eye(4), src.K)
+    return renderer.render_silhouettes(np.eye(4), src.camera.K)
 
 
 def _read_label(src: _NativeFrameSource) -> np.ndarray:
-    label = _decode(src.paths.label, decode_single_channel)
+    label = decode(src.paths.label, decode_single_channel)
     if label.shape[:2] != src.size:
         raise NativeFormatError(f"{src.paths.label} decodes to another size than its header says")
     return label
@@ -382,7 +386,7 @@ def _check_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> np.ndarray:
     check_instance_labels(
         [f"{src.paths.prefix}: instance {k} (class {int(c)})" for k, c in enumerate(src.obj_id)],
         {name: getattr(labels, name) for name in INSTANCE_FIELDS},
-        K=np.broadcast_to(src.K, (len(classes), 3, 3)),
+        K=np.broadcast_to(src.camera.K, (len(classes), 3, 3)),
         object_keypoints=meta.keypoints_ibb[classes],
     )
     return checked.px_count_all
@@ -396,21 +400,10 @@ def _check_frames(
     bar = tqdm(total=len(frames), unit="frame", desc="check labels", disable=not progress)
     counts = []
     with bar:
-        if workers == 1 or len(frames) <= 1:
-            for frame in frames:
-                counts.append(_check_frame(frame, meta))
-                bar.update()
-        else:
-            # 'spawn', as the shard writers: the parent may hold threads that a forked child would inherit locked.
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(min(workers, len(frames)), mp_context=context) as pool:
-                try:
-                    for count in pool.map(_check_frame, frames, itertools.repeat(meta), chunksize=CHECK_CHUNK_FRAMES):
-                        counts.append(count)
-                        bar.update()
-                except BaseException:
-                    pool.shutdown(cancel_futures=True)
-                    raise
+        check = functools.partial(_check_frame, meta=meta)
+        for count in map_in_workers(check, frames, workers, chunksize=CHECK_CHUNK_FRAMES):
+            counts.append(count)
+            bar.update()
     return [_replace(frame, px_count_all=count) for frame, count in zip(frames, counts, strict=True)]
 
 
@@ -418,17 +411,18 @@ def _frame_labels(src: _NativeFrameSource, label: np.ndarray, meta: ObjectSetMet
     """The instance labels of a frame whose px_count_all is known (see the module docstring)."""
     rows = []
     classes = meta.class_index(src.obj_id)
+    K = src.camera.K  # noqa: N806
     for obj_id, c, R, t, px_all in zip(src.obj_id, classes, src.R, src.t, src.px_count_all, strict=True):  # noqa: N806
         visible = label == obj_id
         px_visib = int(np.sum(visible))
         hull = objects.by_id(int(obj_id)).mesh.convex_hull.vertices
         rows.append(
             (
-                bbox_from_points(project_points(hull, R, t, src.K)),
+                bbox_from_points(project_points(hull, R, t, K)),
                 bbox_from_mask(visible),
                 px_visib,
                 px_visib / px_all if px_all else 0.0,
-                project_points(meta.keypoints_ibb[c], R, t, src.K),
+                project_points(meta.keypoints_ibb[c], R, t, K),
             )
         )
     n = len(rows)
@@ -445,9 +439,11 @@ def _frame_labels(src: _NativeFrameSource, label: np.ndarray, meta: ObjectSetMet
     )
 
 
-def _read_native_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> Frame:
-    """Decode one checked native frame and label it (see the module docstring)."""
-    image = _decode(src.paths.color, decode_image)
+def _read_native_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> tuple[Frame, bytes]:
+    """Decode one checked native frame and label it (see the module docstring); the Frame and its color file's
+    bytes."""
+    color = read_bytes(src.paths.color)
+    image = decode(src.paths.color, decode_image, color)
     if image.shape[:2] != src.size:
         raise NativeFormatError(f"{src.paths.color} decodes to another size than its header says")
     label = _read_label(src)
@@ -457,14 +453,15 @@ def _read_native_frame(src: _NativeFrameSource, meta: ObjectSetMeta) -> Frame:
         mask[label == obj_id] = k + 1
     depth = None
     if src.with_depth:
-        raw = _decode(src.paths.depth, decode_single_channel)
+        raw = decode(src.paths.depth, decode_single_channel)
         depth = (raw.astype(np.float64) / src.factor_depth).astype(np.float32)
-    return Frame(
+    frame = Frame(
         image=image,
-        K=src.K,
+        K=src.camera.K,
         scene_id=src.scene_id,
         im_id=src.im_id,
         labels=labels,
         depth=depth,
         mask_visib=mask if src.with_masks else None,
     )
+    return frame, color

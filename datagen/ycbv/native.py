@@ -140,12 +140,13 @@ class NativeMeta:
     cls_indexes: np.ndarray  # (n,) int, 1-based class = BOP obj_id
     R: np.ndarray  # (n, 3, 3)
     t: np.ndarray  # (n, 3) metres
-    K: np.ndarray  # (3, 3)
+    K: np.ndarray  # intrinsic_matrix as stored: a K only with the image's size, where Camera.from_K checks it
     factor_depth: float
 
 
 def read_meta(path: Path) -> NativeMeta:
-    """Read and check a `-meta.mat`: keys present, shapes consistent, rotations orthonormal, objects in front."""
+    """Read and check a `-meta.mat`: keys present, shapes consistent, rotations orthonormal, objects in front (K is
+    checked by the importer, as a Camera of the color image)."""
     try:
         mat = scipy.io.loadmat(str(path), variable_names=list(META_KEYS))
     except (OSError, ValueError, TypeError, NotImplementedError) as err:
@@ -161,8 +162,8 @@ def read_meta(path: Path) -> NativeMeta:
     factor_depth = np.asarray(mat["factor_depth"], np.float64).reshape(-1)
     if poses.shape[:2] != (3, 4) or poses.shape[2] != len(cls_indexes):
         raise NativeFormatError(f"{path}: poses is {poses.shape}, expected 3x4x{len(cls_indexes)} (one per class)")
-    if not np.all(np.isfinite(poses)) or K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise NativeFormatError(f"{path}: poses and intrinsic_matrix (3x3) must be finite")
+    if not np.all(np.isfinite(poses)):
+        raise NativeFormatError(f"{path}: poses must be finite")
     if factor_depth.size != 1 or not factor_depth[0] > 0:
         raise NativeFormatError(f"{path}: factor_depth must be one positive number, got {factor_depth.tolist()}")
     if not np.all(np.equal(np.mod(cls_indexes, 1), 0)) or len(set(cls_indexes.tolist())) != len(cls_indexes):

@@ -34,7 +34,7 @@ def _check_range(name: str, low_high: tuple[float, float]) -> None:
 class PhotometricConfig(BaseModel):
     """Colour jitter, blur, noise and JPEG re-compression; each applied with its own probability."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     p_color: Probability = 0.8
     brightness: float = Field(0.3, ge=0.0, lt=1.0)  # multiplicative factor drawn from [1 - b, 1 + b]
@@ -62,7 +62,7 @@ class PhotometricConfig(BaseModel):
 class GeometricConfig(BaseModel):
     """Random zoom about the image centre plus translation, applied with probability p."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     p: Probability = 0.5
     scale: tuple[float, float] = (0.8, 1.25)  # zoom factor, drawn log-uniformly
@@ -79,7 +79,7 @@ class GeometricConfig(BaseModel):
 class AugmentConfig(BaseModel):
     """Training augmentation; evaluation loaders never augment, whatever this says."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     enabled: bool = True
     photometric: PhotometricConfig = PhotometricConfig()

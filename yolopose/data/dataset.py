@@ -31,8 +31,12 @@ from yolopose.data.augment import (
     to_model_input,
 )
 
-# Sources whose 3D keypoints differ by more than this (metres) describe different objects under the same ids.
-OBJECT_GEOMETRY_TOLERANCE_M = 1e-3
+# Object sets with the same ids whose geometry differs by more than this (metres) hold different objects: exports of
+# one mesh differ by less (the textured YCB-V meshes and BOP's: 0.33 mm at most), the built-in stand-ins by
+# centimetres, and 1 mm moves the ADD(-S) threshold (a tenth of the diameter) by 0.1 mm at most.
+OBJECT_SET_TOLERANCE_M = 1e-3
+# What makes two object sets the same objects, besides their ids in order.
+OBJECT_SET_GEOMETRY = ("diameters", "bbox_min", "bbox_size", "keypoints_ibb")
 
 
 class DataError(ValueError):
@@ -42,7 +46,7 @@ class DataError(ValueError):
 class SourceConfig(BaseModel):
     """One dataset directory of shards, its mixing weight and the frames taken from it."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     path: Path
     weight: float = Field(1.0, gt=0.0)
@@ -54,7 +58,7 @@ class DataConfig(BaseModel):
     """What the loader serves, except execution (batch size, workers, rank, seed) and the keypoint representation,
     which is the model's (`model.keypoints` of the TrainConfig, passed to build_loader)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     sources: list[SourceConfig] = Field(min_length=1)
     input_size: tuple[int, int] = (480, 640)  # model input (H, W)
@@ -115,7 +119,8 @@ def select_frames(scene_ids: np.ndarray, source: SourceConfig) -> np.ndarray:
 
 
 class PoseDataset(Dataset):
-    """The selected frames of one shard directory as (image (3, H, W) float in [0, 1], target dict).
+    """The selected frames of one shard directory as (image (3, H, W) uint8 RGB at the model input size, target dict)
+    (docs/architecture.md, "Model inputs and training targets"; the model converts and normalises uint8 itself).
 
     `dataset[i]` serves frame i without augmentation; `load(i, rng)` augments with `rng` when augmentation is on.
     `verify_checksums`: check every shard against the manifest's SHA-256 first (training's startup check).
@@ -210,26 +215,39 @@ def _f32(array: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
 
 
-def check_same_objects(datasets: Sequence[PoseDataset]) -> ObjectSetMeta:
-    """The common object set of all sources; raises DataError if their ids or geometry differ.
+def check_object_set(
+    objects: ObjectSetMeta, reference: ObjectSetMeta, where: str, reference_name: str = "the model"
+) -> None:
+    """The one object-set rule: `objects` (of `where`) must be `reference`'s objects, or DataError (one line).
 
-    The model's class index is the position in the object set, so mixing sources is only meaningful when they
-    share one set: sources with other ids must be regenerated / imported with the same obj_ids.
+    The same objects: the same obj_ids in the same order (the model's class index is a position in the set) and
+    OBJECT_SET_GEOMETRY within OBJECT_SET_TOLERANCE_M. Geometry counts too: the built-in stand-ins share ids with
+    the real YCB-V models but not their sizes, and a model scored on the other set would be measured against the
+    wrong diameters and keypoints.
     """
+    if not np.array_equal(objects.obj_ids, reference.obj_ids):
+        raise DataError(
+            f"{where} has obj_ids {objects.obj_ids.tolist()} but {reference_name} has {reference.obj_ids.tolist()}: "
+            "generate / import the data with the same obj_ids"
+        )
+    for name in OBJECT_SET_GEOMETRY:
+        gaps = np.abs(np.asarray(getattr(objects, name), np.float64) - getattr(reference, name))
+        gaps = gaps.reshape(len(gaps), -1).max(axis=1)
+        if gaps.max() > OBJECT_SET_TOLERANCE_M:
+            k = int(np.argmax(gaps > OBJECT_SET_TOLERANCE_M))  # the first object off, in id order
+            raise DataError(
+                f"{where}: object {int(objects.obj_ids[k])} ({objects.names[k]}) has other {name} than "
+                f"{reference_name} (up to {gaps[k] * 1000:.1f} mm apart, more than {OBJECT_SET_TOLERANCE_M * 1000:g} "
+                f"mm; diameter {float(objects.diameters[k]):.4f} m vs {float(reference.diameters[k]):.4f} m): not "
+                "the same objects (another models directory?)"
+            )
+
+
+def check_same_objects(datasets: Sequence[PoseDataset]) -> ObjectSetMeta:
+    """The common object set of all sources (check_object_set against the first); raises DataError otherwise."""
     first = datasets[0]
     for other in datasets[1:]:
-        a, b = first.objects, other.objects
-        if not np.array_equal(a.obj_ids, b.obj_ids):
-            raise DataError(
-                f"sources disagree on the object set: {first.source.path} has obj_ids {a.obj_ids.tolist()}, "
-                f"{other.source.path} has {b.obj_ids.tolist()}; generate / import them with the same obj_ids"
-            )
-        gap = float(np.abs(a.keypoints_ibb - b.keypoints_ibb).max())
-        if gap > OBJECT_GEOMETRY_TOLERANCE_M:
-            raise DataError(
-                f"sources disagree on object geometry: the 3D keypoints of {first.source.path} and "
-                f"{other.source.path} differ by up to {gap * 1000:.1f} mm (different models directories?)"
-            )
+        check_object_set(other.objects, first.objects, str(other.source.path), f"the first source {first.source.path}")
     return first.objects
 
 

@@ -1,17 +1,16 @@
 """Run a trained model over shards: AUC ADD-S / ADD(-S) tables, cardinality error, ms/frame and a BOP19 results CSV.
 
-`evaluate_model` scores a model on an evaluation loader (every process its share under torch.distributed): the
-training loop's periodic validation calls it; `evaluate_checkpoint` is the `yolopose evaluate CKPT DATA_DIR --out DIR`
-command. Evaluation is the lower layer: it never imports yolopose.train. Outputs (docs/training.md): table.md,
-table.csv, metrics.json, accuracy_curve.png (yolopose.evaluate.pose_eval) and the BOP19 CSV
-`yolopose_DATASET-SPLIT.csv`, the name bop_toolkit's parser reads (yolopose.evaluate.bop_results).
-`evaluate_results_csv` scores any method's BOP19 CSV against shards the same way.
+`evaluate_model` scores a model on an evaluation loader (every process its share under torch.distributed, through
+the one inference loop, yolopose.evaluate.inference): the training loop's periodic validation calls it;
+`evaluate_checkpoint` is the `yolopose evaluate CKPT DATA_DIR --out DIR` command. Evaluation is the lower layer: it
+never imports yolopose.train. Outputs (docs/training.md): table.md, table.csv, metrics.json, accuracy_curve.png
+(yolopose.evaluate.pose_eval) and the BOP19 CSV `yolopose_DATASET-SPLIT.csv`, the name bop_toolkit's parser reads
+(yolopose.evaluate.bop_results). `evaluate_results_csv` scores any method's BOP19 CSV against shards the same way.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +22,9 @@ from torch.utils.data import DataLoader
 
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import DatasetReader
-from yolopose.checkpoint import check_object_set, load_trained_model
+from yolopose.checkpoint import load_trained_model
 from yolopose.config import TrainConfig
-from yolopose.data.dataset import DataConfig, SourceConfig, build_loader, select_frames
+from yolopose.data.dataset import DataConfig, SourceConfig, build_loader, check_object_set, select_frames
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.bop_results import (
     BopResultsError,
@@ -34,14 +33,13 @@ from yolopose.evaluate.bop_results import (
     rows_of_data,
     write_bop_results_csv,
 )
+from yolopose.evaluate.inference import infer, per_image
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
-from yolopose.model.detector import YOLOPose, postprocess
-from yolopose.runtime import amp_dtype, autocast, select_device
+from yolopose.model.detector import YOLOPose
+from yolopose.runtime import amp_dtype, select_device
 
 # bop_toolkit reads METHOD_DATASET-SPLIT.csv (no "_" in METHOD); shards of other origin are named as a test split.
 BOP_METHOD = "yolopose"
-# The first batches pay for lazy initialisation (cuDNN autotuning, allocator growth): not part of ms/frame.
-TIMING_WARMUP_BATCHES = 2
 
 
 @dataclass(frozen=True)
@@ -52,47 +50,19 @@ class GroundTruth:
     R: np.ndarray
     t: np.ndarray
 
-
-def _synchronize(device: torch.device) -> None:
-    # CUDA kernels run asynchronously: without this the clock would only measure the kernel launches.
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+    @classmethod
+    def of_target(cls, target: dict[str, torch.Tensor]) -> GroundTruth:
+        return cls(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy())
 
 
-@torch.no_grad()
 def collect_predictions(
-    model: YOLOPose,
-    loader: Iterable,
-    device: torch.device,
-    *,
-    score_threshold: float = 0.0,
-    amp_dtype: torch.dtype | None = None,
-    warmup_batches: int = TIMING_WARMUP_BATCHES,
+    model: YOLOPose, loader: Iterable, device: torch.device, *, amp_dtype: torch.dtype | None = None
 ) -> tuple[list[tuple[int, int, GroundTruth]], list[ImageDetections]]:
-    """Ground truth and detections of every image of an evaluation loader (poses are resize-invariant).
-
-    Each image's time_s is its share of its batch's forward + postprocess time; -1 (unknown) for warm-up batches.
-    """
-    was_training = model.training
-    model.eval()
+    """Ground truth and detections (every score) of every image of an evaluation loader, timed by `infer`."""
     ground_truth, detections = [], []
-    for batch_index, (images, K, targets) in enumerate(loader):
-        images, K = images.to(device, non_blocking=True), K.to(device, non_blocking=True)
-        _synchronize(device)
-        start = time.perf_counter()
-        with autocast(device, amp_dtype):
-            outputs = model(images, K)
-        sizes = torch.stack([t["image_size"] for t in targets]).to(device)
-        scene_ids = [int(t["scene_id"]) for t in targets]
-        im_ids = [int(t["im_id"]) for t in targets]
-        dets = postprocess(outputs, K, sizes, model.meta, score_threshold, scene_ids, im_ids)
-        _synchronize(device)
-        per_image = (time.perf_counter() - start) / len(images) if batch_index >= warmup_batches else -1.0
-        for target, det in zip(targets, dets, strict=True):
-            gt = GroundTruth(target["obj_id"].numpy(), target["R"].numpy(), target["t"].numpy())
-            ground_truth.append((det.scene_id, det.im_id, gt))
-            detections.append(_with_time(det, per_image))
-    model.train(was_training)
+    for target, det in per_image(infer(model, loader, device, amp_dtype=amp_dtype)):
+        ground_truth.append((det.scene_id, det.im_id, GroundTruth.of_target(target)))
+        detections.append(det)
     return ground_truth, detections
 
 
@@ -129,12 +99,6 @@ def evaluate_model(
     return Evaluation(evaluate_poses(ground_truth, detections, meta, score_threshold), detections)
 
 
-def _with_time(det: ImageDetections, time_s: float) -> ImageDetections:
-    return ImageDetections(
-        det.scene_id, det.im_id, det.obj_id, det.score, det.bbox, det.R, det.t, det.keypoints_2d, time_s
-    )
-
-
 def evaluation_data_config(
     train_data: DataConfig,
     data_dir: str | Path,
@@ -149,6 +113,32 @@ def evaluation_data_config(
         keep_all_instances=True,
         augment={"enabled": False},
     )
+
+
+@dataclass(frozen=True)
+class ModelOnData:
+    """A checkpoint's model (eval mode) and training config, and an evaluation loader over data of its objects."""
+
+    model: YOLOPose
+    config: TrainConfig
+    loader: DataLoader
+
+
+def model_on_data(
+    checkpoint: str | Path,
+    data_dir: str | Path,
+    device: torch.device,
+    *,
+    batch_size: int = 1,
+    workers: int = 0,
+    max_frames: int | None = None,
+    scene_ids: list[int] | None = None,
+) -> ModelOnData:
+    """The checkpoint's model on `device` and an evaluation loader over data_dir; data of other objects is refused."""
+    model, config, meta = load_trained_model(checkpoint, device)
+    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames, scene_ids)
+    check_object_set(loader.dataset.objects, meta, str(data_dir))
+    return ModelOnData(model, config, loader)
 
 
 def evaluate_checkpoint(
@@ -168,17 +158,27 @@ def evaluate_checkpoint(
     Everything is checked (checkpoint, data, object set) before out_dir is created, so bad input writes nothing.
     """
     torch_device = select_device(device, 0)
-    model, config, meta = load_trained_model(checkpoint, torch_device)
-    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames, scene_ids)
-    check_object_set(loader.dataset.objects, meta, str(data_dir))
+    setup = model_on_data(
+        checkpoint,
+        data_dir,
+        torch_device,
+        batch_size=batch_size,
+        workers=workers,
+        max_frames=max_frames,
+        scene_ids=scene_ids,
+    )
+    objects = setup.loader.dataset.objects
     # ADD / ADD-S use the data's points (the toolbox's points.xyz where the data carries them), same ids and order.
-    scoring = dataclasses.replace(meta, metric_points=loader.dataset.objects.metric_points)
-    dtype = amp_dtype(torch_device, config.run.amp, config.run.amp_dtype)
-    evaluation = evaluate_model(model, loader, scoring, torch_device, score_threshold=score_threshold, amp_dtype=dtype)
+    scoring = dataclasses.replace(setup.model.meta, metric_points=objects.metric_points)
+    run = setup.config.run
+    dtype = amp_dtype(torch_device, run.amp, run.amp_dtype)
+    evaluation = evaluate_model(
+        setup.model, setup.loader, scoring, torch_device, score_threshold=score_threshold, amp_dtype=dtype
+    )
     assert evaluation is not None  # one process: rank 0
     out_dir = Path(out_dir)
     evaluation.result.write(out_dir)
-    csv_path = out_dir / bop_results_name(loader.dataset.datasets[0].reader)
+    csv_path = out_dir / bop_results_name(setup.loader.dataset.datasets[0].reader)
     write_bop_results_csv(csv_path, [d.above(score_threshold) for d in evaluation.detections])
     return evaluation.result
 

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import re
 from collections import OrderedDict
+from dataclasses import dataclass
 
+import torch
 import torchvision
 from torch import Tensor, nn
 from torchvision.ops import FrozenBatchNorm2d
@@ -134,9 +136,26 @@ class Joiner(nn.Sequential):
         super().__init__(backbone, position_embedding)
         self.num_channels = backbone.num_channels
 
-    def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
-        features = self[0](images)
-        return features, self[1](features).to(features.dtype)
+    def features(self, images: Tensor) -> Tensor:
+        return self[0](images)
+
+    def positions(self, features: Tensor) -> Tensor:
+        return self[1](features).to(features.dtype)
+
+
+@dataclass(frozen=True)
+class BackboneFeatures:
+    """A batch's backbone output (B, C, H/s, W/s) standing in for its images (B, 3, H, W), image_hw = (H, W): what a
+    frozen backbone's feature cache feeds the model (yolopose.train.feature_cache)."""
+
+    features: Tensor
+    image_hw: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.features)
+
+    def to(self, device: torch.device, non_blocking: bool = False) -> BackboneFeatures:
+        return BackboneFeatures(self.features.to(device, non_blocking=non_blocking), self.image_hw)
 
 
 def build_backbone(

@@ -9,7 +9,6 @@ The last layer's dict is the output, with `aux_outputs` the dicts of the earlier
 
 from __future__ import annotations
 
-import time
 from typing import Literal
 
 import numpy as np
@@ -21,7 +20,7 @@ from torchvision.ops import box_convert
 
 from datagen.format.objects import DEFAULT_KEYPOINTS, KeypointRepresentation, ObjectSetMeta, keypoint_layout
 from yolopose.detections import ImageDetections
-from yolopose.model.backbone import build_backbone, check_backbone_name
+from yolopose.model.backbone import BackboneFeatures, build_backbone, check_backbone_name
 from yolopose.model.geometry import translation_from_centroid
 from yolopose.model.heads import MLP, sigmoid_with_margin
 from yolopose.model.rotest import RotEst
@@ -164,28 +163,35 @@ class YOLOPose(nn.Module):
             table = torch.as_tensor(meta.keypoints(config.keypoints), dtype=torch.float32).flatten(1)
             self.register_buffer("canonical_keypoints", table, persistent=False)
 
-    def forward(self, images: Tensor, K: Tensor | None = None, with_aux: bool | None = None) -> dict:
-        """images (B, 3, H, W) uint8, or float in [0, 1]; K (B, 3, 3) for the resized images (needed with pose heads).
+    def forward(self, images: Tensor | BackboneFeatures, K: Tensor | None = None, with_aux: bool | None = None) -> dict:
+        """images (B, 3, H, W) uint8, or float in [0, 1], or their precomputed `BackboneFeatures` (a frozen
+        backbone's cache, yolopose.train.feature_cache); K (B, 3, 3) for the resized images (needed with pose heads).
 
         `aux_outputs` (the earlier decoder layers, for the auxiliary losses) are computed in training mode only unless
         `with_aux` says otherwise: inference needs the last layer alone, and running RotEst on all six layers would
         cost more than all the other heads together.
         """
+        if not isinstance(images, BackboneFeatures):
+            images = BackboneFeatures(self.backbone_features(images), tuple(images.shape[-2:]))
         with_aux = self.training if with_aux is None else with_aux
-        if images.dtype == torch.uint8:  # the loader's images: converted here, on the device, not in its workers
-            images = images.float().div_(255.0)
-        features, pos = self.backbone((images - self.pixel_mean) / self.pixel_std)
-        memory, pos = self.transformer(self.input_norm(self.input_proj(features)), pos)
+        features = images.features
+        memory, pos = self.transformer(self.input_norm(self.input_proj(features)), self.backbone.positions(features))
         dense_logits = self.dense_class_embed(memory) if self.config.dense_class_head else None
         query_pos, content, reference = self._queries(memory, pos, dense_logits, features.shape[-2:])
         hs = self.transformer.decode(memory, pos, query_pos, content)
-        per_layer = self._heads(hs if with_aux else hs[-1:], K, images.shape[-2:], reference)
+        per_layer = self._heads(hs if with_aux else hs[-1:], K, images.image_hw, reference)
         outputs = {name: value[-1] for name, value in per_layer.items()}
         if with_aux:
             outputs["aux_outputs"] = [{name: value[i] for name, value in per_layer.items()} for i in range(len(hs) - 1)]
             if dense_logits is not None:
                 outputs["dense_logits"] = dense_logits.unflatten(1, features.shape[-2:])  # (B, h, w, O)
         return outputs
+
+    def backbone_features(self, images: Tensor) -> Tensor:
+        """The backbone's output (B, C, H/s, W/s) for images (B, 3, H, W), uint8 or float in [0, 1]."""
+        if images.dtype == torch.uint8:  # the loader's images: converted here, on the device, not in its workers
+            images = images.float().div_(255.0)
+        return self.backbone.features((images - self.pixel_mean) / self.pixel_std)
 
     def _queries(
         self, memory: Tensor, pos: Tensor, dense_logits: Tensor | None, grid: torch.Size
@@ -281,25 +287,6 @@ class YOLOPose(nn.Module):
             parts.append(logits.softmax(-1))
         return torch.cat(parts, dim=-1)
 
-    @torch.no_grad()
-    def predict(
-        self,
-        images: Tensor,
-        K: Tensor,
-        score_threshold: float = 0.5,
-        scene_ids: list[int] | None = None,
-        im_ids: list[int] | None = None,
-    ) -> list[ImageDetections]:
-        """Detections per image (eval mode, no gradients), in pixels of the input images; time_s per image."""
-        was_training = self.training
-        self.eval()
-        start = time.perf_counter()
-        outputs = self(images, K)
-        elapsed = time.perf_counter() - start
-        self.train(was_training)
-        sizes = torch.tensor([tuple(images.shape[-2:])] * len(images), device=images.device)
-        return postprocess(outputs, K, sizes, self.meta, score_threshold, scene_ids, im_ids, elapsed / len(images))
-
 
 def peaks_first(scores: Tensor, grid: torch.Size) -> Tensor:
     """Token scores (B, S) of an h x w grid, lowered by 1e4 where a token is not the maximum of its 3 x 3
@@ -333,13 +320,13 @@ def postprocess(
     score_threshold: float = 0.5,
     scene_ids: list[int] | None = None,
     im_ids: list[int] | None = None,
-    time_s: float = 0.0,
 ) -> list[ImageDetections]:
     """Model outputs -> ImageDetections per image, sorted by score, at image_sizes (B, 2) (h, w) with cameras K.
 
     The class is the most probable object class (no-object excluded) and the score its probability. Boxes and
     keypoints are scaled to image_sizes and t is recomputed with K, so the caller may pass the original image
-    size and camera instead of the resized ones. scene_id / im_id default to 0.
+    size and camera instead of the resized ones. scene_id / im_id default to 0; time_s is left to the one
+    inference loop (yolopose.evaluate.inference), which times forward and postprocess together.
     """
     if "pred_R" not in outputs:
         raise ValueError("postprocess needs a model with pose heads (ModelConfig.with_pose_heads=True)")
@@ -368,7 +355,6 @@ def postprocess(
                 R=_numpy(outputs["pred_R"][b, keep], np.float32),
                 t=_numpy(t, np.float32),
                 keypoints_2d=_numpy(outputs["pred_keypoints"][b, keep] * wh, np.float32),
-                time_s=time_s,
             )
         )
     return detections

@@ -38,19 +38,19 @@ from yolopose.checkpoint import (
     atomic_save,
     build_checkpoint,
     capture_rng_state,
-    check_object_set,
     load_checkpoint,
     restore_rng_state,
     unwrap_model,
 )
 from yolopose.config import OptimConfig, ScheduleConfig, TrainConfig
-from yolopose.data.dataset import build_loader
+from yolopose.data.dataset import build_loader, check_object_set
 from yolopose.evaluate.evaluator import evaluate_model, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
 from yolopose.model.pretrained import load_backbone_weights, load_pretrained
 from yolopose.runtime import DistEnv, all_reduce_sum, amp_dtype, cleanup_distributed, init_distributed
 from yolopose.train.engine import StepRecord, StepTotals, train_one_epoch
+from yolopose.train.feature_cache import cached_feature_loader
 from yolopose.train.logger import METRICS_NAME, RunLogger, learning_curve, plot_learning_curve
 
 LAST = "last.pt"
@@ -210,6 +210,15 @@ class Trainer:
             self._load_training_state(load_checkpoint(checkpoint), checkpoint)
         else:
             self._init_fresh()
+        if config.loader.cache_backbone_features:  # after the weights are in: the cache is keyed by them
+            self.loader = cached_feature_loader(
+                self.loader,
+                unwrap_model(self.model),
+                self.device,
+                self.run_dir,
+                write=env.is_main,
+                progress=env.is_main and config.run.progress,
+            )
         self.scheduler = build_scheduler(self.optimizer, optim, config.schedule, self.progress.epoch)
         self.logger = RunLogger(self.run_dir, env.is_main, resume_step=self.progress.step if checkpoint else None)
         self._window = StepTotals()  # the steps since the last train log record
