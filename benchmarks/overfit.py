@@ -56,7 +56,6 @@ def overrides(data: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
         f"data.sources.0.path={data}",
         f"data.input_size=[{HEIGHT},{WIDTH}]",
         f"val.data.sources=[{{path: {data}}}]",
-        f"val.data.input_size=[{HEIGHT},{WIDTH}]",
         f"val.score_threshold={args.score_threshold}",
         f"optim.lr={args.lr}",
         f"schedule.lr_drop_epochs=[{args.drop_at or 100000}]",

@@ -16,7 +16,9 @@ from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.scene import SceneConfig
+from yolopose.config import builtin_config, load_config_tree
 
+CPU_INPUT_HW = tuple(load_config_tree(builtin_config("cpu"))["data"]["input_size"])
 TRAIN_SEED = 0
 HELD_OUT_SEED = 1
 GENERATION_RECORD = "generation.json"
@@ -30,9 +32,9 @@ class RecipeData(BaseModel):
     objects: str = Field("builtin", description="'builtin' for the stand-ins, else a BOP models directory")
     obj_ids: list[int] | None = None
     frames_per_sequence: int = Field(20, gt=0)
-    # Rendered at the input size of yolopose/configs/cpu.yaml (120 x 160): no pixels are rendered to be resized away.
-    width: int = Field(160, gt=0)
-    height: int = Field(120, gt=0)
+    # Rendered at the CPU recipe's model input size (cpu.yaml data.input_size): no pixel is rendered to be resized away.
+    width: int = Field(CPU_INPUT_HW[1], gt=0)
+    height: int = Field(CPU_INPUT_HW[0], gt=0)
     # Fewer, closer objects: larger in the image, so keypoints carry more pixels (docs/training.md, run rA).
     objects_per_scene: tuple[int, int] = (2, 4)
     distractors_per_scene: tuple[int, int] = (0, 2)

@@ -40,9 +40,9 @@ def test_overrides_parse_yaml_values_and_reach_nested_fields():
             "data.input_size=[48,64]",
             "run.amp=false",
             "val.data.sources=[{path: /val}]",
-            "val.data.input_size=[48,64]",
         ],
     )
+    assert config.val.data.input_size == (48, 64)  # validation runs at the model's input size, data.input_size
     assert config.optim.lr == 2e-4 and config.schedule.lr_drop_epochs == [3, 5]
     assert str(config.data.sources[0].path) == "/somewhere/else" and config.data.input_size == (48, 64)
     assert config.run.amp is False and str(config.val.data.sources[0].path) == "/val"
@@ -131,3 +131,14 @@ def test_checkpoint_configs_of_the_former_layout_still_load():
     old["loss"]["symmetric_obj_ids"] = [13]
     with pytest.raises(ConfigError, match="checkpoint config: loss: symmetric_obj_ids is no longer a loss setting"):
         config_from_json(json.dumps(old))
+
+
+def test_validation_input_size_is_the_models():
+    with pytest.raises(ConfigError, match=r"val.data.input_size \[96, 128\] is not data.input_size \[48, 64\]"):
+        load_train_config(
+            SMALL, ["data.input_size=[48,64]", "val.data.sources=[{path: /val}]", "val.data.input_size=[96,128]"]
+        )
+    config = load_train_config(SMALL, ["data.input_size=[48,64]", "val.data.sources=[{path: /val}]"])
+    stored = json.loads(config.model_dump_json())
+    stored["val"]["data"]["input_size"] = [96, 128]  # a checkpoint of the time when validation had its own size
+    assert config_from_json(json.dumps(stored)) == config

@@ -50,7 +50,7 @@ def dataset(tmp_path_factory) -> Path:
 
 def test_two_process_gloo_ddp_matches_one_process(dataset, tmp_path):
     common = [*TINY, *SAME_MATH, f"data.sources.0.path={dataset}", f"val.data.sources=[{{path: {dataset}}}]",
-              "val.data.input_size=[48,64]", "val.score_threshold=0.0", "schedule.eval_every=1"]  # fmt: skip
+              "val.score_threshold=0.0", "schedule.eval_every=1"]  # fmt: skip
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     report_path = tmp_path / "report.json"

@@ -92,7 +92,7 @@ def test_short_training_run_decreases_the_loss(dataset, tmp_path):
     config = load_train_config(
         SMALL, [*TINY, f"data.sources.0.path={dataset}", f"run.dir={tmp_path / 'run'}", "optim.lr=5e-4",
                 "schedule.epochs=8", "schedule.lr_drop_epochs=[7]", f"val.data.sources=[{{path: {dataset}}}]",
-                "val.data.input_size=[48,64]", "val.score_threshold=0.0", "schedule.eval_every=8"],
+                "val.score_threshold=0.0", "schedule.eval_every=8"],
     )  # fmt: skip
     result = train(config)
     losses = train_losses(tmp_path / "run")

@@ -39,7 +39,6 @@ val:
   data:
     sources:
       - path: data/test
-    input_size: [120, 160]
   score_threshold: 0.5
 loader:
   batch_size: 8

@@ -32,7 +32,6 @@ val:
     sources:
       - path: data/ycbv_test
         max_frames: 2000
-    input_size: [480, 640]
   score_threshold: 0.5
 loader:
   batch_size: 32   # global: 4 per GPU on 8 GPUs
