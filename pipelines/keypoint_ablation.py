@@ -4,8 +4,9 @@
 
 One training per keypoint representation (parts `fps8`, `bb8`, `ibb32`: `model.keypoints`), each with the
 paper's keypoint loss for it: l1 only for the box corners (BB-8) and the FPS points, l1 plus the cross-ratio loss
-for IBB-32 (PoseCriterion applies the cross-ratio term to representations with IBB edges only). Every checkpoint
-is evaluated on the same test frames three ways, from the same predictions (yolopose.pose_recovery):
+at the base config's weight for IBB-32 (PoseCriterion applies it to representations with IBB edges only; the CPU
+recipe's weight is 0). Every checkpoint is evaluated on the same test frames three ways, from the same
+predictions (yolopose.pose_recovery):
 - `epnp`: OpenCV's RANSAC EPnP on the predicted 2D keypoints and the class's 3D keypoints gives R and t;
 - `epnp_r_head_t`: EPnP's R with the translation head's t;
 - `heads`: the model's own pose (RotEst for R, the translation head for t).
@@ -44,6 +45,7 @@ from pipelines.study import (
     train_model,
     write_table,
 )
+from yolopose.config import load_train_config
 from yolopose.pose_recovery import RansacConfig, detection_poses, with_poses
 
 NAME = "keypoint_ablation"
@@ -293,6 +295,11 @@ def comparison(metrics: dict[str, dict]) -> str:
     return " ".join(lines) if lines else "No part has finished."
 
 
+def cross_ratio_weight(config: KeypointAblationConfig) -> float:
+    """The IBB-32 runs' cross-ratio weight (the CPU recipe sets 0: docs/training.md, "Fifth round")."""
+    return load_train_config(config.base_config, config.train_overrides).loss.cross_ratio_weight
+
+
 def report_text(config: KeypointAblationConfig, metrics: dict[str, dict], missing: list[str], table: str) -> str:
     gen = config.generated
     data = (
@@ -308,9 +315,9 @@ def report_text(config: KeypointAblationConfig, metrics: dict[str, dict], missin
         "",
         f"Setting: one model per keypoint representation ({', '.join(config.representations)}) from "
         f"`{config.base_config}` with {config.train_overrides}, trained on {data}; l1 keypoint loss for BB-8 and "
-        "FPS-8, l1 + cross-ratio for IBB-32. Each last.pt is evaluated on the same "
-        f"{first['test_images']} test images ({first['test_instances']} instances) under PoseCNN's protocol: EPnP "
-        f"= cv2.solvePnPRansac (SOLVEPNP_EPNP, {config.ransac.iterations} iterations, "
+        f"FPS-8, l1 + cross-ratio (weight {cross_ratio_weight(config):g}) for IBB-32. Each last.pt is evaluated on "
+        f"the same {first['test_images']} test images ({first['test_instances']} instances) under PoseCNN's protocol: "
+        f"EPnP = cv2.solvePnPRansac (SOLVEPNP_EPNP, {config.ransac.iterations} iterations, "
         f"{config.ransac.reprojection_error_px:g} px) on the predicted keypoints; ADD(-S) = class-mean accuracy at "
         "0.1 d, AUC of ADD(-S) over 0-10 cm (percent).",
         "",
