@@ -19,11 +19,10 @@ from pathlib import Path
 import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
-from torch.utils.data._utils.collate import default_collate
 from tqdm import tqdm
 
 from datagen.format.atomic import write_bytes_atomic
-from yolopose.data.dataset import BatchTargets, MixedDataset, SampleKey
+from yolopose.data.dataset import MixedDataset, SampleKey, collate
 from yolopose.model.backbone import BackboneFeatures
 from yolopose.model.detector import YOLOPose
 
@@ -44,10 +43,10 @@ class CachedFeatureDataset(Dataset):
         return self.features[key.source][key.frame], self.targets[key.source][key.frame]
 
     def collate(self, batch: Sequence[tuple[Tensor, dict[str, Tensor]]]) -> tuple[BackboneFeatures, Tensor, list]:
-        """Like yolopose.data.dataset.collate, with the batch's features (float32) in place of its images."""
-        targets = BatchTargets(target for _, target in batch)
-        features = torch.stack([f for f, _ in batch]).float()
-        return BackboneFeatures(features, self.image_hw), default_collate([t["K"] for t in targets]), targets
+        """The loader's collate (yolopose.data.dataset.collate), the stacked features (float32) standing in for the
+        images."""
+        features, K, targets = collate(batch)
+        return BackboneFeatures(features.float(), self.image_hw), K, targets
 
 
 def fingerprint(model: YOLOPose, dataset: MixedDataset) -> str:
