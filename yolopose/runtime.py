@@ -1,4 +1,5 @@
-"""Where a process runs: its device, mixed precision on it, its place in the torchrun job and the few collectives.
+"""Where a process runs: its device, mixed precision on it, its CPU threads, its place in the torchrun job and the
+few collectives.
 
 torchrun (single node, multi-node, elastic) exports RANK, WORLD_SIZE, LOCAL_RANK, MASTER_ADDR and MASTER_PORT; a plain
 `python -m yolopose.cli train ...` has none of them and runs as a world of one without a process group.
@@ -8,8 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import time
 from dataclasses import dataclass
 from datetime import timedelta
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
@@ -105,3 +108,72 @@ def all_reduce_sum(values: torch.Tensor) -> torch.Tensor:
     if dist.is_initialized():
         dist.all_reduce(values, op=dist.ReduceOp.SUM)
     return values
+
+
+class FreeCoreThreads:
+    """Keeps torch's intra-op threads at the cores that other processes leave free, up to the count set before.
+
+    Two torch threads beside one CPU-bound neighbour on 2 cores trained 2.8x to 12x slower than alone, evaluation
+    5x to 61x: every parallel op waits at its barrier for the thread the neighbour keeps off its core. Threads that
+    follow the free cores stayed within 1.4x (benchmarks/busy_bench.py, docs/training.md). Other processes' load is
+    read from /proc (Linux), as the busy time of the cores this process may use minus its own CPU time; elsewhere the
+    count is left as it is.
+    """
+
+    INTERVAL_S = 2.0  # between load readings: a few steps, so a neighbour that starts or stops is followed quickly
+
+    def __init__(self) -> None:
+        self.cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        self.limit = torch.get_num_threads()  # the user's (or torch's default) choice: never exceeded
+        self._set = self.limit
+        self._ticks_per_s = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        self._last = self._reading()
+
+    def _reading(self) -> tuple[float, float, float] | None:
+        """(wall s, busy s of this process's cores, this process's CPU s), or None where /proc is not readable."""
+        try:
+            lines = Path("/proc/stat").read_text().splitlines()
+            own = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        wanted = {f"cpu{core}" for core in self.cores}
+        busy = 0
+        for line in lines:
+            fields = line.split()
+            if fields and fields[0] in wanted:
+                user, nice, system, _idle, _iowait, irq, softirq = map(int, fields[1:8])
+                busy += user + nice + system + irq + softirq
+        own_ticks = int(own[11]) + int(own[12])  # utime + stime, all threads
+        return time.monotonic(), busy / self._ticks_per_s, own_ticks / self._ticks_per_s
+
+    def update(self) -> None:
+        """Call once per step or batch; acts at most every INTERVAL_S."""
+        if torch.get_num_threads() != self._set:  # set by the user meanwhile: that is the new ceiling
+            self.limit = self._set = torch.get_num_threads()
+        if self._last is None or time.monotonic() - self._last[0] < self.INTERVAL_S:
+            return
+        now = self._reading()
+        if now is None:
+            return
+        wall, busy, own = (b - a for a, b in zip(self._last, now, strict=True))
+        self._last = now
+        others = max(0.0, (busy - own) / wall)  # cores' worth of other processes' work
+        free = len(self.cores) - others
+        threads = max(1, min(self.limit, int(free + 0.5)))
+        if threads != self._set:
+            torch.set_num_threads(threads)
+            self._set = threads
+
+
+_free_core_threads: FreeCoreThreads | None = None
+
+
+def follow_free_cores(device: torch.device) -> None:
+    """Once per training step or inference batch on the CPU: torch's threads follow the free cores
+    (FreeCoreThreads); one controller per process, as torch's thread count is per process."""
+    global _free_core_threads
+    if device.type != "cpu":
+        return
+    if _free_core_threads is None:
+        _free_core_threads = FreeCoreThreads()
+    _free_core_threads.update()

@@ -24,7 +24,7 @@ from torch import Tensor
 
 from yolopose.detections import ImageDetections
 from yolopose.model.detector import YOLOPose, postprocess
-from yolopose.runtime import autocast
+from yolopose.runtime import autocast, follow_free_cores
 
 TIMING_WARMUP_BATCHES = 2
 
@@ -64,6 +64,7 @@ def infer(
     model.eval()
     try:
         for index, (images, K, targets) in enumerate(batches):
+            follow_free_cores(device)
             timed = index >= TIMING_WARMUP_BATCHES
             yield _infer_batch(model, images, K, targets, device, score_threshold, amp_dtype, timed)
     finally:

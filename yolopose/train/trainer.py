@@ -48,7 +48,14 @@ from yolopose.evaluate.evaluator import evaluate_model, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
 from yolopose.model.pretrained import load_backbone_weights, load_pretrained
-from yolopose.runtime import DistEnv, all_reduce_sum, amp_dtype, cleanup_distributed, init_distributed
+from yolopose.runtime import (
+    DistEnv,
+    all_reduce_sum,
+    amp_dtype,
+    cleanup_distributed,
+    follow_free_cores,
+    init_distributed,
+)
 from yolopose.train.engine import StepRecord, StepTotals, train_one_epoch
 from yolopose.train.feature_cache import cached_feature_loader
 from yolopose.train.logger import METRICS_NAME, RunLogger, learning_curve, plot_learning_curve
@@ -378,6 +385,7 @@ class Trainer:
         """Count, log and checkpoint the step; True ends the epoch (preemption on any rank, max_steps)."""
         self.progress.batch += 1
         self.progress.step += 1
+        follow_free_cores(self.device)
         self._window.add(record)
         self._stopping = self._sync_flags(record.terms["loss"])
         if self.progress.step % self.config.run.log_every == 0:

@@ -1,0 +1,56 @@
+"""yolopose.runtime.FreeCoreThreads against a real CPU-bound neighbour process."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from yolopose.runtime import FreeCoreThreads
+
+CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+
+
+def settle(threads: FreeCoreThreads, seconds: float) -> None:
+    """Let one load reading span `seconds` of the machine's present state."""
+    threads.update()  # starts a fresh reading window if one is due
+    time.sleep(seconds)
+    threads.update()
+
+
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.skipif(CORES < 2 or not os.path.exists("/proc/stat"), reason="needs Linux /proc and 2 or more cores")
+def test_threads_step_aside_for_a_busy_neighbour_and_come_back(two_threads) -> None:
+    threads = FreeCoreThreads()
+    threads.INTERVAL_S = 0.5
+    assert threads.limit == 2
+    neighbours = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(CORES - 1)]
+    try:
+        settle(threads, 1.5)
+        settle(threads, 1.5)
+        assert torch.get_num_threads() == 1  # one core is left: one thread, not two fighting over it
+    finally:
+        for neighbour in neighbours:
+            neighbour.kill()
+            neighbour.wait()
+    settle(threads, 1.5)
+    settle(threads, 1.5)
+    assert torch.get_num_threads() == 2  # back to the ceiling once the neighbours are gone
+
+
+def test_a_count_set_by_the_user_becomes_the_ceiling(two_threads) -> None:
+    threads = FreeCoreThreads()
+    torch.set_num_threads(1)
+    threads.update()
+    assert threads.limit == 1
