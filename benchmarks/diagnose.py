@@ -7,6 +7,8 @@ model input), the translation error, the rotation error of RotEst and of OpenCV 
 and ADD with either rotation source. Last, how much the predictions depend on the image at all: per query, the
 standard deviation over the images of its predicted box centre, in pixels (median over the queries). A collapsed
 model, whose decoder ignores the image and predicts the same boxes for every frame, scores 0 there.
+`evaluate_and_diagnose` gives the overfit and generalize benchmarks these figures and the evaluation
+(yolopose.evaluate) from one inference pass.
 
     python -m benchmarks.diagnose runs/generalize/run/last.pt runs/generalize/data/test
 """
@@ -14,6 +16,7 @@ model, whose decoder ignores the image and predicts the same boxes for every fra
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +24,14 @@ import torch
 
 from datagen.format.objects import ObjectSetMeta
 from yolopose.detections import ImageDetections
-from yolopose.evaluate.evaluator import model_on_data
-from yolopose.evaluate.inference import infer, target_keypoints_px
+from yolopose.evaluate.evaluator import ModelOnData, evaluate_inference, model_on_data
+from yolopose.evaluate.inference import InferenceBatch, target_keypoints_px
 from yolopose.evaluate.metrics import add_error
+from yolopose.evaluate.pose_eval import PoseEvalResult
 from yolopose.pose_recovery import epnp_poses
 
+DEVICE = torch.device("cpu")
+BATCH_SIZE = 8
 # Columns of one instance row; NaN where the image has no prediction of the object.
 COLUMNS = ("predicted", "confident", "kp_px", "t_m", "rot_deg", "epnp_rot_deg", "add_m", "epnp_add_m")
 
@@ -66,15 +72,16 @@ def instance_row(
     ]
 
 
-def diagnose(checkpoint: Path, data_dir: Path, max_frames: int | None, threshold: float) -> tuple[np.ndarray, float]:
-    """One row of COLUMNS per ground-truth instance of data_dir (at the model input size), and the image dependence:
-    the median over queries of the standard deviation over images of the predicted box centre, in pixels."""
-    device = torch.device("cpu")
-    setup = model_on_data(checkpoint, data_dir, device, batch_size=8, max_frames=max_frames)
+def diagnose_batches(
+    batches: Iterable[InferenceBatch], setup: ModelOnData, threshold: float
+) -> tuple[np.ndarray, float]:
+    """One row of COLUMNS per ground-truth instance of the batches of `setup.inference()` (at the model input size),
+    and the image dependence: the median over queries of the standard deviation over images of the predicted box
+    centre, in pixels."""
     meta = setup.model.meta
     keypoints_3d = meta.keypoints(setup.config.model.keypoints).astype(np.float64)
     rows, centres = [], []
-    for batch in infer(setup.model, setup.loader, device):
+    for batch in batches:
         sizes = torch.stack([t["image_size"] for t in batch.targets])
         centres.append(batch.outputs["pred_boxes"][..., :2] * sizes.flip(-1)[:, None].float())
         for target, det in zip(batch.targets, batch.detections, strict=True):
@@ -94,7 +101,26 @@ def summarize(rows: np.ndarray, spread: float) -> dict[str, float]:
 def diagnose_summary(
     checkpoint: Path, data_dir: Path, max_frames: int | None = None, threshold: float = 0.5
 ) -> dict[str, float]:
-    return summarize(*diagnose(checkpoint, data_dir, max_frames, threshold))
+    """The summary of the checkpoint's pass over data_dir (the command line's)."""
+    setup = model_on_data(checkpoint, data_dir, DEVICE, batch_size=BATCH_SIZE, max_frames=max_frames)
+    return summarize(*diagnose_batches(setup.inference(), setup, threshold))
+
+
+def evaluate_and_diagnose(
+    checkpoint: Path,
+    data_dir: Path,
+    out_dir: Path | None,
+    *,
+    max_frames: int | None,
+    threshold: float,
+    batch_size: int = BATCH_SIZE,
+) -> tuple[PoseEvalResult, dict[str, float]]:
+    """One pass of the checkpoint over data_dir for both: its evaluation (yolopose.evaluate: the tables written into
+    out_dir, unless None) and the diagnose summary of the same batches."""
+    setup = model_on_data(checkpoint, data_dir, DEVICE, batch_size=batch_size, max_frames=max_frames)
+    batches = list(setup.inference())
+    result = evaluate_inference(batches, setup, out_dir, score_threshold=threshold)
+    return result, summarize(*diagnose_batches(batches, setup, threshold))
 
 
 def summary_text(summary: dict[str, float]) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.diagnose import diagnose_summary
+from benchmarks.diagnose import evaluate_and_diagnose
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 from pipelines.recipe import HELD_OUT_SEED, TRAIN_SEED, RecipeData, generate_recipe_data
 from yolopose.config import builtin_config, load_train_config
@@ -62,8 +62,10 @@ def overrides(train_dir: Path, run_dir: Path, args: argparse.Namespace) -> list[
 
 def evaluate_split(checkpoint: Path, data_dir: Path, out: Path, frames: int, threshold: float) -> dict[str, float]:
     """The class-mean AUCs and cardinality error (yolopose.evaluate) and the diagnose medians of one split."""
-    result = evaluate_checkpoint(checkpoint, data_dir, out, score_threshold=threshold, max_frames=frames, device="cpu")
-    poses = diagnose_summary(checkpoint, data_dir, frames, threshold)
+    # Batch 1, as `yolopose evaluate`: the tables' ms/frame is a frame's latency.
+    result, poses = evaluate_and_diagnose(
+        checkpoint, data_dir, out, max_frames=frames, threshold=threshold, batch_size=1
+    )
     return {**result.class_mean, "cardinality_error": result.cardinality_error, **poses, "t_m": 100 * poses["t_m"]}
 
 

@@ -7,8 +7,9 @@
   float16, gradient clipping, AdamW) on one synthetic batch, repeated, at each `--batch-sizes`, model input size
   from the config. The batch comes from PoseDataset's own resize / target code on synthetic 640 x 480 frames with
   exactly projected labels, so images are uint8 and targets are what the loader yields.
-- Inference: batch 1, forward + postprocess as the evaluator times it, for the config's model as variant base and
-  A (the paper reports 17 and 22 ms per frame), full precision and with AMP, eager and under torch.compile (when it
+- Inference: batch 1, forward + postprocess timed by the one inference loop (yolopose.evaluate.inference.infer, as
+  evaluation times it; the median of 50 batches after its warm-up), for the config's model as variant base and A
+  (the paper reports 17 and 22 ms per frame), full precision and with AMP, eager and under torch.compile (when it
   compiles; the error is recorded otherwise).
 - Peak GPU memory (torch.cuda.max_memory_allocated) of every measurement.
 - Rendering: frames/s of `datagen generate` (generate_dataset with the built-in objects, 640 x 480, EGL);
@@ -21,12 +22,12 @@ exits with a one-line message.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +42,9 @@ from datagen.format.shards import FrameLabels
 from yolopose import runtime
 from yolopose.config import TrainConfig, load_train_config
 from yolopose.data.dataset import DataConfig, PoseDataset, SourceConfig, collate
-from yolopose.model.detector import YOLOPose, build_model, postprocess
+from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, infer
+from yolopose.model.detector import YOLOPose, build_model
 from yolopose.model.losses import build_criterion
-from yolopose.runtime import autocast
 from yolopose.train.engine import train_step
 from yolopose.train.trainer import param_groups
 
@@ -84,19 +85,6 @@ def reset_peak(device: torch.device) -> None:
 
 def peak_mb(device: torch.device) -> float | None:
     return torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None
-
-
-def median_seconds(fn: Callable[[], object], device: torch.device, warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        synchronize(device)
-        start = time.perf_counter()
-        fn()
-        synchronize(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def synthetic_batch(config: TrainConfig, objects: ObjectSetMeta, batch_size: int, device: torch.device) -> tuple:
@@ -151,27 +139,25 @@ def train_rate(
     return result
 
 
-def inference_time(
-    model: YOLOPose, batch: tuple, device: torch.device, amp_dtype: torch.dtype | None, repeats: tuple[int, int]
-) -> float:
-    """Median ms per frame of forward + postprocess at batch 1 (the evaluator's timed span)."""
-    images, K, targets = batch
-    sizes = torch.stack([t["image_size"] for t in targets])
-
-    @torch.inference_mode()
-    def run() -> None:
-        with autocast(device, amp_dtype):
-            outputs = model(images, K)
-        postprocess(outputs, K, sizes, model.meta, 0.5)
-
-    return median_seconds(run, device, *repeats) * 1000.0
+def inference_times(
+    model: YOLOPose, batch: tuple, device: torch.device, amp_dtype: torch.dtype | None, timed: int
+) -> tuple[float, float]:
+    """Seconds of the first call (torch.compile compiles there) and the median ms per frame of `timed` more batches,
+    forward + postprocess at batch 1 as the one inference loop times them (`infer`, its warm-up batches excluded)."""
+    batches = infer(model, itertools.repeat(batch, TIMING_WARMUP_BATCHES + timed), device, amp_dtype=amp_dtype)
+    start = time.perf_counter()
+    next(batches)
+    first_call_s = time.perf_counter() - start
+    times = [det.time_s for inferred in batches for det in inferred.detections]
+    return first_call_s, statistics.median(t for t in times if t >= 0) * 1000.0
 
 
 def inference_rows(
-    config: TrainConfig, objects: ObjectSetMeta, device: torch.device, repeats: tuple[int, int], compile_models: bool
+    config: TrainConfig, objects: ObjectSetMeta, device: torch.device, timed: int, compile_models: bool
 ) -> list[dict]:
     amp_dtype = runtime.amp_dtype(device, config.run.amp, config.run.amp_dtype)
-    batch = synthetic_batch(config, objects, 1, device)
+    # On the host, as the evaluation loader yields it: infer copies images and cameras before its clock starts.
+    batch = synthetic_batch(config, objects, 1, torch.device("cpu"))
     rows = []
     for variant in ("base", "A"):
         torch.manual_seed(config.run.seed)
@@ -187,10 +173,7 @@ def inference_rows(
                 reset_peak(device)
                 try:
                     model = torch.compile(eager) if compiled else eager
-                    start = time.perf_counter()
-                    inference_time(model, batch, device, dtype, (0, 1))  # compiles on the first call
-                    row["first_call_s"] = time.perf_counter() - start
-                    row["ms_per_frame"] = inference_time(model, batch, device, dtype, repeats)
+                    row["first_call_s"], row["ms_per_frame"] = inference_times(model, batch, device, dtype, timed)
                     row["peak_memory_mb"] = peak_mb(device)
                 except Exception as err:  # a failed compile is a result, not a crash
                     row["error"] = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
@@ -273,8 +256,8 @@ def main() -> None:
         torch.backends.cudnn.benchmark = True
         torch.set_float32_matmul_precision("high")
     objects = make_objects(YCBV_OBJECTS)
-    # (warm-up, timed) counts; the first inference call (compile, allocator) is timed apart and not counted.
-    train_steps, infer_repeats = ((1, 1), (0, 2)) if args.smoke else ((5, 20), (10, 50))
+    # Training steps (warm-up, timed) and timed inference batches (after the inference loop's own warm-up).
+    train_steps, infer_batches = ((1, 1), 2) if args.smoke else ((5, 20), 50)
     amp_dtype = runtime.amp_dtype(device, config.run.amp, config.run.amp_dtype)
     report = {
         "device": str(device),
@@ -288,7 +271,7 @@ def main() -> None:
             train_rate(config, objects, batch, device, train_steps)
             for batch in args.batch_sizes or ([2] if args.smoke else [8, 16])
         ],
-        "inference": inference_rows(config, objects, device, infer_repeats, not (args.smoke or args.no_compile)),
+        "inference": inference_rows(config, objects, device, infer_batches, not (args.smoke or args.no_compile)),
         "render": {"skipped": "smoke mode"} if args.smoke else render_rate(args.render_frames, args.render_backend),
     }
     report["seconds"] = time.perf_counter() - begin

@@ -16,7 +16,7 @@ import json
 import time
 from pathlib import Path
 
-from benchmarks.diagnose import diagnose_summary
+from benchmarks.diagnose import evaluate_and_diagnose
 from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
@@ -55,11 +55,9 @@ def overrides(data: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
     return [
         f"data.sources.0.path={data}",
         f"data.input_size=[{HEIGHT},{WIDTH}]",
-        f"val.data.sources=[{{path: {data}}}]",
-        f"val.score_threshold={args.score_threshold}",
+        "val=null",  # this script evaluates the training images after each chunk, in the pass that diagnoses them
         f"optim.lr={args.lr}",
         f"schedule.lr_drop_epochs=[{args.drop_at or 100000}]",
-        f"schedule.eval_every={args.eval_every}",
         f"loader.batch_size={args.batch_size}",
         f"run.dir={run_dir}",
         "run.progress=false",
@@ -103,9 +101,12 @@ def main() -> None:
             print(f"preempted at epoch {result.progress.epoch}; rerun the same command to continue", flush=True)
             return
         loss = read_metrics(run_dir / "metrics.jsonl", "epoch")[-1]["loss"]
-        poses = diagnose_summary(run_dir / LAST, data, None, args.score_threshold)
+        evaluation, poses = evaluate_and_diagnose(
+            run_dir / LAST, data, None, max_frames=None, threshold=args.score_threshold, batch_size=args.batch_size
+        )
+        scores = {**evaluation.class_mean, "cardinality_error": evaluation.cardinality_error}
         minutes = (time.monotonic() - start) / 60.0
-        row = {"epoch": epochs, "loss": loss, **result.last_eval, **poses, "minutes": minutes}
+        row = {"epoch": epochs, "loss": loss, **scores, **poses, "minutes": minutes}
         curve.append(row)
         print(
             f"{epochs:5d}  {loss:7.3f}  {row['auc_adds']:9.1f}  {row['auc_add_s']:11.1f}  {row['acc_add_s_01d']:12.1f}"

@@ -12,11 +12,16 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 from datagen.format.geometry import project_points
-from datagen.format.objects import ObjectSetMeta, ibb_keypoints
+from datagen.format.objects import (
+    OBJECT_SET_TOLERANCE_M,
+    ObjectSetMeta,
+    ObjectSetMismatchError,
+    check_object_set,
+    ibb_keypoints,
+)
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
 from yolopose.data.augment import AugmentConfig, GeometricConfig, PhotometricConfig
 from yolopose.data.dataset import (
-    OBJECT_SET_TOLERANCE_M,
     DataConfig,
     DataError,
     MixedDataset,
@@ -26,7 +31,6 @@ from yolopose.data.dataset import (
     SequentialSampler,
     SourceConfig,
     build_loader,
-    check_object_set,
     collate,
 )
 
@@ -288,7 +292,7 @@ def test_scene_selection_and_max_frames(datasets):
 
 def test_sources_must_share_the_object_set(datasets):
     config = config_for(datasets["a"], datasets["other_objects"])
-    with pytest.raises(DataError, match="obj_ids"):
+    with pytest.raises(ObjectSetMismatchError, match="obj_ids"):
         MixedDataset([PoseDataset(s, config) for s in config.sources])
 
 
@@ -309,7 +313,9 @@ def test_one_object_set_rule_for_mixing_training_and_evaluation(datasets, tmp_pa
     objects = make_objects()
     near, far = grown(objects, 0.5e-3), grown(objects, 1.5e-3)
     check_object_set(near, objects, "near")
-    with pytest.raises(DataError, match=r"^far: object 1 \(obj_000001\) has other diameters than the model \(") as info:
+    with pytest.raises(
+        ObjectSetMismatchError, match=r"^far: object 1 \(obj_000001\) has other diameters than the model \("
+    ) as info:
         check_object_set(far, objects, "far")
     assert "\n" not in str(info.value) and f"more than {OBJECT_SET_TOLERANCE_M * 1000:g} mm" in str(info.value)
     near_dir = write_dataset(tmp_path / "near", near, [[0]], frames_per_scene=2)
@@ -317,7 +323,7 @@ def test_one_object_set_rule_for_mixing_training_and_evaluation(datasets, tmp_pa
     config = config_for(datasets["a"], near_dir, far_dir)
     a, near_data, far_data = (PoseDataset(s, config) for s in config.sources)
     assert MixedDataset([a, near_data]).objects is a.objects
-    with pytest.raises(DataError, match=f"^{far_dir}: object 1 .* than the first source {datasets['a']} "):
+    with pytest.raises(ObjectSetMismatchError, match=f"^{far_dir}: object 1 .* than the first source {datasets['a']} "):
         MixedDataset([a, far_data])
 
 
@@ -327,7 +333,7 @@ def test_object_sets_with_the_same_ids_but_other_geometry_are_refused(ycbv_model
     real = load_bop_models(ycbv_models_dir, [2, 3]).meta()
     standins = load_object_set("builtin", [2, 3]).meta()
     check_object_set(real, real, "data")  # the same set passes
-    with pytest.raises(DataError, match=r"data: object 2 \(003_cracker_box\) has other diameters .* vs"):
+    with pytest.raises(ObjectSetMismatchError, match=r"data: object 2 \(003_cracker_box\) has other diameters .* vs"):
         check_object_set(standins, real, "data")
 
 

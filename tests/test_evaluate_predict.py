@@ -15,7 +15,7 @@ from tests.test_train import SMALL, TINY, make_dataset
 from yolopose.checkpoint import load_trained_model
 from yolopose.cli import main
 from yolopose.config import load_train_config
-from yolopose.evaluate.evaluator import evaluation_loader
+from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluation_loader
 from yolopose.evaluate.inference import infer, per_image
 from yolopose.predict import model_batch, shard_inputs
 from yolopose.train.trainer import LAST, train
@@ -47,6 +47,22 @@ def test_evaluate_writes_tables_metrics_curve_and_bop_csv(trained, tmp_path, cap
     assert rows[0] == "scene_id,im_id,obj_id,score,R,t,time"
     assert len(rows) > 1 and all(len(r.split(",")) == 7 for r in rows[1:])
     assert "MEAN" in (out / "table.md").read_text()
+
+
+def test_one_inference_pass_gives_the_evaluation_and_the_diagnosis(trained, tmp_path):
+    """benchmarks.diagnose.evaluate_and_diagnose: the figures of evaluate_checkpoint and of a diagnose pass, from one
+    pass over the same batches."""
+    from benchmarks.diagnose import diagnose_summary, evaluate_and_diagnose
+
+    checkpoint, data = trained
+    alone = evaluate_checkpoint(checkpoint, data, tmp_path / "alone", batch_size=8, score_threshold=0.0, device="cpu")
+    result, poses = evaluate_and_diagnose(checkpoint, data, tmp_path / "one_pass", max_frames=None, threshold=0.0)
+    assert {p.name for p in (tmp_path / "one_pass").iterdir()} == {p.name for p in (tmp_path / "alone").iterdir()}
+    # Compared as JSON text, so NaN (a class or column without values) equals NaN.
+    assert json.dumps(result.class_mean) == json.dumps(alone.class_mean)
+    assert result.cardinality_error == alone.cardinality_error and result.n_images == alone.n_images == 6
+    assert np.array_equal(result.add_s, alone.add_s, equal_nan=True)
+    assert json.dumps(poses) == json.dumps(diagnose_summary(checkpoint, data, None, 0.0))
 
 
 def test_predict_on_shards_writes_json_and_overlays(trained, tmp_path):

@@ -1,15 +1,17 @@
 """The frozen backbone's feature cache on real generated shards: same batches and losses as images, saved and reused
 by a resumed run, keyed by the backbone's weights, refused where the features would not be fixed."""
 
+import json
+
 import pytest
 import torch
 
 from tests.test_train import SMALL, TINY, make_dataset
 from yolopose.config import load_train_config
-from yolopose.data.dataset import build_dataset
+from yolopose.data.dataset import build_dataset, build_loader
 from yolopose.model.backbone import BackboneFeatures
 from yolopose.runtime import init_distributed
-from yolopose.train.feature_cache import CACHE_NAME, fingerprint
+from yolopose.train.feature_cache import CACHE_NAME, FINGERPRINT_NAME, cached_feature_loader, fingerprint
 from yolopose.train.trainer import Trainer, train
 
 
@@ -64,6 +66,28 @@ def test_cache_is_reused_and_keyed_by_the_backbone_weights(dataset, tmp_path):
     with torch.no_grad():
         next(resumed.model.backbone.parameters()).add_(1.0)
     assert fingerprint(resumed.model, frames) != key
+
+
+def test_a_stale_cache_is_rebuilt_without_being_loaded(dataset, tmp_path, monkeypatch):
+    run_dir = tmp_path / "run"
+    run_config = config(dataset, run_dir, "loader.cache_backbone_features=true")
+    model = Trainer(run_config, init_distributed("cpu")).model  # writes the cache
+    cache, stored = run_dir / CACHE_NAME, run_dir / FINGERPRINT_NAME
+    written = json.loads(stored.read_text())["fingerprint"]
+    loader = build_loader(
+        run_config.data, batch_size=run_config.loader.batch_size, keypoints=run_config.model.keypoints
+    )
+    loaded = []
+    load = torch.load
+    monkeypatch.setattr(torch, "load", lambda path, **kwargs: loaded.append(path) or load(path, **kwargs))
+    with torch.no_grad():
+        next(model.backbone.parameters()).add_(1.0)  # other weights: the cache is stale
+    cached_feature_loader(loader, model, torch.device("cpu"), run_dir, write=True, progress=False)
+    assert loaded == []  # its fingerprint file said so
+    assert json.loads(stored.read_text())["fingerprint"] == fingerprint(model, loader.dataset) != written
+    rebuilt = cache.stat().st_mtime_ns
+    cached_feature_loader(loader, model, torch.device("cpu"), run_dir, write=True, progress=False)
+    assert loaded == [cache] and cache.stat().st_mtime_ns == rebuilt  # the rebuilt cache is read, not recomputed
 
 
 @pytest.mark.parametrize(

@@ -3,8 +3,10 @@
 import json
 import multiprocessing
 import os
+import re
 import shutil
 import signal
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -15,6 +17,7 @@ from test_shards import make_frames as make_random_frames
 
 from datagen.format.atomic import file_sha256
 from datagen.format.label_rules import COVER_RULE, KEYPOINT_RULE, VISIBLE_INSIDE_RULE
+from datagen.format.objects import OBJECT_SET_TOLERANCE_M, ObjectSetMismatchError
 from datagen.format.shards import (
     DatasetError,
     DatasetReader,
@@ -280,3 +283,23 @@ def test_an_invisible_instance_with_the_no_box_passes(tmp_path: Path, objects):
     init_dataset(tmp_path, CONFIG)
     write_shard(tmp_path, 0, frames, objects)
     assert verify(tmp_path) == []
+
+
+def test_shards_of_other_keypoints_are_refused_by_the_reader_and_verify(tmp_path: Path, objects):
+    """The shards of one dataset follow the one object-set rule: the same ids are not enough."""
+    moved = objects.keypoints_ibb.copy()
+    moved[0, :, 0] += 2 * OBJECT_SET_TOLERANCE_M  # object 1's keypoints, 2 mm along x: another mesh of it
+    root = tmp_path / "data"
+    init_dataset(root, CONFIG)
+    write_shard(root, 0, make_frames(100, 3, scene_id=0), objects)
+    write_shard(root, 1, make_frames(101, 3, scene_id=1), replace(objects, keypoints_ibb=moved))
+
+    def mismatch(shard: Path, first: Path) -> str:
+        return rf"^{re.escape(str(shard))}: object 1 \(box_1\) has other keypoints_ibb than {re.escape(str(first))} "
+
+    with pytest.raises(ObjectSetMismatchError, match=mismatch(root / BAD, root / "shard_000000.h5")) as info:
+        DatasetReader(root)
+    assert "\n" not in str(info.value) and "(up to 2.0 mm apart" in str(info.value)
+    problems = [p for p in verify(root) if "other keypoints_ibb" in p]
+    assert len(problems) == 1 and re.match(mismatch(Path(BAD), Path("shard_000000.h5")), problems[0]), problems
+    assert "\n" not in problems[0]

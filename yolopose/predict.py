@@ -25,11 +25,11 @@ from datagen.format.atomic import write_bytes_atomic
 from datagen.format.camera import Camera
 from datagen.format.codecs import write_image
 from datagen.format.geometry import all_in_front, project_points
-from datagen.format.objects import KEYPOINT_LAYOUTS, KeypointRepresentation, ObjectSetMeta
+from datagen.format.objects import KEYPOINT_LAYOUTS, KeypointRepresentation, ObjectSetMeta, check_object_set
 from datagen.format.shards import MANIFEST_NAME, FrameLabels
 from yolopose.checkpoint import load_trained_model
 from yolopose.data.augment import to_model_input
-from yolopose.data.dataset import PoseDataset, check_object_set, image_tensor
+from yolopose.data.dataset import PoseDataset, image_tensor
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.evaluator import evaluation_data_config
 from yolopose.evaluate.inference import infer, per_image

@@ -93,6 +93,10 @@ class ObjectSetError(ValueError):
     """A models directory or object selection that cannot be used; the message names the file or id."""
 
 
+class ObjectSetMismatchError(ObjectSetError):
+    """Two object sets that are not the same objects (check_object_set); the one-line message names both."""
+
+
 def box_corners(bbox_min: np.ndarray, bbox_size: np.ndarray) -> np.ndarray:
     """The 8 corners (8, 3) of an axis-aligned box, in the CORNER_BITS order."""
     return np.asarray(bbox_min, np.float64) + np.asarray(bbox_size, np.float64) * CORNER_BITS
@@ -291,3 +295,39 @@ def read_models_info(models_dir: Path) -> dict[int, dict]:
         return {int(k): dict(v) for k, v in raw.items()}
     except (json.JSONDecodeError, ValueError, TypeError, AttributeError) as err:
         raise ObjectSetError(f"{path} is not a valid BOP models_info.json: {err}") from None
+
+
+# Object sets with the same ids whose geometry differs by more than this (metres) hold different objects: exports of
+# one mesh differ by less (the textured YCB-V meshes and BOP's: 0.33 mm at most), the built-in stand-ins by
+# centimetres, and 1 mm moves the ADD(-S) threshold (a tenth of the diameter) by 0.1 mm at most.
+OBJECT_SET_TOLERANCE_M = 1e-3
+# What makes two object sets the same objects, besides their ids in order.
+OBJECT_SET_GEOMETRY = ("diameters", "bbox_min", "bbox_size", "keypoints_ibb")
+
+
+def check_object_set(
+    objects: ObjectSetMeta, reference: ObjectSetMeta, where: str, reference_name: str = "the model"
+) -> None:
+    """The one object-set rule: `objects` (of `where`) must be `reference`'s objects, or ObjectSetMismatchError.
+
+    The same objects: the same obj_ids in the same order (the model's class index is a position in the set) and
+    OBJECT_SET_GEOMETRY within OBJECT_SET_TOLERANCE_M. Geometry counts too: the built-in stand-ins share ids with
+    the real YCB-V models but not their sizes, and a model scored on the other set would be measured against the
+    wrong diameters and keypoints. The message is one line starting with `where`.
+    """
+    if not np.array_equal(objects.obj_ids, reference.obj_ids):
+        raise ObjectSetMismatchError(
+            f"{where}: obj_ids {objects.obj_ids.tolist()}, but {reference_name} has {reference.obj_ids.tolist()}: "
+            "generate / import the data with the same obj_ids"
+        )
+    for name in OBJECT_SET_GEOMETRY:
+        gaps = np.abs(np.asarray(getattr(objects, name), np.float64) - getattr(reference, name))
+        gaps = gaps.reshape(len(gaps), -1).max(axis=1)
+        if gaps.max() > OBJECT_SET_TOLERANCE_M:
+            k = int(np.argmax(gaps > OBJECT_SET_TOLERANCE_M))  # the first object off, in id order
+            raise ObjectSetMismatchError(
+                f"{where}: object {int(objects.obj_ids[k])} ({objects.names[k]}) has other {name} than "
+                f"{reference_name} (up to {gaps[k] * 1000:.1f} mm apart, more than {OBJECT_SET_TOLERANCE_M * 1000:g} "
+                f"mm; diameter {float(objects.diameters[k]):.4f} m vs {float(reference.diameters[k]):.4f} m): not "
+                "the same objects (another models directory?)"
+            )

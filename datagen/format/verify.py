@@ -17,7 +17,7 @@ from tqdm import tqdm
 from datagen.format.camera import Camera, CameraError
 from datagen.format.codecs import IMAGE_ENCODINGS, CodecError, decode_image, decode_png16
 from datagen.format.label_rules import geometry_rules, value_rules
-from datagen.format.objects import ObjectSetMeta
+from datagen.format.objects import ObjectSetMeta, ObjectSetMismatchError, check_object_set
 from datagen.format.shards import (
     INSTANCE_FIELDS,
     DatasetError,
@@ -38,19 +38,25 @@ def verify_dataset(root: Path, *, progress: bool = True) -> list[str]:
     except DatasetError as err:
         return [str(err)]
     problems = []
-    object_ids: dict[str, list[int]] = {}
+    first: tuple[str, ObjectSetMeta] | None = None  # the first readable shard's object set: all must have it
     for record in tqdm(records, desc=f"verify {root.name}", unit="shard", disable=not progress):
-        shard_problems, obj_ids = _verify_shard(root, record)
+        shard_problems, meta = _verify_shard(root, record)
         problems += [f"{record.file}: {problem}" for problem in shard_problems]
-        if obj_ids is not None:
-            object_ids[record.file] = obj_ids
-    problems += _object_set_mismatches(object_ids)
+        if meta is None:
+            continue
+        if first is None:
+            first = (record.file, meta)
+            continue
+        try:
+            check_object_set(meta, first[1], record.file, first[0])
+        except ObjectSetMismatchError as err:
+            problems.append(str(err))
     problems += _unlisted_files(root)
     return problems
 
 
-def _verify_shard(root: Path, record: ShardRecord) -> tuple[list[str], list[int] | None]:
-    """Problems of one listed shard, and its object ids when they could be read."""
+def _verify_shard(root: Path, record: ShardRecord) -> tuple[list[str], ObjectSetMeta | None]:
+    """Problems of one listed shard, and its object set when it could be read."""
     path = root / record.file
     if not path.is_file():
         return ["listed in the manifest but the file is missing"], None
@@ -70,7 +76,7 @@ def _verify_shard(root: Path, record: ShardRecord) -> tuple[list[str], list[int]
         # Damaged HDF5 structures surface as any of these from h5py.
         problems.append(f"cannot be read as HDF5 ({type(err).__name__}: {err})")
         return problems, None
-    return problems, None if meta is None else meta.obj_ids.tolist()
+    return problems, meta
 
 
 def _check_attributes(shard: h5py.File, record: ShardRecord) -> list[str]:
@@ -217,17 +223,6 @@ def _check_encoded(shard: h5py.File, counts: np.ndarray) -> list[str]:
             elif name == "mask_visib" and int(array.max(initial=0)) > counts[i]:
                 problems.append(f"mask_visib of frame {i} has label {array.max()} for {counts[i]} instances")
     return problems
-
-
-def _object_set_mismatches(object_ids: dict[str, list[int]]) -> list[str]:
-    if not object_ids:
-        return []
-    first_file, first_ids = next(iter(object_ids.items()))
-    return [
-        f"{file}: object ids {ids} differ from {first_file}'s {first_ids}"
-        for file, ids in object_ids.items()
-        if ids != first_ids
-    ]
 
 
 def _unlisted_files(root: Path) -> list[str]:

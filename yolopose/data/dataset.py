@@ -20,7 +20,13 @@ from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from datagen.format.codecs import decode_image
 from datagen.format.geometry import project_points
-from datagen.format.objects import DEFAULT_KEYPOINTS, SHARD_KEYPOINTS, KeypointRepresentation, ObjectSetMeta
+from datagen.format.objects import (
+    DEFAULT_KEYPOINTS,
+    SHARD_KEYPOINTS,
+    KeypointRepresentation,
+    ObjectSetMeta,
+    check_object_set,
+)
 from datagen.format.shards import DatasetReader, FrameLabels
 from yolopose.data.augment import (
     AugmentConfig,
@@ -30,13 +36,6 @@ from yolopose.data.augment import (
     sample_geometric,
     to_model_input,
 )
-
-# Object sets with the same ids whose geometry differs by more than this (metres) hold different objects: exports of
-# one mesh differ by less (the textured YCB-V meshes and BOP's: 0.33 mm at most), the built-in stand-ins by
-# centimetres, and 1 mm moves the ADD(-S) threshold (a tenth of the diameter) by 0.1 mm at most.
-OBJECT_SET_TOLERANCE_M = 1e-3
-# What makes two object sets the same objects, besides their ids in order.
-OBJECT_SET_GEOMETRY = ("diameters", "bbox_min", "bbox_size", "keypoints_ibb")
 
 
 class DataError(ValueError):
@@ -215,36 +214,8 @@ def _f32(array: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
 
 
-def check_object_set(
-    objects: ObjectSetMeta, reference: ObjectSetMeta, where: str, reference_name: str = "the model"
-) -> None:
-    """The one object-set rule: `objects` (of `where`) must be `reference`'s objects, or DataError (one line).
-
-    The same objects: the same obj_ids in the same order (the model's class index is a position in the set) and
-    OBJECT_SET_GEOMETRY within OBJECT_SET_TOLERANCE_M. Geometry counts too: the built-in stand-ins share ids with
-    the real YCB-V models but not their sizes, and a model scored on the other set would be measured against the
-    wrong diameters and keypoints.
-    """
-    if not np.array_equal(objects.obj_ids, reference.obj_ids):
-        raise DataError(
-            f"{where} has obj_ids {objects.obj_ids.tolist()} but {reference_name} has {reference.obj_ids.tolist()}: "
-            "generate / import the data with the same obj_ids"
-        )
-    for name in OBJECT_SET_GEOMETRY:
-        gaps = np.abs(np.asarray(getattr(objects, name), np.float64) - getattr(reference, name))
-        gaps = gaps.reshape(len(gaps), -1).max(axis=1)
-        if gaps.max() > OBJECT_SET_TOLERANCE_M:
-            k = int(np.argmax(gaps > OBJECT_SET_TOLERANCE_M))  # the first object off, in id order
-            raise DataError(
-                f"{where}: object {int(objects.obj_ids[k])} ({objects.names[k]}) has other {name} than "
-                f"{reference_name} (up to {gaps[k] * 1000:.1f} mm apart, more than {OBJECT_SET_TOLERANCE_M * 1000:g} "
-                f"mm; diameter {float(objects.diameters[k]):.4f} m vs {float(reference.diameters[k]):.4f} m): not "
-                "the same objects (another models directory?)"
-            )
-
-
 def check_same_objects(datasets: Sequence[PoseDataset]) -> ObjectSetMeta:
-    """The common object set of all sources (check_object_set against the first); raises DataError otherwise."""
+    """The common object set of all sources (check_object_set against the first); ObjectSetMismatchError otherwise."""
     first = datasets[0]
     for other in datasets[1:]:
         check_object_set(other.objects, first.objects, str(other.source.path), f"the first source {first.source.path}")

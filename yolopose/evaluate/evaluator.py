@@ -2,16 +2,18 @@
 
 `evaluate_model` scores a model on an evaluation loader (every process its share under torch.distributed, through
 the one inference loop, yolopose.evaluate.inference): the training loop's periodic validation calls it;
-`evaluate_checkpoint` is the `yolopose evaluate CKPT DATA_DIR --out DIR` command. Evaluation is the lower layer: it
-never imports yolopose.train. Outputs (docs/training.md): table.md, table.csv, metrics.json, accuracy_curve.png
-(yolopose.evaluate.pose_eval) and the BOP19 CSV `yolopose_DATASET-SPLIT.csv`, the name bop_toolkit's parser reads
-(yolopose.evaluate.bop_results). `evaluate_results_csv` scores any method's BOP19 CSV against shards the same way.
+`evaluate_checkpoint` is the `yolopose evaluate CKPT DATA_DIR --out DIR` command. Both score the batches of that loop
+(`evaluate_batches`; `evaluate_inference` for a checkpoint, with its files), which a caller that reads more of the
+same pass hands in itself (benchmarks.diagnose). Evaluation is the lower layer: it never imports yolopose.train.
+Outputs (docs/training.md): table.md, table.csv, metrics.json, accuracy_curve.png (yolopose.evaluate.pose_eval) and
+the BOP19 CSV `yolopose_DATASET-SPLIT.csv`, the name bop_toolkit's parser reads (yolopose.evaluate.bop_results).
+`evaluate_results_csv` scores any method's BOP19 CSV against shards the same way.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,11 +22,11 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from datagen.format.objects import ObjectSetMeta
+from datagen.format.objects import ObjectSetMeta, check_object_set
 from datagen.format.shards import DatasetReader
 from yolopose.checkpoint import load_trained_model
 from yolopose.config import TrainConfig
-from yolopose.data.dataset import DataConfig, SourceConfig, build_loader, check_object_set, select_frames
+from yolopose.data.dataset import DataConfig, SourceConfig, build_loader, select_frames
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.bop_results import (
     BopResultsError,
@@ -33,7 +35,7 @@ from yolopose.evaluate.bop_results import (
     rows_of_data,
     write_bop_results_csv,
 )
-from yolopose.evaluate.inference import infer, per_image
+from yolopose.evaluate.inference import InferenceBatch, infer, per_image
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
 from yolopose.model.detector import YOLOPose
 from yolopose.runtime import amp_dtype, select_device
@@ -56,11 +58,11 @@ class GroundTruth:
 
 
 def collect_predictions(
-    model: YOLOPose, loader: Iterable, device: torch.device, *, amp_dtype: torch.dtype | None = None
+    batches: Iterable[InferenceBatch],
 ) -> tuple[list[tuple[int, int, GroundTruth]], list[ImageDetections]]:
-    """Ground truth and detections (every score) of every image of an evaluation loader, timed by `infer`."""
+    """Ground truth and detections (every score) of every image of the batches of `infer` over an evaluation loader."""
     ground_truth, detections = [], []
-    for target, det in per_image(infer(model, loader, device, amp_dtype=amp_dtype)):
+    for target, det in per_image(batches):
         ground_truth.append((det.scene_id, det.im_id, GroundTruth.of_target(target)))
         detections.append(det)
     return ground_truth, detections
@@ -83,11 +85,19 @@ def evaluate_model(
     score_threshold: float,
     amp_dtype: torch.dtype | None = None,
 ) -> Evaluation | None:
-    """Score `model` on an evaluation loader: every process predicts its share, rank 0 scores all of it.
+    """Score `model` on an evaluation loader: evaluate_batches of its pass through `infer`."""
+    batches = infer(model, loader, device, amp_dtype=amp_dtype)
+    return evaluate_batches(batches, meta, score_threshold=score_threshold)
+
+
+def evaluate_batches(
+    batches: Iterable[InferenceBatch], meta: ObjectSetMeta, *, score_threshold: float
+) -> Evaluation | None:
+    """Score the batches of `infer` over an evaluation loader: every process its share, rank 0 all of them.
 
     Returns the evaluation on rank 0 (or without torch.distributed) and None on the other ranks.
     """
-    part = collect_predictions(model, loader, device, amp_dtype=amp_dtype)
+    part = collect_predictions(batches)
     parts = [part]
     if dist.is_initialized() and dist.get_world_size() > 1:
         parts = [None] * dist.get_world_size()
@@ -117,11 +127,19 @@ def evaluation_data_config(
 
 @dataclass(frozen=True)
 class ModelOnData:
-    """A checkpoint's model (eval mode) and training config, and an evaluation loader over data of its objects."""
+    """A checkpoint's model (eval mode, on `device`) and training config, and an evaluation loader over data of its
+    objects."""
 
     model: YOLOPose
     config: TrainConfig
     loader: DataLoader
+    device: torch.device
+
+    def inference(self) -> Iterator[InferenceBatch]:
+        """The model's pass over the loader through `infer`, in the run's precision (AMP on CUDA if it trained so)."""
+        run = self.config.run
+        dtype = amp_dtype(self.device, run.amp, run.amp_dtype)
+        return infer(self.model, self.loader, self.device, amp_dtype=dtype)
 
 
 def model_on_data(
@@ -138,7 +156,7 @@ def model_on_data(
     model, config, meta = load_trained_model(checkpoint, device)
     loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames, scene_ids)
     check_object_set(loader.dataset.objects, meta, str(data_dir))
-    return ModelOnData(model, config, loader)
+    return ModelOnData(model, config, loader, device)
 
 
 def evaluate_checkpoint(
@@ -157,29 +175,33 @@ def evaluate_checkpoint(
 
     Everything is checked (checkpoint, data, object set) before out_dir is created, so bad input writes nothing.
     """
-    torch_device = select_device(device, 0)
     setup = model_on_data(
         checkpoint,
         data_dir,
-        torch_device,
+        select_device(device, 0),
         batch_size=batch_size,
         workers=workers,
         max_frames=max_frames,
         scene_ids=scene_ids,
     )
+    return evaluate_inference(setup.inference(), setup, out_dir, score_threshold=score_threshold)
+
+
+def evaluate_inference(
+    batches: Iterable[InferenceBatch], setup: ModelOnData, out_dir: str | Path | None, *, score_threshold: float
+) -> PoseEvalResult:
+    """Score the batches of `setup.inference()` and write evaluate_checkpoint's tables, curves and BOP CSV into
+    out_dir (None: score only). A caller that needs more of the same pass (benchmarks.diagnose) hands its batches."""
     objects = setup.loader.dataset.objects
     # ADD / ADD-S use the data's points (the toolbox's points.xyz where the data carries them), same ids and order.
     scoring = dataclasses.replace(setup.model.meta, metric_points=objects.metric_points)
-    run = setup.config.run
-    dtype = amp_dtype(torch_device, run.amp, run.amp_dtype)
-    evaluation = evaluate_model(
-        setup.model, setup.loader, scoring, torch_device, score_threshold=score_threshold, amp_dtype=dtype
-    )
+    evaluation = evaluate_batches(batches, scoring, score_threshold=score_threshold)
     assert evaluation is not None  # one process: rank 0
-    out_dir = Path(out_dir)
-    evaluation.result.write(out_dir)
-    csv_path = out_dir / bop_results_name(setup.loader.dataset.datasets[0].reader)
-    write_bop_results_csv(csv_path, [d.above(score_threshold) for d in evaluation.detections])
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        evaluation.result.write(out_dir)
+        csv_path = out_dir / bop_results_name(setup.loader.dataset.datasets[0].reader)
+        write_bop_results_csv(csv_path, [d.above(score_threshold) for d in evaluation.detections])
     return evaluation.result
 
 

@@ -5,13 +5,15 @@ same at every draw. On the CPU recipe the backbone's forward is ~85% of a frozen
 "Sixth round"), so computing it once per frame makes every later epoch several times cheaper. The cache holds every
 selected frame's features (float16) and target in memory: frames x C x H/s x W/s x 2 bytes per process (4000
 frames of the CPU recipe: 205 MB). It is saved in the run directory with a fingerprint of the backbone's weights and
-of the data, so a resumed run (a preempted job, a chunked benchmark) reads it instead of recomputing it.
+of the data, so a resumed run (a preempted job, a chunked benchmark) reads it instead of recomputing it; the
+fingerprint is also written beside it (backbone_features.json), so a stale cache is recognised without loading it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,12 +23,13 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from datagen.format.atomic import write_bytes_atomic
+from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 from yolopose.data.dataset import MixedDataset, SampleKey, collate
 from yolopose.model.backbone import BackboneFeatures
 from yolopose.model.detector import YOLOPose
 
 CACHE_NAME = "backbone_features.pt"
+FINGERPRINT_NAME = "backbone_features.json"  # {"fingerprint": ...} of the features in CACHE_NAME
 BATCH = 16  # frames per backbone forward while filling the cache
 
 
@@ -95,14 +98,14 @@ def cached_feature_loader(
     """`loader` (same sampler, batch size and order) over its frames' cached backbone features.
 
     Reads run_dir/backbone_features.pt when its fingerprint matches, else computes the features and (where `write`:
-    the main process) saves them there.
+    the main process) saves them there, each file written atomically: the features, then their fingerprint.
     """
     dataset: MixedDataset = loader.dataset
     key = fingerprint(model, dataset)
-    path = Path(run_dir) / CACHE_NAME
+    path, fingerprint_path = Path(run_dir) / CACHE_NAME, Path(run_dir) / FINGERPRINT_NAME
     image_hw = tuple(dataset.datasets[0].config.input_size)
-    cached = torch.load(path, weights_only=True) if path.is_file() else None
-    if cached is not None and cached["fingerprint"] == key:
+    cached = _load_cache(path, fingerprint_path, key)
+    if cached is not None:
         features, targets = cached["features"], cached["targets"]
     else:
         features, targets = compute_features(model, dataset, device, progress)
@@ -110,6 +113,7 @@ def cached_feature_loader(
             path.parent.mkdir(parents=True, exist_ok=True)
             payload = {"fingerprint": key, "features": features, "targets": targets}
             write_bytes_atomic(path, _serialized(payload))
+            write_text_atomic(fingerprint_path, json.dumps({"fingerprint": key}) + "\n")
     megabytes = sum(f.numel() * f.element_size() for f in features) / 2**20
     tqdm.write(f"backbone features of {len(dataset)} frames cached ({megabytes:.0f} MB): {path}", file=sys.stderr)
     cache = CachedFeatureDataset(features, targets, image_hw)
@@ -121,6 +125,19 @@ def cached_feature_loader(
         generator=loader.generator,
         drop_last=loader.drop_last,
     )
+
+
+def _load_cache(path: Path, fingerprint_path: Path, key: str) -> dict | None:
+    """The cache at `path` if it holds the features of fingerprint `key`, else None; a stale one is not loaded."""
+    try:
+        stored = json.loads(fingerprint_path.read_text())["fingerprint"]
+    except (OSError, ValueError, KeyError, TypeError):  # absent (a cache of older code) or damaged: recompute
+        return None
+    if stored != key or not path.is_file():
+        return None
+    cached = torch.load(path, weights_only=True)
+    # The key stored with the features decides: the two files are written one after the other.
+    return cached if cached["fingerprint"] == key else None
 
 
 def _serialized(payload: dict) -> bytes:

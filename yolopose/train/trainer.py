@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
 from datagen.format.atomic import write_text_atomic
-from datagen.format.objects import ObjectSetMeta
+from datagen.format.objects import ObjectSetMeta, check_object_set
 from yolopose.checkpoint import (
     atomic_save,
     build_checkpoint,
@@ -43,7 +43,7 @@ from yolopose.checkpoint import (
     unwrap_model,
 )
 from yolopose.config import OptimConfig, ScheduleConfig, TrainConfig
-from yolopose.data.dataset import build_loader, check_object_set
+from yolopose.data.dataset import build_loader
 from yolopose.evaluate.evaluator import evaluate_model, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion

@@ -19,7 +19,7 @@ from datagen.format.codecs import (
     decode_image,
     decode_png16,
 )
-from datagen.format.objects import ObjectSetMeta
+from datagen.format.objects import ObjectSetMeta, check_object_set
 from datagen.format.shards.manifest import manifest_records
 from datagen.format.shards.schema import (
     FRAME_FIELDS,
@@ -76,11 +76,9 @@ class DatasetReader:
                     raise DatasetError(f"{self._path(position)} has {frames} frames, the manifest says {record.frames}")
                 if position == 0:
                     self.objects: ObjectSetMeta = read_object_meta(shard["objects"])
-                elif not np.array_equal(shard["objects/obj_ids"][()], self.objects.obj_ids):
-                    raise DatasetError(
-                        f"{self._path(position)} has objects {shard['objects/obj_ids'][()].tolist()}, "
-                        f"{self.shards[0].file} has {self.objects.obj_ids.tolist()}"
-                    )
+                else:
+                    objects = read_object_meta(shard["objects"])
+                    check_object_set(objects, self.objects, str(self._path(position)), str(self._path(0)))
                 scene_ids.append(shard["scene_id"][()])
                 im_ids.append(shard["im_id"][()])
                 image_sizes.append(shard["image_size"][()])
