@@ -25,7 +25,7 @@ import json, sys
 import torch
 import torch.distributed as dist
 from yolopose.config import load_train_config
-from yolopose.runtime import init_distributed
+from yolopose.runtime import barrier, cleanup_distributed, init_distributed
 from yolopose.train.trainer import Trainer
 
 config = load_train_config(sys.argv[1], sys.argv[3:])
@@ -39,7 +39,9 @@ if env.rank == 0:
     report = {"max_param_diff": float((gathered[0] - gathered[1]).abs().max()), "world_size": env.world_size,
               "last_eval": result.last_eval, "step": result.progress.step}
     open(sys.argv[2], "w").write(json.dumps(report))
-dist.destroy_process_group()
+del trainer  # as `yolopose train` leaves it: the DDP wrapper released, all ranks done, then the group destroyed
+barrier()
+cleanup_distributed()
 """
 
 

@@ -8,6 +8,7 @@ torchrun (single node, multi-node, elastic) exports RANK, WORLD_SIZE, LOCAL_RANK
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import time
 from dataclasses import dataclass
@@ -94,6 +95,9 @@ def init_distributed(device_preference: str = "auto", timeout_minutes: float = 3
 
 def cleanup_distributed() -> None:
     if dist.is_initialized():
+        # What still holds the group (a DDP wrapper in a reference cycle) goes first: gloo work that outlives the
+        # group is torn down during interpreter exit, where it can abort the process (SIGABRT, exit -6).
+        gc.collect()
         dist.destroy_process_group()
 
 

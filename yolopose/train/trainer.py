@@ -52,6 +52,7 @@ from yolopose.runtime import (
     DistEnv,
     all_reduce_sum,
     amp_dtype,
+    barrier,
     cleanup_distributed,
     follow_free_cores,
     init_distributed,
@@ -513,6 +514,8 @@ def train(config: TrainConfig, resume: str | Path | None = None) -> TrainResult:
     """Train (or resume) a run in this process, joining the torchrun job if there is one."""
     env = init_distributed(config.run.device)
     try:
-        return Trainer(config, env, resume).fit()
+        result = Trainer(config, env, resume).fit()
+        barrier()  # no rank destroys the group while another is still in a collective
+        return result
     finally:
         cleanup_distributed()
