@@ -13,12 +13,23 @@ one feature on, and with the default (all on), interleaved. `--contact-sheet` wr
 sequence next to the real frame.
 Then the cost of building a scene with and without physics settling (median wall and CPU ms) against rendering
 its sequence (goal <= 10 %).
+
+    python benchmarks/datagen_bench.py --rss-sequences 500 [--rss-frames 4] [--rss-workers 1] [--backend egl]
+
+instead measures memory over many sequences: it runs `datagen generate` itself (the CLI, default settings, 640 x 480,
+all the objects of --models-dir, a few frames per sequence so that many scenes are built and freed, shards of 10
+sequences) and samples the resident memory of the generating processes (the CLI with --rss-workers 1, else the sum
+of its workers) every 0.5 s against the sequences committed so far. It prints RSS every 50 sequences, then the
+medians over the first and the last tenth of the sequences, their difference (goal < 50 MB over 500 sequences) and
+the largest sample.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,6 +41,7 @@ from PIL import Image
 from datagen.format.camera import Camera
 from datagen.format.codecs import clipped_fraction, encode_image, write_image
 from datagen.format.shards import ShardWriter, init_dataset
+from datagen.format.shards.manifest import completed_shards
 from datagen.objects import load_bop_models
 from datagen.preview import tile
 from datagen.render import RenderConfig, Renderer
@@ -53,6 +65,7 @@ FEATURES = {
     "default (all on)": RenderConfig(),
 }
 CELL = (208, 156)  # contact-sheet cell (width, height): 6 cells stay under 300 kB as PNG
+RSS_PRINT_EVERY = 50  # sequences
 
 
 def rss_mb() -> float:
@@ -177,6 +190,67 @@ def scene_build_ms(objects, config, scenes: int) -> dict:
     return result
 
 
+def process_rss_mb(pid: int) -> float:
+    """Resident memory of process `pid` (0 once it is gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0.0
+    return next((int(line.split()[1]) / 1024.0 for line in status.splitlines() if line.startswith("VmRSS:")), 0.0)
+
+
+def generating_rss_mb(cli_pid: int, workers: int) -> float:
+    """RSS of the processes that render: the CLI itself, or the sum of its worker processes."""
+    if workers == 1:
+        return process_rss_mb(cli_pid)
+    children = Path(f"/proc/{cli_pid}/task/{cli_pid}/children")
+    pids = [int(p) for p in children.read_text().split()] if children.is_file() else []
+    # The spawn start method adds a resource tracker beside the workers; it renders nothing and stays small.
+    return sum(sorted(process_rss_mb(p) for p in pids)[-workers:])
+
+
+def rss_over_sequences(models_dir: Path, backend: str, sequences: int, frames: int, workers: int) -> list[tuple]:
+    """(sequences committed, RSS MB) sampled every 0.5 s while `datagen generate` runs, printed every
+    RSS_PRINT_EVERY sequences."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "data"
+        command = [sys.executable, "-m", "datagen.cli", "generate", "--objects", str(models_dir),
+                   "--sequences", str(sequences), "--frames-per-sequence", str(frames), "--sequences-per-shard", "10",
+                   "--backend", backend,
+                   "--workers", str(workers), "--no-progress", str(out)]  # fmt: skip
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL)
+        samples, printed = [], 0
+        while proc.poll() is None:
+            time.sleep(0.5)
+            done = _committed_sequences(out, frames)
+            rss = generating_rss_mb(proc.pid, workers)
+            if done and rss:
+                samples.append((done, rss))
+                if done >= printed + RSS_PRINT_EVERY or printed == 0:
+                    printed = done
+                    print(f"sequences {done:5d}  RSS {rss:7.1f} MB", flush=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"datagen generate exited {proc.returncode}")
+    return samples
+
+
+def rss_growth(samples: list[tuple[int, float]], sequences: int) -> tuple[float, float, float]:
+    """(median RSS while the first tenth of the sequences were committed, median over the last tenth, largest):
+    medians, as RSS swings by tens of MB within a scene."""
+    tenth = max(1, sequences // 10)
+    first = [mb for done, mb in samples if done <= samples[0][0] + tenth]
+    last = [mb for done, mb in samples if done >= samples[-1][0] - tenth]
+    return float(np.median(first)), float(np.median(last)), max(mb for _, mb in samples)
+
+
+def _committed_sequences(out: Path, frames: int) -> int:
+    """Sequences in the shards committed so far (0 while the manifest is not written yet)."""
+    try:
+        return sum(record.frames for record in completed_shards(out).values()) // frames
+    except (OSError, ValueError):
+        return 0
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -188,7 +262,25 @@ def main() -> None:
     parser.add_argument("--feature-frames", type=int, default=8, help="frames per image-formation setting (0: skip)")
     parser.add_argument("--contact-sheet", type=Path, help="write the first frame of each sequence + the real frame")
     parser.add_argument("--scenes", type=int, default=20, help="scenes built to time scene building and physics")
+    parser.add_argument("--rss-sequences", type=int, help="instead: RSS over this many sequences (the memory mode)")
+    parser.add_argument("--rss-frames", type=int, default=4, help="frames per sequence in the memory mode")
+    parser.add_argument("--rss-workers", type=int, default=1, help="`datagen generate --workers` in the memory mode")
     args = parser.parse_args()
+
+    if args.rss_sequences:
+        print(f"datagen generate: all objects  {args.rss_frames} frames/sequence  "
+              f"workers {args.rss_workers}  backend {args.backend}")  # fmt: skip
+        start = time.perf_counter()
+        samples = rss_over_sequences(
+            args.models_dir, args.backend, args.rss_sequences, args.rss_frames, args.rss_workers
+        )
+        start_mb, end_mb, peak_mb = rss_growth(samples, args.rss_sequences)
+        print(f"RSS                   {start_mb:7.1f} MB over the first tenth of the sequences, {end_mb:.1f} MB "
+              f"over the last, {peak_mb:.1f} MB at most (medians of the 0.5 s samples)")  # fmt: skip
+        print(f"RSS growth            {end_mb - start_mb:+7.1f} MB over {args.rss_sequences} sequences (goal < 50 MB)")
+        print(f"wall                  {time.perf_counter() - start:7.0f} s")
+        print(f"load average          {' '.join(f'{v:.1f}' for v in os.getloadavg())} (1, 5, 15 min)")
+        return
 
     objects = load_bop_models(args.models_dir, OBJ_IDS)
     config = SceneConfig(objects_per_scene=(len(OBJ_IDS), len(OBJ_IDS)))

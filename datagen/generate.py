@@ -8,6 +8,7 @@ what is finished.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import multiprocessing
 import os
@@ -183,6 +184,7 @@ def write_shard(
             for frame in _sequence_frames(config, objects, renderer, scene_id):
                 writer.add(frame)
                 on_frame()
+            release_freed_memory()
         return writer.commit()
 
 
@@ -199,6 +201,15 @@ def _sequence_frames(config: GeneratorConfig, objects: ObjectSet, renderer: Rend
         with_depth=config.with_depth,
         with_masks=config.with_masks,
     )
+
+
+def release_freed_memory() -> None:
+    """Return the C heap's free pages to the OS after a sequence; a no-op where the C library is not glibc."""
+    # glibc keeps freed pages for reuse: what each scene freed (meshes, textures, its PyBullet world) stayed resident
+    # and fragmented the heap, a little more after every sequence (issue 18; docs/datagen-scenes.md, "Memory").
+    libc = ctypes.CDLL(None)
+    if hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
 
 
 def generate_dataset(

@@ -199,6 +199,20 @@ def convex_collision_shape(mesh: trimesh.Trimesh) -> CollisionShape:
     return CollisionShape(com, DENSITY * float(hull.volume), vertices=hull.vertices)
 
 
+def _convex_mesh_shape(pb: ModuleType, vertices: list[list[float]], **kwargs: object) -> int:
+    """pb.createCollisionShape(GEOM_MESH, vertices=...) without its reference leak: pybullet increments the counts of
+    the vertex list and of every vertex in it and never decrements them, so each scene's distractor hulls stayed
+    alive for ever (about 11 KB a scene, issue 18). Whatever references the call added are released again."""
+    held = [vertices, *vertices]
+    before = [sys.getrefcount(item) for item in held]
+    collision = pb.createCollisionShape(pb.GEOM_MESH, vertices=vertices, **kwargs)
+    after = [sys.getrefcount(item) for item in held]  # counted exactly as `before`: the difference is pybullet's
+    for item, leaked in zip(held, np.subtract(after, before).tolist(), strict=True):
+        for _ in range(leaked):
+            ctypes.pythonapi.Py_DecRef(ctypes.py_object(item))
+    return collision
+
+
 def _pose_matrix(position: tuple, quaternion: tuple, center_of_mass: np.ndarray) -> np.ndarray:
     rotation = Rotation.from_quat(quaternion).as_matrix()
     pose = np.eye(4)
@@ -253,10 +267,11 @@ class Simulation:
     def add(self, shape: CollisionShape, world_from_obj: np.ndarray) -> int:
         """Create a body at `world_from_obj` (4x4 object pose), at rest; returns its id."""
         pb, com = self._pb, shape.center_of_mass
-        kwargs = {"fileName": shape.obj_file} if shape.obj_file else {"vertices": np.asarray(shape.vertices).tolist()}
-        collision = pb.createCollisionShape(
-            pb.GEOM_MESH, collisionFramePosition=(-com).tolist(), physicsClientId=self._client, **kwargs
-        )
+        frame = {"collisionFramePosition": (-com).tolist(), "physicsClientId": self._client}
+        if shape.obj_file:
+            collision = pb.createCollisionShape(pb.GEOM_MESH, fileName=shape.obj_file, **frame)
+        else:
+            collision = _convex_mesh_shape(pb, np.asarray(shape.vertices).tolist(), **frame)
         rotation = world_from_obj[:3, :3]
         body = pb.createMultiBody(
             shape.mass,

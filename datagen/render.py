@@ -14,6 +14,9 @@ maps that are rendered once per scene (lights and objects are static in a sequen
 radiance with a filmic curve instead of clipping it at 1, and silhouette edges are smoothed by a depth-edge filter
 (or by 2x supersampling).
 
+Longer than ~500 lines because the passes share one GL context and its framebuffers; pyrender's shader text is
+patched in datagen.render_shaders, the backend chosen in datagen.render_backend.
+
 The OpenCV -> OpenGL camera conversion lives only in `_opengl_camera` (pose) and `_set_intrinsics` (intrinsics).
 The headless OpenGL platform (EGL | OSMesa) is chosen and probed in `datagen.render_backend`; pyrender's shader text
 is patched in `datagen.render_shaders`.

@@ -16,6 +16,9 @@ Two parts, each optional in the config:
   RotEst is the model's own rotation with its translation head, EPnP runs on the same predicted keypoints with its
   own translation (as a user would run it), and "EPnP R + head t" isolates the rotation again.
 EPnP is `cv2.solvePnPRansac(..., flags=cv2.SOLVEPNP_EPNP)` with OpenCV's default RANSAC parameters unless configured.
+
+Longer than ~500 lines because the two parts share one config, one binning and one report; pose recovery
+itself is yolopose.pose_recovery's.
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@ from the config at that epoch, and the data order and augmentation are pure func
 a run that was killed and resumed logs the same per-step losses as one that never stopped (bit-identical on CPU; on
 GPU with run.deterministic). SIGTERM / SIGUSR1 (cluster preemption) finish the current step, save last.pt and
 return normally (exit status 0); rerunning the same command resumes from last.pt.
+
+Longer than ~500 lines because resume, schedule, checkpoints and validation share one run's state; the per-step
+work lives in yolopose.train.engine.
 """
 
 from __future__ import annotations
