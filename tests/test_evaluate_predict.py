@@ -58,11 +58,12 @@ def test_one_inference_pass_gives_the_evaluation_and_the_diagnosis(trained, tmp_
     alone = evaluate_checkpoint(checkpoint, data, tmp_path / "alone", batch_size=8, score_threshold=0.0, device="cpu")
     result, poses = evaluate_and_diagnose(checkpoint, data, tmp_path / "one_pass", max_frames=None, threshold=0.0)
     assert {p.name for p in (tmp_path / "one_pass").iterdir()} == {p.name for p in (tmp_path / "alone").iterdir()}
-    # Compared as JSON text, so NaN (a class or column without values) equals NaN.
-    assert json.dumps(result.class_mean) == json.dumps(alone.class_mean)
+    # Equal to rounding: torch's CPU kernels split their sums by the thread count, which follows the free cores
+    # (yolopose.runtime.follow_free_cores) and may differ between passes. NaN: a class or column without values.
+    assert result.class_mean == pytest.approx(alone.class_mean, rel=1e-6, nan_ok=True)
     assert result.cardinality_error == alone.cardinality_error and result.n_images == alone.n_images == 6
-    assert np.array_equal(result.add_s, alone.add_s, equal_nan=True)
-    assert json.dumps(poses) == json.dumps(diagnose_summary(checkpoint, data, None, 0.0))
+    assert np.allclose(result.add_s, alone.add_s, rtol=1e-6, atol=0.0, equal_nan=True)
+    assert poses == pytest.approx(diagnose_summary(checkpoint, data, None, 0.0), rel=1e-6, nan_ok=True)
 
 
 def test_predict_on_shards_writes_json_and_overlays(trained, tmp_path):
