@@ -19,7 +19,6 @@ import numpy as np
 from datagen.format import label_rules
 from datagen.format.geometry import all_in_front, project_points
 from datagen.format.shards import FrameLabels
-from datagen.objects import ObjectSet
 from datagen.render import RenderOutput
 from datagen.scene import Scene
 
@@ -48,7 +47,6 @@ def bbox_from_points(points_2d: np.ndarray) -> np.ndarray:
 
 def compute_labels(
     scene: Scene,
-    objects: ObjectSet,
     world_from_cam: np.ndarray,
     K: np.ndarray,  # noqa: N803
     render_output: RenderOutput,
@@ -64,7 +62,7 @@ def compute_labels(
     rows: list[dict[str, np.ndarray]] = []
     label_of = np.zeros(len(scene.objects) + 1, np.uint16)  # object index + 1 -> its label row + 1, 0 if not kept
     for k, placed in enumerate(scene.objects):
-        obj = objects.by_id(placed.obj_id)
+        obj = placed.model
         R, t = pose_in_camera(placed.world_from_obj, world_from_cam)  # noqa: N806
         if px_count_all[k] == 0 or not all_in_front(obj.mesh.convex_hull.vertices, R, t):
             continue

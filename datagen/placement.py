@@ -21,7 +21,7 @@ from scipy.spatial import ConvexHull, QhullError
 
 from datagen.cache import cached_arrays, mesh_digest
 from datagen.format.geometry import transform_points
-from datagen.objects import ObjectModel, ObjectSet
+from datagen.objects import ObjectModel
 from datagen.physics import CollisionShape, PhysicsConfig, Simulation, convex_collision_shape, object_collision_shape
 from datagen.scene import DISTRACTOR_SHAPES, Distractor, PlacedObject, SceneConfig, distractor_mesh
 
@@ -34,13 +34,12 @@ _STABLE_POSE_MERGE_DEG = 10.0  # poses whose "down" directions in the object fra
 
 
 def arrange_objects(
-    objects: ObjectSet,
     chosen: list[ObjectModel],
     table_size: np.ndarray,
     config: SceneConfig,
     rng: np.random.Generator,
 ) -> tuple[list[PlacedObject], list[Distractor]]:
-    """Pose and place `chosen` (from `objects`) on a table of `table_size`: the standing ones, then the stacked ones on
+    """Pose and place `chosen` on a table of `table_size`: the standing ones, then the stacked ones on
     their supports, then the distractors around them; with physics the ones to drop (and those that found no spot)
     are dropped and everything settles. Objects that find no place are left out."""
     standing, dropped, stacked = _draw_orientations(chosen, config, rng)
@@ -51,12 +50,12 @@ def arrange_objects(
         contact = bool(rng.random() < config.pose_prior.contact)
         result = _place(resting, half_area, footprints, config.object_gap, contact, rng)
         if result is not None:
-            placed.append(PlacedObject(obj.obj_id, result[0]))
+            placed.append(PlacedObject(obj, result[0]))
             footprints.append(result[1])
         elif config.physics.enabled:  # no free spot on the table: on top of the others
             dropped.append(obj)
     # The supports: the objects standing on the table (only needed when something is to be stacked).
-    tops = [_top_face(objects.by_id(p.obj_id).mesh.convex_hull.vertices, p.world_from_obj) for p in placed if stacked]
+    tops = [_top_face(p.model.mesh.convex_hull.vertices, p.world_from_obj) for p in placed if stacked]
     free_tops = list(range(len(tops)))  # one object per support
     for obj, resting in stacked:
         found = _stack(resting, tops, free_tops, footprints, config.object_gap, rng)
@@ -65,11 +64,11 @@ def arrange_objects(
         if found is None:
             dropped.append(obj)
             continue
-        placed.append(PlacedObject(obj.obj_id, found[0]))
+        placed.append(PlacedObject(obj, found[0]))
         footprints.append(found[1])  # keeps distractors clear of an overhang
     distractors = _sample_distractors(config, half_area, footprints, rng)
     if config.physics.enabled:
-        placed, distractors = _settle(objects, placed, dropped, distractors, table_size, half_area, config, rng)
+        placed, distractors = _settle(placed, dropped, distractors, table_size, half_area, config, rng)
     return placed, distractors
 
 
@@ -322,7 +321,6 @@ def _placement_half_side(
 
 
 def _settle(
-    objects: ObjectSet,
     placed: list[PlacedObject],
     dropped: list[ObjectModel],
     distractors: list[Distractor],
@@ -340,7 +338,7 @@ def _settle(
     with Simulation(table_size, physics) as sim:
         owners: dict[int, ObjectModel | Distractor] = {}
         for p in placed:
-            obj = objects.by_id(p.obj_id)
+            obj = p.model
             owners[sim.add(object_collision_shape(obj.mesh), p.world_from_obj)] = obj
         for d in distractors:
             owners[sim.add(convex_collision_shape(d.mesh()), d.world_from_shape)] = d
@@ -353,7 +351,7 @@ def _settle(
             if not pending:
                 break
         final = {body: sim.pose(body) for body in owners}
-    settled_objects = [PlacedObject(o.obj_id, final[b]) for b, o in owners.items() if isinstance(o, ObjectModel)]
+    settled_objects = [PlacedObject(o, final[b]) for b, o in owners.items() if isinstance(o, ObjectModel)]
     settled_distractors = [
         Distractor(o.shape, o.extents, final[b], o.color) for b, o in owners.items() if isinstance(o, Distractor)
     ]

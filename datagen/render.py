@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from datagen.objects import ObjectSet
+from datagen.objects import ObjectModel
 from datagen.render_backend import (
     RenderBackendError,
     backend_hint,
@@ -321,12 +321,12 @@ class Renderer:
     # -- scene --------------------------------------------------------------------------------------------------------
 
     def set_scene(self, scene: Scene) -> None:
-        """Build the pyrender scene for one sequence (meshes come from `scene.object_set`)."""
+        """Build the pyrender scene for one sequence."""
         pr = self._pyrender
         ambient = np.full(3, scene.ambient * scene.exposure)
         pr_scene = _ordered_scene_class(pr)(bg_color=np.zeros(4), ambient_light=ambient)
         self._object_nodes = [
-            pr_scene.add(self._object_mesh(scene.object_set, p.obj_id), name=f"a{k:03d}", pose=p.world_from_obj)
+            pr_scene.add(self._object_mesh(p.model), name=f"a{k:03d}", pose=p.world_from_obj)
             for k, p in enumerate(scene.objects)
         ]
         for k, distractor in enumerate(scene.distractors):
@@ -358,8 +358,8 @@ class Renderer:
             spot._generate_shadow_texture(size=SHADOW_MAP_SIZE)  # pyrender would allocate its default size
         return spot
 
-    def _object_mesh(self, objects: ObjectSet, obj_id: int) -> object:
-        mesh = objects.by_id(obj_id).mesh
+    def _object_mesh(self, model: ObjectModel) -> object:
+        obj_id, mesh = model.obj_id, model.mesh
         cached = self._mesh_cache.get(obj_id)
         if cached is None or cached[0] is not mesh:  # another object set may reuse the id with another mesh
             cached = (mesh, self._pyrender.Mesh.from_trimesh(mesh))

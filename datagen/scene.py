@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from datagen.objects import ObjectSet
+from datagen.objects import ObjectModel
 from datagen.physics import PhysicsConfig
 
 DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere", "cone")
@@ -214,10 +214,14 @@ class SceneConfig(BaseModel):
 
 @dataclass(frozen=True)
 class PlacedObject:
-    """A labeled object instance: its obj_id and 4x4 world-from-object pose."""
+    """A labeled object instance: its model (mesh, keypoints, id) and 4x4 world-from-object pose."""
 
-    obj_id: int
+    model: ObjectModel
     world_from_obj: np.ndarray
+
+    @property
+    def obj_id(self) -> int:
+        return self.model.obj_id
 
 
 @dataclass(frozen=True)
@@ -283,7 +287,6 @@ class Scene:
     ambient: float
     table_size: np.ndarray  # (2,) metres
     look_at: np.ndarray  # (3,) world point the camera aims at: the centre of the objects' bounding box
-    object_set: ObjectSet = field(repr=False)  # the set the objects were drawn from: their meshes and keypoints
     exposure: float = 1.0  # multiplies every light's intensity and the ambient term (the camera's exposure)
 
 

@@ -44,10 +44,10 @@ def sample_scene(
         candidates = rng.permutation(balanced_objects(len(pool), high, *balance)).tolist()
     chosen = [pool[i] for i in sorted(candidates[:count])]
     table_size = rng.uniform(config.table_size[0], config.table_size[1], size=2)
-    placed, distractors = arrange_objects(objects, chosen, table_size, config, rng)
+    placed, distractors = arrange_objects(chosen, table_size, config, rng)
     placed.sort(key=lambda p: p.obj_id)
     room_half = float(rng.uniform(*config.room_half_size))
-    look_at = _objects_centre(objects, placed)
+    look_at = _objects_centre(placed)
     appearance = config.appearance
     return Scene(
         objects=tuple(placed),
@@ -57,7 +57,6 @@ def sample_scene(
         ambient=float(rng.uniform(*config.ambient)),
         table_size=table_size,
         look_at=look_at,
-        object_set=objects,
         exposure=sample_exposure(appearance, rng),
     )
 
@@ -80,12 +79,12 @@ def _object_pool(objects: ObjectSet, config: SceneConfig) -> list[ObjectModel]:
     return [objects.by_id(i) for i in sorted(set(config.obj_ids))]
 
 
-def _objects_centre(objects: ObjectSet, placed: list[PlacedObject]) -> np.ndarray:
+def _objects_centre(placed: list[PlacedObject]) -> np.ndarray:
     if not placed:
         return np.array([0.0, 0.0, 0.05])
     corners = []
     for p in placed:
-        vertices = objects.by_id(p.obj_id).mesh.convex_hull.vertices
+        vertices = p.model.mesh.convex_hull.vertices
         corners.append(transform_points(vertices, p.world_from_obj[:3, :3], p.world_from_obj[:3, 3]))
     points = np.concatenate(corners)
     return (points.min(axis=0) + points.max(axis=0)) / 2

@@ -53,7 +53,7 @@ def render_sequence(
     renderer.set_scene(scene)
     for im_id, world_from_cam in enumerate(trajectory):
         output = renderer.render(world_from_cam, K)
-        labels, mask_visib = compute_labels(scene, objects, world_from_cam, K, output, min_visib_fract)
+        labels, mask_visib = compute_labels(scene, world_from_cam, K, output, min_visib_fract)
         yield Frame(
             image=output.color,
             K=K.copy(),

@@ -48,7 +48,7 @@ def rendered(objects, renderer):
         renderer.set_scene(scene)
         for pose in camera_trajectory(scene, config, 3, rng)[::2]:
             output = renderer.render(pose, camera.K)
-            labels, mask = compute_labels(scene, objects, pose, camera.K, output, min_visib_fract=0.0)
+            labels, mask = compute_labels(scene, pose, camera.K, output, min_visib_fract=0.0)
             frames.append((scene, pose, camera.K, output, labels, mask))
     return frames
 
@@ -247,8 +247,8 @@ def test_more_objects_than_one_code_pass_holds(objects):
     for k in range(26):
         pose = np.eye(4)
         pose[:3, 3] = [0.25 * (k % 6 - 2.5), 0.25 * (k // 6 - 2), 0.0]
-        placed.append(PlacedObject(OBJ_IDS[k % len(OBJ_IDS)], pose))
-    scene = Scene(tuple(placed), (), (), (), 0.5, np.ones(2), np.zeros(3), objects)
+        placed.append(PlacedObject(objects.by_id(OBJ_IDS[k % len(OBJ_IDS)]), pose))
+    scene = Scene(tuple(placed), (), (), (), 0.5, np.ones(2), np.zeros(3))
     look_down = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera 2.5 m above the origin, looking down
     look_down[2, 3] = 2.5
     with Renderer(camera.width, camera.height) as renderer:

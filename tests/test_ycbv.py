@@ -64,12 +64,12 @@ def native_root(objects, frames_cache, ycbv_dir: Path, tmp_path_factory: pytest.
     for inst in gt:
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = inst["cam_R_m2c"], inst["cam_t_m2c"] / 1000.0
-        placed.append(PlacedObject(inst["obj_id"], pose))
+        placed.append(PlacedObject(objects.by_id(inst["obj_id"]), pose))
         R, t = frames[inst["obj_id"]].pose_from_bop(pose[:3, :3], pose[:3, 3])  # noqa: N806
         rotations.append(R)
         translations.append(t)
     with Renderer(640, 480) as renderer:
-        renderer.set_scene(Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3), objects))
+        renderer.set_scene(Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3)))
         out = renderer.render(np.eye(4), K)
     ids = np.array([inst["obj_id"] for inst in gt])
     label = np.where(out.visible_mask >= 0, ids[np.maximum(out.visible_mask, 0)], 0)

@@ -340,8 +340,8 @@ def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
     for obj_id, R, t in zip(src.obj_id, src.R, src.t, strict=True):
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = R, t
-        placed.append(PlacedObject(int(obj_id), pose))
-    scene = Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3), objects)
+        placed.append(PlacedObject(objects.by_id(int(obj_id)), pose))
+    scene = Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3))
     renderer = _worker_renderer(src.camera.width, src.camera.height, src.backend)
     renderer.set_scene(scene)
     return renderer.render_silhouettes(np.eye(4), src.camera.K)
