@@ -14,12 +14,12 @@ sequence next to the real frame.
 Then the cost of building a scene with and without physics settling (median wall and CPU ms) against rendering
 its sequence (goal <= 10 %).
 
-    python benchmarks/datagen_bench.py --rss-sequences 500 [--rss-frames 4] [--rss-workers 1] [--backend egl]
+    python benchmarks/datagen_bench.py --rss-sequences 500 [--rss-frames 4] [--backend egl]
 
 instead measures memory over many sequences: it runs `datagen generate` itself (the CLI, default settings, 640 x 480,
 all the objects of --models-dir, a few frames per sequence so that many scenes are built and freed, shards of 10
-sequences) and samples the resident memory of the generating processes (the CLI with --rss-workers 1, else the sum
-of its workers) every 0.5 s against the sequences committed so far. It prints RSS every 50 sequences, then the
+sequences, one process: a worker of `--workers N` runs the same `write_shard` per shard) and samples its resident
+memory every 0.5 s against the sequences committed so far. It prints RSS every 50 sequences, then the
 medians over the first and the last tenth of the sequences, their difference (goal < 50 MB over 500 sequences) and
 the largest sample.
 """
@@ -68,11 +68,13 @@ CELL = (208, 156)  # contact-sheet cell (width, height): 6 cells stay under 300 
 RSS_PRINT_EVERY = 50  # sequences
 
 
-def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    raise RuntimeError("VmRSS not found in /proc/self/status")
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident memory of process `pid` (this one by default; 0 once it is gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0.0
+    return next((int(line.split()[1]) / 1024.0 for line in status.splitlines() if line.startswith("VmRSS:")), 0.0)
 
 
 def sequence_poses(objects, config, scene_id: int, n_frames: int) -> np.ndarray:
@@ -190,40 +192,20 @@ def scene_build_ms(objects, config, scenes: int) -> dict:
     return result
 
 
-def process_rss_mb(pid: int) -> float:
-    """Resident memory of process `pid` (0 once it is gone)."""
-    try:
-        status = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return 0.0
-    return next((int(line.split()[1]) / 1024.0 for line in status.splitlines() if line.startswith("VmRSS:")), 0.0)
-
-
-def generating_rss_mb(cli_pid: int, workers: int) -> float:
-    """RSS of the processes that render: the CLI itself, or the sum of its worker processes."""
-    if workers == 1:
-        return process_rss_mb(cli_pid)
-    children = Path(f"/proc/{cli_pid}/task/{cli_pid}/children")
-    pids = [int(p) for p in children.read_text().split()] if children.is_file() else []
-    # The spawn start method adds a resource tracker beside the workers; it renders nothing and stays small.
-    return sum(sorted(process_rss_mb(p) for p in pids)[-workers:])
-
-
-def rss_over_sequences(models_dir: Path, backend: str, sequences: int, frames: int, workers: int) -> list[tuple]:
+def rss_over_sequences(models_dir: Path, backend: str, sequences: int, frames: int) -> list[tuple]:
     """(sequences committed, RSS MB) sampled every 0.5 s while `datagen generate` runs, printed every
     RSS_PRINT_EVERY sequences."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "data"
         command = [sys.executable, "-m", "datagen.cli", "generate", "--objects", str(models_dir),
                    "--sequences", str(sequences), "--frames-per-sequence", str(frames), "--sequences-per-shard", "10",
-                   "--backend", backend,
-                   "--workers", str(workers), "--no-progress", str(out)]  # fmt: skip
+                   "--backend", backend, "--no-progress", str(out)]  # fmt: skip
         proc = subprocess.Popen(command, stdout=subprocess.DEVNULL)
         samples, printed = [], 0
         while proc.poll() is None:
             time.sleep(0.5)
             done = _committed_sequences(out, frames)
-            rss = generating_rss_mb(proc.pid, workers)
+            rss = rss_mb(proc.pid)
             if done and rss:
                 samples.append((done, rss))
                 if done >= printed + RSS_PRINT_EVERY or printed == 0:
@@ -264,16 +246,12 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=20, help="scenes built to time scene building and physics")
     parser.add_argument("--rss-sequences", type=int, help="instead: RSS over this many sequences (the memory mode)")
     parser.add_argument("--rss-frames", type=int, default=4, help="frames per sequence in the memory mode")
-    parser.add_argument("--rss-workers", type=int, default=1, help="`datagen generate --workers` in the memory mode")
     args = parser.parse_args()
 
     if args.rss_sequences:
-        print(f"datagen generate: all objects  {args.rss_frames} frames/sequence  "
-              f"workers {args.rss_workers}  backend {args.backend}")  # fmt: skip
+        print(f"datagen generate: all objects  {args.rss_frames} frames/sequence  backend {args.backend}")
         start = time.perf_counter()
-        samples = rss_over_sequences(
-            args.models_dir, args.backend, args.rss_sequences, args.rss_frames, args.rss_workers
-        )
+        samples = rss_over_sequences(args.models_dir, args.backend, args.rss_sequences, args.rss_frames)
         start_mb, end_mb, peak_mb = rss_growth(samples, args.rss_sequences)
         print(f"RSS                   {start_mb:7.1f} MB over the first tenth of the sequences, {end_mb:.1f} MB "
               f"over the last, {peak_mb:.1f} MB at most (medians of the 0.5 s samples)")  # fmt: skip

@@ -338,8 +338,7 @@ def _settle(
     with Simulation(table_size, physics) as sim:
         owners: dict[int, ObjectModel | Distractor] = {}
         for p in placed:
-            obj = p.model
-            owners[sim.add(object_collision_shape(obj.mesh), p.world_from_obj)] = obj
+            owners[sim.add(object_collision_shape(p.model.mesh), p.world_from_obj)] = p.model
         for d in distractors:
             owners[sim.add(convex_collision_shape(d.mesh()), d.world_from_shape)] = d
         pending = list(dropped)
