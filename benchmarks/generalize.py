@@ -34,8 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 CPU = builtin_config("cpu")
 SHARED = ROOT.parent / "shared"
 MODELS = SHARED / "ycbv" / "models_bop_textured"
-# (training sequences, epochs, lr drop epoch): the 30-minute default and --long (<= 90 minutes).
-SETTINGS = {"default": (200, 7, 6), "long": (500, 9, 8)}
+# (training sequences, epochs, lr drop epoch): the 30-minute default and --long (<= 90 minutes at 17-19 img/s;
+# 91.7 minutes measured at 9.5 img/s, docs/training.md "Ninth round").
+SETTINGS = {"default": (200, 7, 6), "long": (500, 5, 4)}
 SPLITS = ("train", "held_out")
 COLUMNS = (
     ("auc_adds", "ADD-S", "{:5.1f}"),
