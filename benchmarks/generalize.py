@@ -1,8 +1,9 @@
 """Train the CPU recipe on generated sequences of real YCB-V objects; track training- and held-out-frame poses.
 
 The held-out sequences share the objects but not the seed: other arrangements, lights and camera paths. Training
-uses `yolopose/configs/cpu.yaml` in chunks of --eval-every epochs (each resumes last.pt, so the run is one run).
-After each chunk it evaluates, on held-out frames and on as many evenly spaced training frames, the class-mean
+uses `yolopose/configs/cpu.yaml` in stages of --eval-every epochs (`schedule.stop_at_epoch`: each resumes last.pt
+under one schedule over all the epochs, so the run is one run).
+After each stage it evaluates, on held-out frames and on as many evenly spaced training frames, the class-mean
 AUC ADD-S, AUC ADD(-S), ADD(-S)@0.1d and cardinality error (yolopose.evaluate) and the median keypoint, translation
 and rotation errors, RotEst and EPnP (benchmarks.diagnose), and prints them with the wall minutes since the start
 (data generation and these evaluations included). curve.json and curve.png hold the curves against minutes; the
@@ -156,7 +157,9 @@ def main() -> None:
     epoch = 0
     while epoch < args.epochs:
         epoch = min(epoch + args.eval_every, args.epochs)
-        config = load_train_config(CPU, [*overrides(train_dir, run_dir, args), f"schedule.epochs={epoch}"])
+        # One schedule over all epochs (a cosine spans them), trained in stages that each resume last.pt.
+        stage = [f"schedule.epochs={args.epochs}", f"schedule.stop_at_epoch={epoch}"]
+        config = load_train_config(CPU, [*overrides(train_dir, run_dir, args), *stage])
         if train(config).preempted:
             print("preempted: a resumed run would not measure one run's wall time; remove the run and rerun")
             return

@@ -66,6 +66,10 @@ def test_config_round_trips_through_json():
         (["optim.learning_rate=1"], "optim.learning_rate: Extra inputs are not permitted"),
         (["model.backbone=vgg"], "model.backbone: unknown backbone 'vgg'; choose one of"),
         (["schedule.lr_drop_epochs=[5, 3]"], "schedule.lr_drop_epochs: lr_drop_epochs must be positive, ascending"),
+        (
+            ["schedule.lr_schedule=cosine", "schedule.lr_drop_epochs=[5]"],
+            "schedule: lr_drop_epochs is for lr_schedule step: set it to [] with lr_schedule cosine",
+        ),
         (["model.keypoints=bb32"], "model.keypoints: Input should be 'ibb32', 'bb8' or 'fps8'"),
         (["data.keypoints=bb8"], "data: keypoints is no longer a data setting: set model.keypoints"),
         (["val.data.keypoints=ibb32"], "val.data: keypoints is no longer a data setting: set model.keypoints"),

@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import pytest
@@ -25,7 +24,7 @@ from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
 from yolopose.train.engine import StepRecord, train_one_epoch
 from yolopose.train.logger import read_metrics
-from yolopose.train.trainer import LAST, build_scheduler, train
+from yolopose.train.trainer import LAST, learning_rates, train
 
 SMALL = builtin_config("small")
 TINY = [
@@ -160,39 +159,34 @@ def test_resume_with_an_extended_schedule_applies_its_new_drop(dataset, tmp_path
     assert lr[4] == pytest.approx(1e-4) and lr[5] == pytest.approx(1e-5) and sorted(lr) == list(range(1, 9))
 
 
-def test_a_resumed_schedule_continues_the_uninterrupted_rates_and_follows_its_config():
+def test_the_rates_of_a_step_are_those_of_the_config_at_its_epoch_and_step():
     optim = OptimConfig(lr=1e-3, backbone_lr=1e-4)
-    schedule = ScheduleConfig(epochs=6, lr_drop_epochs=[2, 4], lr_drop_factor=0.5)
+    step = ScheduleConfig(epochs=6, lr_drop_epochs=[2, 4], lr_drop_factor=0.5)
+    assert learning_rates(optim, step, 1, 19, 10) == pytest.approx({"main": 1e-3, "backbone": 1e-4})
+    assert learning_rates(optim, step, 3, 35, 10) == pytest.approx({"main": 5e-4, "backbone": 5e-5})
+    assert learning_rates(optim, step, 5, 59, 10) == pytest.approx({"main": 2.5e-4, "backbone": 2.5e-5})
+    # Reshaped on resume: another base rate, a frozen backbone, another drop.
+    reshaped = learning_rates(OptimConfig(lr=2e-3, backbone_lr=0), ScheduleConfig(lr_drop_epochs=[3]), 3, 30, 10)
+    assert reshaped == pytest.approx({"main": 2e-4, "backbone": 0.0})
 
-    def optimizer() -> torch.optim.Optimizer:
-        main, backbone = torch.nn.Parameter(torch.zeros(2)), torch.nn.Parameter(torch.zeros(2))
-        return torch.optim.AdamW([{"params": [main], "name": "main"}, {"params": [backbone], "name": "backbone"}])
+    cosine = ScheduleConfig(epochs=4, lr_schedule="cosine", lr_drop_epochs=[], lr_min_factor=0.1)
+    factors = [cosine.lr_factor(s // 10, s, 10) for s in (0, 10, 20, 30, 40)]
+    assert factors == pytest.approx([1.0, 0.1 + 0.9 * (1 + 2**-0.5) / 2, 0.55, 0.1 + 0.9 * (1 - 2**-0.5) / 2, 0.1])
+    assert cosine.lr_factor(5, 55, 10) == pytest.approx(0.1)  # past the horizon: resumed with fewer epochs
 
-    uninterrupted = optimizer()
-    scheduler = build_scheduler(uninterrupted, optim, schedule)
-    rates, saved = [], None
-    for epoch in range(schedule.epochs):
-        rates.append([g["lr"] for g in uninterrupted.param_groups])
-        uninterrupted.step()
-        scheduler.step()
-        if epoch == 2:
-            saved = uninterrupted.state_dict()  # the optimizer state of a checkpoint at the start of epoch 3
-    assert rates[0] == [1e-3, 1e-4] and rates[2] == [5e-4, 5e-5] and rates[5] == [2.5e-4, 2.5e-5]
 
-    resumed = optimizer()
-    resumed.load_state_dict(saved)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # replaying the done epochs warns about nothing
-        scheduler = build_scheduler(resumed, optim, schedule, epoch=3)
-    for epoch in range(3, schedule.epochs):
-        assert [g["lr"] for g in resumed.param_groups] == rates[epoch], epoch  # exactly: the same multiplications
-        resumed.step()
-        scheduler.step()
-
-    reshaped = optimizer()
-    reshaped.load_state_dict(saved)
-    build_scheduler(reshaped, OptimConfig(lr=2e-3, backbone_lr=0), ScheduleConfig(lr_drop_epochs=[3]), epoch=3)
-    assert [g["lr"] for g in reshaped.param_groups] == [2e-4, 0.0]
+def test_a_cosine_run_trained_in_stages_logs_the_rates_of_one_uninterrupted_run(dataset, tmp_path):
+    cosine = [*TINY, f"data.sources.0.path={dataset}", "optim.lr=1e-4", "schedule.epochs=3"]
+    cosine += ["schedule.lr_schedule=cosine", "schedule.lr_drop_epochs=[]", "schedule.lr_min_factor=0"]
+    train(load_train_config(SMALL, [*cosine, f"run.dir={tmp_path / 'staged'}", "schedule.stop_at_epoch=1"]))
+    assert torch.load(tmp_path / "staged" / LAST, weights_only=True)["training"]["progress"]["epoch"] == 1
+    train(load_train_config(SMALL, [*cosine, f"run.dir={tmp_path / 'staged'}"]))  # resumes last.pt to the end
+    train(load_train_config(SMALL, [*cosine, f"run.dir={tmp_path / 'whole'}"]))
+    staged, whole = (read_metrics(tmp_path / name / "metrics.jsonl", "train") for name in ("staged", "whole"))
+    rates = [r["lr_main"] for r in staged]
+    assert [r["step"] for r in staged] == list(range(1, 13)) and rates == [r["lr_main"] for r in whole]
+    # Step s (1-based) of 12 runs at the rate of position s - 1 on the half cosine, from the base rate down.
+    assert rates == pytest.approx([1e-4 * 0.5 * (1 + math.cos(math.pi * s / 12)) for s in range(12)])
 
 
 def test_train_one_epoch_runs_every_batch_or_stops_when_the_hook_says(dataset):

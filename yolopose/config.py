@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,12 +43,22 @@ class OptimConfig(StrictConfig):
 
 
 class ScheduleConfig(StrictConfig):
-    """Epoch-based step schedule: the learning rate is multiplied by lr_drop_factor at each drop epoch."""
+    """The learning-rate schedule over `epochs` and when a call stops.
+
+    `step`: the rate is multiplied by lr_drop_factor at each of lr_drop_epochs (DETR's, the paper's). `cosine`: the
+    rate falls every step along a half cosine from the base rate to lr_min_factor x the base rate at the end of
+    `epochs` (max_steps and stop_at_epoch end a call early without reshaping it).
+    """
 
     epochs: int = Field(200, gt=0)
+    lr_schedule: Literal["step", "cosine"] = "step"
     lr_drop_epochs: list[int] = Field(default_factory=lambda: [150])
     lr_drop_factor: float = Field(0.1, gt=0, le=1)
+    lr_min_factor: float = Field(0.01, ge=0, le=1, description="cosine: the final rate as a fraction of the base")
     max_steps: int | None = Field(None, gt=0, description="stop after this many optimizer steps in total")
+    stop_at_epoch: int | None = Field(
+        None, gt=0, description="end this call after this epoch; a later call with a larger value resumes last.pt"
+    )
     eval_every: int = Field(10, ge=0, description="epochs between evaluations on val; 0 never")
     checkpoint_every_steps: int = Field(0, ge=0, description="also save last.pt every n steps; 0: each epoch end")
 
@@ -58,6 +69,24 @@ class ScheduleConfig(StrictConfig):
         if any(e <= 0 for e in value) or value != sorted(set(value)):
             raise ValueError(f"lr_drop_epochs must be positive, ascending and unique, got {value}")
         return value
+
+    @model_validator(mode="after")
+    def _no_drops_with_cosine(self) -> ScheduleConfig:
+        # Drops that a cosine schedule would silently ignore.
+        if self.lr_schedule == "cosine" and self.lr_drop_epochs:
+            raise ValueError("lr_drop_epochs is for lr_schedule step: set it to [] with lr_schedule cosine")
+        return self
+
+    def end_epoch(self) -> int:
+        """The epoch this call trains up to."""
+        return self.epochs if self.stop_at_epoch is None else min(self.epochs, self.stop_at_epoch)
+
+    def lr_factor(self, epoch: int, step: int, steps_per_epoch: int) -> float:
+        """The multiple of the base learning rates for the optimizer step after `step` steps, inside `epoch`."""
+        if self.lr_schedule == "cosine":
+            done = min(step / (self.epochs * steps_per_epoch), 1.0)
+            return self.lr_min_factor + (1.0 - self.lr_min_factor) * 0.5 * (1.0 + math.cos(math.pi * done))
+        return self.lr_drop_factor ** sum(epoch >= drop for drop in self.lr_drop_epochs)
 
 
 class ValConfig(StrictConfig):

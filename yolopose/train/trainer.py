@@ -1,4 +1,4 @@
-"""The training loop: AdamW with a separate backbone learning rate, step schedule, clipping, AMP, DDP, checkpoints.
+"""The training loop: AdamW with a separate backbone rate, step or cosine schedule, clipping, AMP, DDP, checkpoints.
 
 One `Trainer` per process. Launch with `yolopose train CONFIG` (one process) or under torchrun (one process per GPU;
 docs/training.md). The steps themselves are yolopose.train.engine's; the Trainer builds the run and owns resume,
@@ -18,11 +18,9 @@ from __future__ import annotations
 import math
 import os
 import random
-import re
 import signal
 import sys
 import threading
-import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -153,25 +151,17 @@ def param_groups(model: nn.Module, lr: float, backbone_lr: float) -> list[dict]:
     return groups
 
 
-def build_scheduler(
-    optimizer: torch.optim.Optimizer, optim: OptimConfig, schedule: ScheduleConfig, epoch: int = 0
-) -> torch.optim.lr_scheduler.MultiStepLR:
-    """The configured step schedule as it stands at the start of `epoch`, built at epoch 0 and stepped once per epoch
-    done: a resumed run follows the schedule of the config it resumes with (extended or reshaped: more epochs, other
-    drops, another base lr), and with the checkpoint's own config its rates equal those of an uninterrupted run."""
-    base = {"main": optim.lr, "backbone": optim.backbone_lr}
-    for group in optimizer.param_groups:  # a loaded optimizer state holds the checkpoint's rates
-        group["lr"] = base[group["name"]]
-        group.pop("initial_lr", None)  # the scheduler records the base rates afresh
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(
-        optimizer, milestones=schedule.lr_drop_epochs, gamma=schedule.lr_drop_factor
-    )
-    with warnings.catch_warnings():
-        # Replaying epochs whose optimizer steps happened before the checkpoint: no rate of the schedule is skipped.
-        warnings.filterwarnings("ignore", message=re.escape("Detected call of `lr_scheduler.step()` before"))
-        for _ in range(epoch):
-            scheduler.step()
-    return scheduler
+def learning_rates(
+    optim: OptimConfig, schedule: ScheduleConfig, epoch: int, step: int, steps_per_epoch: int
+) -> dict[str, float]:
+    """Each parameter group's rate for the step after `step` steps, inside `epoch`: its base rate times the
+    schedule's factor.
+
+    A pure function of the config and the position, so a resumed run follows the schedule of the config it resumes
+    with (extended or reshaped: more epochs, other drops, another base lr), and with the checkpoint's own config its
+    rates equal those of an uninterrupted run (a loaded optimizer state's rates are overwritten)."""
+    factor = schedule.lr_factor(epoch, step, steps_per_epoch)
+    return {"main": optim.lr * factor, "backbone": optim.backbone_lr * factor}
 
 
 def seed_everything(seed: int) -> None:
@@ -230,7 +220,7 @@ class Trainer:
                 write=env.is_main,
                 progress=env.is_main and config.run.progress,
             )
-        self.scheduler = build_scheduler(self.optimizer, optim, config.schedule, self.progress.epoch)
+        self._set_learning_rates()
         self.logger = RunLogger(self.run_dir, env.is_main, resume_step=self.progress.step if checkpoint else None)
         self._window = StepTotals()  # the steps since the last train log record
         self._stop = threading.Event()  # set by the preemption signal handler
@@ -320,7 +310,7 @@ class Trainer:
         except RuntimeError:
             raise ValueError(f"{path} does not fit the model of this config (was model.* changed?)") from None
         saved = state["training"]
-        self.optimizer.load_state_dict(saved["optimizer"])  # its learning rates are reset by build_scheduler
+        self.optimizer.load_state_dict(saved["optimizer"])  # its learning rates are reset by set_learning_rates
         self.progress = Progress(**saved["progress"])
         self.scaler.load_state_dict(saved["scaler"])
         rng = saved["rng"]
@@ -338,7 +328,7 @@ class Trainer:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_text_atomic(self.run_dir / CONFIG_NAME, self.config.model_dump_json(indent=2) + "\n")
         try:
-            while self.progress.epoch < self.config.schedule.epochs and not self._reached_max_steps():
+            while self.progress.epoch < self.config.schedule.end_epoch() and not self._reached_max_steps():
                 finished = self._train_epoch()
                 if not finished:  # stopped inside the epoch: preemption or max_steps
                     self._save(LAST)
@@ -354,6 +344,16 @@ class Trainer:
                 f"preempted: saved {self.run_dir / LAST} at step {self.progress.step}; rerun to resume", file=sys.stderr
             )
         return TrainResult(self.run_dir, self.progress, preempted, self.last_eval)
+
+    def _learning_rates(self, step: int) -> dict[str, float]:
+        config = self.config
+        return learning_rates(config.optim, config.schedule, self.progress.epoch, step, len(self.loader))
+
+    def _set_learning_rates(self) -> None:
+        """The rates of the next step."""
+        rates = self._learning_rates(self.progress.step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = rates[group["name"]]
 
     def _reached_max_steps(self) -> bool:
         limit = self.config.schedule.max_steps
@@ -389,6 +389,7 @@ class Trainer:
         """Count, log and checkpoint the step; True ends the epoch (preemption on any rank, max_steps)."""
         self.progress.batch += 1
         self.progress.step += 1
+        self._set_learning_rates()
         follow_free_cores(self.device)
         self._window.add(record)
         self._stopping = self._sync_flags(record.terms["loss"])
@@ -432,8 +433,9 @@ class Trainer:
         self.progress.epoch_loss_steps += window.steps
         # Global: every rank ran as many images in the same wall time.
         means["images_per_s"] = window.images * self.env.world_size / max(window.seconds, 1e-9)
-        for group in self.optimizer.param_groups:
-            means[f"lr_{group['name']}"] = group["lr"]
+        # The rates of the window's last step (the optimizer holds the next step's already).
+        for name, rate in self._learning_rates(self.progress.step - 1).items():
+            means[f"lr_{name}"] = rate
         if self.scaler.is_enabled():
             means["amp_scale"] = self.scaler.get_scale()
         self.logger.log("train", self.progress.step, self.progress.epoch, means)
@@ -443,13 +445,15 @@ class Trainer:
         progress, schedule = self.progress, self.config.schedule
         epoch = progress.epoch
         epoch_loss = progress.epoch_loss_sum / max(progress.epoch_loss_steps, 1)
-        self.logger.log("epoch", progress.step, epoch, {"loss": epoch_loss, "lr": self.optimizer.param_groups[0]["lr"]})
-        self.scheduler.step()
+        self.logger.log(
+            "epoch", progress.step, epoch, {"loss": epoch_loss, "lr": self._learning_rates(progress.step - 1)["main"]}
+        )
         score = -epoch_loss
-        last_epoch = epoch + 1 == schedule.epochs or self._reached_max_steps()
+        last_epoch = epoch + 1 == schedule.end_epoch() or self._reached_max_steps()
         if self.val_loader is not None and ((epoch + 1) % schedule.eval_every == 0 or last_epoch):
             score = self.evaluate(epoch)[BEST_METRIC]
         self.progress = Progress(epoch + 1, 0, progress.step, progress.best)
+        self._set_learning_rates()
         improved = math.isfinite(score) and score > progress.best
         if improved:
             self.progress.best = score
