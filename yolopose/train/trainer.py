@@ -3,11 +3,11 @@
 One `Trainer` per process. Launch with `yolopose train CONFIG` (one process) or under torchrun (one process per GPU;
 docs/training.md). The steps themselves are yolopose.train.engine's; the Trainer builds the run and owns resume,
 schedule, checkpoints, logs and validation (yolopose.evaluate.evaluator.evaluate_model). Resume is exact: a checkpoint
-holds model, optimizer, scaler, the position inside the epoch and every rank's RNG states, the schedule is rebuilt
-from the config at that epoch, and the data order and augmentation are pure functions of (seed, epoch, draw), so
-a run that was killed and resumed logs the same per-step losses as one that never stopped (bit-identical on CPU; on
-GPU with run.deterministic). SIGTERM / SIGUSR1 (cluster preemption) finish the current step, save last.pt and
-return normally (exit status 0); rerunning the same command resumes from last.pt.
+holds model, optimizer, scaler, the position inside the epoch and every rank's RNG states, every step's learning
+rates are a function of the config and the position, and the data order and augmentation are pure functions of
+(seed, epoch, draw), so a run that was killed and resumed logs the same per-step losses as one that never stopped
+(bit-identical on CPU; on GPU with run.deterministic). SIGTERM / SIGUSR1 (cluster preemption) finish the current
+step, save last.pt and return normally (exit status 0); rerunning the same command resumes from last.pt.
 
 Longer than ~500 lines because resume, schedule, checkpoints and validation share one run's state; the per-step
 work lives in yolopose.train.engine.
@@ -310,7 +310,7 @@ class Trainer:
         except RuntimeError:
             raise ValueError(f"{path} does not fit the model of this config (was model.* changed?)") from None
         saved = state["training"]
-        self.optimizer.load_state_dict(saved["optimizer"])  # its learning rates are reset by set_learning_rates
+        self.optimizer.load_state_dict(saved["optimizer"])  # its learning rates are reset by _set_learning_rates
         self.progress = Progress(**saved["progress"])
         self.scaler.load_state_dict(saved["scaler"])
         rng = saved["rng"]
