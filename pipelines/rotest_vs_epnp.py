@@ -31,7 +31,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 from scipy.spatial.transform import Rotation
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
@@ -132,12 +132,25 @@ class ModelSourceConfig(StrictConfig):
 
 class RotEstVsEpnpConfig(StudyConfig):
     out: str = "runs/rotest_vs_epnp"
-    models_dir: Path = Field(Path("../shared/ycbv/models_bop_textured"), description="BOP models of the objects")
     bin_px: float = Field(2.0, gt=0)
     max_binned_px: float = Field(20.0, gt=0, description="errors beyond go into one last bin")
     ransac: RansacConfig = Field(default_factory=RansacConfig)
     controlled: ControlledConfig | None = None
     model: ModelSourceConfig | None = None
+    # After `controlled`, so that its check sees whether the controlled part is configured.
+    models_dir: Path | None = Field(
+        None, validate_default=True, description="the BOP models folder of the objects (models_info.json, obj_*.ply)"
+    )
+
+    @field_validator("models_dir")
+    @classmethod
+    def _models_for_controlled(cls, value: Path | None, info: ValidationInfo) -> Path | None:
+        if value is None and info.data.get("controlled") is not None:
+            raise ValueError(
+                "required by the controlled part: give models_dir=/path/to/ycbv/models (the BOP models folder: "
+                "models_info.json and obj_*.ply)"
+            )
+        return value
 
     @model_validator(mode="after")
     def _a_source(self) -> RotEstVsEpnpConfig:
@@ -215,7 +228,7 @@ def method_errors(
 def load_objects(config: RotEstVsEpnpConfig) -> ObjectSetMeta:
     """The non-symmetric (or configured) objects of models_dir; PartSkipped when the meshes are absent."""
     if not (config.models_dir / "models_info.json").is_file():
-        raise PartSkipped(f"no BOP models at {config.models_dir} (set models_dir to the YCB-V models_bop_textured)")
+        raise PartSkipped(f"no BOP models at {config.models_dir} (give models_dir=DIR, the BOP models folder)")
     from datagen.objects import load_bop_models  # trimesh: only where meshes are read
 
     wanted = config.controlled.obj_ids if config.controlled is not None else None

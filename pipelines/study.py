@@ -13,8 +13,8 @@ CONFIG is a YAML path or a built-in name (`smoke`, `paper`: pipelines/configs/NA
 `--part` prepares, runs every part and aggregates; `run --part I` prepares and runs part I only (a job-array task),
 and `aggregate` collects whatever parts have finished. Every step (dataset, training, evaluation) ends by writing
 one JSON record atomically; a rerun skips every step whose record exists, so a killed study continues where it
-stopped (a training in progress resumes from its last.pt). The out folder remembers its config: running another
-config into it is refused instead of mixing results.
+stopped (a training in progress resumes from its last.pt). The out folder remembers its config once something was
+computed in it (data or a part's output): running another config into it is then refused instead of mixing results.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def load_study_config(cls: type[C], path_or_name: str | Path, study: str, overri
     try:
         return cls.model_validate(tree)
     except ValidationError as err:
-        raise ConfigError(format_validation_error(err, str(path))) from None
+        raise ConfigError(format_validation_error(err, str(path), cls)) from None
 
 
 def log(message: str) -> None:
@@ -240,11 +240,17 @@ def select_part(parts: list[str], index: int) -> str:
     return parts[index]
 
 
+def computed_anything(out: Path) -> bool:
+    """Whether a step wrote into the out folder: generated data or any output of a part."""
+    return any(path.is_file() for name in ("data", PARTS_DIR) for path in (out / name).rglob("*"))
+
+
 def claim_out_dir(config: StudyConfig, out: Path, study: str) -> None:
     """Record the config in the out folder, or refuse if the folder holds another config's results.
 
     The recorded config is read back through the current config class, so a field added later with a default does
-    not make an old folder look foreign.
+    not make an old folder look foreign. A folder where nothing was computed yet (every part skipped, or a config
+    that failed before its first step) takes the new config.
     """
     record = out / CONFIG_RECORD
     current = config.model_dump(mode="json", exclude={"out"})
@@ -257,9 +263,10 @@ def claim_out_dir(config: StudyConfig, out: Path, study: str) -> None:
             )
         except (ValidationError, KeyError, AttributeError):
             same = False
-        if not same:
+        if same:
+            return
+        if computed_anything(out):
             raise StudyError(f"{out} holds results of another {study} config ({record}); use another --out")
-        return
     write_json(record, {"study": study, "config": current})
 
 
@@ -269,13 +276,15 @@ def run_study(study: Study, config: C, out: Path, part: int | None = None) -> li
     names = study.parts(config)
     chosen = names if part is None else [select_part(names, part)]
     study.prepare(config, out)
+    skipped = {}
     for name in chosen:
         try:
             run_step(part_dir(out, name) / METRICS_NAME, lambda n=name: study.run_part(config, out, n), f"part {name}")
         except PartSkipped as reason:
             log(f"skip part {name}: {reason}")
+            skipped[name] = str(reason)
     if part is None:
-        return aggregate_study(study, config, out)
+        return aggregate_study(study, config, out, skipped)
     return [path for path in [part_dir(out, chosen[0]) / METRICS_NAME] if path.is_file()]
 
 
@@ -296,8 +305,10 @@ def part_record(study_name: str, config: str | Path, out: Path | None, part: str
     return read_json(part_dir(study_out, part) / METRICS_NAME)
 
 
-def aggregate_study(study: Study, config: C, out: Path) -> list[Path]:
-    """Collect the finished parts' metrics and let the study write its figure, tables and report.md."""
+def aggregate_study(study: Study, config: C, out: Path, skipped: dict[str, str] | None = None) -> list[Path]:
+    """Collect the finished parts' metrics and let the study write its figure, tables and report.md.
+
+    `skipped`: the parts this run skipped and why, named when no part has finished."""
     claim_out_dir(config, out, study.name)
     metrics, missing = {}, []
     for name in study.parts(config):
@@ -306,8 +317,12 @@ def aggregate_study(study: Study, config: C, out: Path) -> list[Path]:
             metrics[name] = read_json(path)
         else:
             missing.append(name)
+    if not metrics and skipped:
+        reasons = "; ".join(f"part {name}: {reason}" for name, reason in skipped.items())
+        raise StudyError(f"no part of {out} has finished: skipped {reasons}")
     if not metrics:
-        raise StudyError(f"no part of {out} has finished yet (run `run --part I` first)")
+        command = f"yolopose-study-{study.name.replace('_', '-')} run CONFIG --out {out}"
+        raise StudyError(f"no part of {out} has finished yet: run `{command}` (or `... --part I` per part) first")
     if missing:
         log(f"aggregating without the unfinished parts {', '.join(missing)}")
     write_json(out / "parts_metrics.json", metrics)

@@ -63,7 +63,14 @@ def test_config_round_trips_through_json():
     ("overrides", "expected"),
     [
         (["optim.lr=-1"], "optim.lr: Input should be greater than 0 (got -1)"),
-        (["optim.learning_rate=1"], "optim.learning_rate: Extra inputs are not permitted"),
+        (["optim.learning_rate=1"], "optim.learning_rate: unknown key (the keys of optim: lr, backbone_lr,"),
+        (["optim.lrr=1"], "optim.lrr: unknown key (did you mean optim.lr?)"),
+        (["data.sources.0.pth=x"], "data.sources.0.pth: unknown key (did you mean data.sources.0.path?)"),
+        (["modle.hidden_dim=8"], "modle: unknown key (did you mean model?)"),
+        (
+            ["val.data.sources.0.path=/data/val"],
+            "no val.data.sources list to index; give the whole list: val.data.sources=[{path: /data/val}]",
+        ),
         (["model.backbone=vgg"], "model.backbone: unknown backbone 'vgg'; choose one of"),
         (["schedule.lr_drop_epochs=[5, 3]"], "schedule.lr_drop_epochs: lr_drop_epochs must be positive, ascending"),
         (
@@ -89,7 +96,7 @@ def test_errors_are_one_line_and_name_the_field(overrides, expected):
     message = str(info.value)
     assert "\n" not in message
     assert expected in message
-    if "override" not in expected and "is a value" not in expected and "list index" not in expected:
+    if "override" not in expected and "is a value" not in expected and "list" not in expected:
         assert message.startswith(str(SMALL))
 
 

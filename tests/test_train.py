@@ -145,7 +145,7 @@ def test_sigterm_finishes_the_step_saves_and_exits_cleanly(dataset, tmp_path):
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr
     assert "preempted" in stderr and "Traceback" not in stderr
-    assert stdout.startswith("preempted at epoch")
+    assert stdout.startswith("preempted in epoch ")  # epochs from 1, as the progress lines number them
     progress = torch.load(run_dir / LAST, weights_only=True)["training"]["progress"]
     assert progress["step"] == max(train_losses(run_dir))
     assert not [p for p in run_dir.iterdir() if ".tmp" in p.name]

@@ -69,7 +69,10 @@ def _train(args: argparse.Namespace) -> int:
     result = train(config, resume=args.resume)
     if os.environ.get("RANK", "0") == "0":  # under torchrun: one summary, not one per process
         state = "preempted" if result.preempted else "finished"
-        print(f"{state} at epoch {result.progress.epoch}, step {result.progress.step}; checkpoints in {result.run_dir}")
+        # Epochs from 1, as the progress bar and lines number them; progress.epoch is the count of finished ones.
+        done, epochs = result.progress, config.schedule.end_epoch()
+        where = f"in epoch {done.epoch + 1}/{epochs}" if done.batch else f"after epoch {done.epoch}/{epochs}"
+        print(f"{state} {where}, step {done.step}; checkpoints in {result.run_dir}")
     return 0
 
 

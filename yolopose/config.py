@@ -176,7 +176,7 @@ def apply_override(tree: dict, keys: list[str], value: Any, text: str) -> None:
     """Set tree[k1][k2]... = value, creating sections that the file left out; list items by index."""
     node: Any = tree
     for depth, key in enumerate(keys[:-1]):
-        node = _child(node, key, keys[: depth + 1], text)
+        node = _child(node, key, keys[: depth + 1], text, keys[depth + 1])
     last = keys[-1]
     if isinstance(node, list):
         node[_list_index(node, last, keys, text)] = value
@@ -186,14 +186,29 @@ def apply_override(tree: dict, keys: list[str], value: Any, text: str) -> None:
         raise ConfigError(f"override {text!r}: {'.'.join(keys[:-1])} is a value, not a section")
 
 
-def _child(node: Any, key: str, path: list[str], text: str) -> Any:
+def _child(node: Any, key: str, path: list[str], text: str, next_key: str) -> Any:
     if isinstance(node, list):
         return node[_list_index(node, key, path, text)]
     if not isinstance(node, dict):
         raise ConfigError(f"override {text!r}: {'.'.join(path[:-1])} is a value, not a section")
     if node.get(key) is None:  # a section the file left out (or set to null)
+        if next_key.isdigit():  # an item of a list the file does not have: there is nothing to index
+            raise ConfigError(_whole_list_hint(path, text))
         node[key] = {}
     return node[key]
+
+
+def _whole_list_hint(path: list[str], text: str) -> str:
+    """The override that sets a list the config lacks: val.data.sources=[{path: X}] for val.data.sources.0.path=X."""
+    keys, value = parse_override(text)
+    item: Any = value
+    for key in reversed(keys[len(path) + 1 :]):
+        item = {key: item}
+    whole = yaml.safe_dump([item], default_flow_style=True, width=1_000_000).strip()
+    return (
+        f"override {text!r}: the config has no {'.'.join(path)} list to index; give the whole list: "
+        f"{'.'.join(path)}={whole}"
+    )
 
 
 def _list_index(node: list, key: str, path: list[str], text: str) -> int:
@@ -239,7 +254,7 @@ def validate_train_config(tree: dict, source: str = "config") -> TrainConfig:
     try:
         return TrainConfig.model_validate(tree)
     except ValidationError as err:
-        raise ConfigError(format_validation_error(err, source)) from None
+        raise ConfigError(format_validation_error(err, source, TrainConfig)) from None
 
 
 def config_from_json(text: str) -> TrainConfig:

@@ -8,8 +8,11 @@ pydantic), so any CLI can use it.
 from __future__ import annotations
 
 import argparse
+import difflib
 import re
 import sys
+import types
+import typing
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -90,17 +93,74 @@ def yaml_problem(err: Exception) -> str:
     return one_line(err)
 
 
-def format_validation_error(err: ValidationError, source: str) -> str:
-    """The first problem as 'source: field.path: message (got value)', plus how many more there are."""
-    errors = err.errors(include_url=False)
+def format_validation_error(err: ValidationError, source: str, model: type[BaseModel] | None = None) -> str:
+    """The first problem as 'source: field.path: message (got value)', plus how many more there are.
+
+    With the validated `model`, an unknown key names the nearest known one (did you mean ...?) or lists the
+    section's keys, and a missing field says what it is and gives the `key=value` that sets it (its example).
+    """
+    # An unknown key first: a missing field is often the same key misspelt.
+    errors = sorted(err.errors(include_url=False), key=lambda error: error["type"] != "extra_forbidden")
     first = errors[0]
     loc = ".".join(str(part) for part in first["loc"]) or "(top level)"
     message = first["msg"].removeprefix("Value error, ")
     # A whole section as the input (model-level checks) would only repeat the config: show values only.
     shown = "input" in first and first["type"] != "missing" and not isinstance(first["input"], dict)
+    if model is not None and first["type"] == "extra_forbidden":
+        message = _unknown_key(model, first["loc"])
+    elif model is not None and first["type"] == "missing":
+        message = _missing_field(model, first["loc"], loc)
     got = f" (got {_short(first['input'])})" if shown else ""
     more = f" [and {len(errors) - 1} more problem(s)]" if len(errors) > 1 else ""
     return f"{source}: {loc}: {message}{got}{more}"
+
+
+def _section(model: type[BaseModel], loc: tuple) -> type[BaseModel] | None:
+    """The config class of the section at `loc` (field names and list indices) inside `model`, if one is."""
+    section: type[BaseModel] | None = model
+    for part in loc:
+        if isinstance(part, int):
+            continue  # a list item: the list's item class is already taken below
+        field = section.model_fields.get(str(part)) if section is not None else None
+        section = None if field is None else _model_in(field.annotation)
+    return section
+
+
+def _model_in(annotation: Any) -> type[BaseModel] | None:
+    """The config class an annotation holds: itself, or inside Optional / list / tuple / dict."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType, list, tuple, dict, typing.Annotated):
+        for arg in typing.get_args(annotation):
+            found = _model_in(arg)
+            if found is not None:
+                return found
+    return None
+
+
+def _unknown_key(model: type[BaseModel], loc: tuple) -> str:
+    section = _section(model, loc[:-1])
+    if section is None:
+        return "unknown key"
+    keys = list(section.model_fields)
+    prefix = "".join(f"{part}." for part in loc[:-1])
+    close = difflib.get_close_matches(str(loc[-1]), keys, n=1, cutoff=0.6)
+    if close:
+        return f"unknown key (did you mean {prefix}{close[0]}?)"
+    return f"unknown key (the keys{f' of {prefix[:-1]}' if prefix else ''}: {', '.join(keys)})"
+
+
+def _missing_field(model: type[BaseModel], loc: tuple, key: str) -> str:
+    section = _section(model, loc[:-1])
+    field = section.model_fields.get(str(loc[-1])) if section is not None else None
+    if field is None:
+        return "Field required"
+    what = f" ({field.description})" if field.description else ""
+    inner = _model_in(field.annotation)
+    if inner is not None:
+        return f"Field required{what}: a section with the keys {', '.join(inner.model_fields)}"
+    example = f"{key}={field.examples[0]}" if field.examples else f"{key}=VALUE"
+    return f"Field required{what}: give {example}"
 
 
 def _short(value: Any, limit: int = 60) -> str:

@@ -1,8 +1,8 @@
 # The paper's scale (a GPU machine for the model part; documented, not run on the CPU). `model`: a YOLOPose checkpoint
 # trained at 640 x 480 on YCB-V (yolopose train paper ...) and the imported YCB-V test shards, so keypoint errors are
 # in the paper's pixels. `controlled`: the paper-size RotEst (6 layers x 1024, dropout 0.5) on 20x the smoke's samples.
+# `models_dir` (the BOP YCB-V models folder) is required: add models_dir=/path/to/ycbv/models to the command.
 out: runs/rotest_vs_epnp_paper
-models_dir: ../shared/ycbv/models_bop_textured
 bin_px: 2
 max_binned_px: 20
 model:

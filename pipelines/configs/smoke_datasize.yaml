@@ -1,5 +1,6 @@
-# CPU smoke run (about 20 minutes on one core): the paper's nesting (each subset = the previous + the same number of
-# new sequences, all + the same synthetic set) at a quarter of its scale in sequences and far fewer frames.
+# CPU smoke run (measured wall times: docs/studies.md): the paper's nesting (each subset = the previous + the same
+# number of new sequences, all + the same synthetic set) at a quarter of its scale in sequences and far fewer frames.
+# Each part prints its training's progress (a line per epoch).
 out: runs/datasize_smoke
 base_config: cpu  # the CPU recipe (yolopose/configs/cpu.yaml); its validation is switched off per subset
 train_overrides:
@@ -7,9 +8,8 @@ train_overrides:
   - schedule.epochs=40
   - schedule.lr_drop_epochs=[32]
   - schedule.eval_every=0
-  - run.progress=false
 subsets: [4, 8, 12, 16, 20]
-generated:  # pipelines.recipe.RecipeData (the recipe's 96 x 72 scenes, closer objects) + the study's counts
+generated:  # pipelines.recipe.RecipeData (the recipe's 160 x 120 scenes, closer objects) + the study's counts
   objects: builtin
   obj_ids: [1, 2, 3, 4, 5]
   frames_per_sequence: 10

@@ -1,14 +1,14 @@
-# CPU smoke run (about 20 minutes on 2 cores): three trainings of the CPU recipe (FPS-8, BB-8, IBB-32 keypoints) on
-# the same generated sequences, each evaluated with EPnP, EPnP R + head t and the heads on held-out sequences.
+# CPU smoke run (measured wall times: docs/studies.md): three trainings of the CPU recipe (FPS-8, BB-8, IBB-32
+# keypoints) on the same generated sequences, each evaluated with EPnP, EPnP R + head t and the heads on held-out
+# sequences. Each training prints its progress (a line per epoch).
 out: runs/keypoint_ablation_smoke
 base_config: cpu
 train_overrides:
   - schedule.epochs=10
   - schedule.lr_drop_epochs=[8]
   - schedule.eval_every=0
-  - run.progress=false
 representations: [fps8, bb8, ibb32]
-generated:  # pipelines.recipe.RecipeData (96 x 72, 2-4 objects at 0.45-0.9 m) + the study's counts
+generated:  # pipelines.recipe.RecipeData (160 x 120, 2-4 objects at 0.45-0.9 m) + the study's counts
   objects: builtin
   obj_ids: [1, 2, 3, 4, 5]
   frames_per_sequence: 10

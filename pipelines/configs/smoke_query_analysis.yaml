@@ -1,5 +1,5 @@
 # CPU smoke run: the object-query analysis of the keypoint-ablation smoke's IBB-32 model on its held-out sequences
-# (trained here first unless that study has finished it; then a few minutes).
+# (trained here first unless that study has finished it; measured wall times: docs/studies.md).
 out: runs/query_analysis_smoke
 keypoint_ablation:
   config: smoke

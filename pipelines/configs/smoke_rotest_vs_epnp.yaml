@@ -1,7 +1,8 @@
-# CPU smoke run of the controlled part (about 5-10 minutes on 2 cores): RotEst trained on freshly sampled noisy
-# ground-truth keypoints of the non-symmetric YCB-V meshes, then RotEst and EPnP on the same held-out keypoints.
+# CPU smoke run of the controlled part (measured wall times: docs/studies.md): RotEst trained on freshly sampled
+# noisy ground-truth keypoints of the non-symmetric YCB-V meshes, then RotEst and EPnP on the same held-out keypoints.
+# The meshes are the BOP YCB-V models folder, a required field given on the command line:
+#   yolopose-study-rotest-vs-epnp run smoke models_dir=/path/to/ycbv/models
 out: runs/rotest_vs_epnp_smoke
-models_dir: ../shared/ycbv/models_bop_textured
 bin_px: 2
 max_binned_px: 20
 controlled:

@@ -67,4 +67,5 @@ run:
   device: cpu
   amp: false
   log_every: 20
-  progress: false
+  # A bar on a terminal, a line per epoch (and per held-out evaluation) in a log file.
+  progress: true

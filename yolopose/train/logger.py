@@ -1,7 +1,10 @@
-"""Run logs: one JSON object per line in `metrics.jsonl` (for scripts) and TensorBoard scalars (for people).
+"""Run logs: one JSON object per line in `metrics.jsonl` (for scripts), TensorBoard scalars and progress on stderr
+(for people).
 
 Only rank 0 writes; other ranks get a logger that does nothing, so the loop can log unconditionally. Each record is
-flushed at once, so a preempted or killed run keeps everything logged before it died.
+flushed at once, so a preempted or killed run keeps everything logged before it died. `TrainingProgress` is what a
+person watching the run sees: a tqdm bar on an interactive terminal, plain lines in a log file (a bar's carriage
+returns would fill it with fragments).
 """
 
 from __future__ import annotations
@@ -9,10 +12,13 @@ from __future__ import annotations
 import io
 import json
 import math
+import sys
 import time
 from pathlib import Path
+from typing import TextIO
 
 from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 
@@ -58,6 +64,74 @@ class RunLogger:
             self._writer.close()
             self._file = None
             self._writer = None
+
+
+# Non-interactive output: besides the line at each epoch's end, one line at a train log record once this long has
+# passed since the last line (long epochs of the paper's setting would otherwise be silent for hours).
+PROGRESS_LINE_INTERVAL_S = 60.0
+
+
+class TrainingProgress:
+    """Progress of a training run on `stream` (default stderr): epochs are numbered from 1 of `epochs`.
+
+    Interactive (a terminal): a tqdm bar per epoch with the loss and images/s. Otherwise lines: one per epoch end and
+    one at a log record when PROGRESS_LINE_INTERVAL_S passed since the last line. Disabled (other ranks,
+    `run.progress: false`): nothing, messages included.
+    """
+
+    def __init__(
+        self, epochs: int, *, enabled: bool = True, stream: TextIO | None = None, interactive: bool | None = None
+    ) -> None:
+        self.epochs, self.enabled = epochs, enabled
+        self.stream = sys.stderr if stream is None else stream
+        self.interactive = self.stream.isatty() if interactive is None else interactive
+        self._bar: tqdm | None = None
+        self._start = self._last_line = time.monotonic()
+        self._batches = 0
+
+    def message(self, text: str) -> None:
+        """One line (above the bar, when there is one)."""
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            tqdm.write(text, file=self.stream)
+        else:
+            print(text, file=self.stream, flush=True)
+
+    def start_epoch(self, epoch: int, batches: int, done: int = 0) -> None:
+        """Epoch `epoch` (0-based, as the run counts it) of `batches` batches, `done` of them already."""
+        self._epoch, self._batches = epoch, batches
+        if self.enabled and self.interactive:
+            self._bar = tqdm(
+                total=batches, initial=done, desc=f"epoch {epoch + 1}/{self.epochs}", file=self.stream, leave=True
+            )
+
+    def step(self, step: int, batch: int, means: dict[str, float] | None) -> None:
+        """After a step; `means` is the train log record when the step wrote one."""
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            if means:
+                self._bar.set_postfix(loss=f"{means['loss']:.4f}", img_s=f"{means['images_per_s']:.1f}")
+            self._bar.update(1)
+        elif means and time.monotonic() - self._last_line >= PROGRESS_LINE_INTERVAL_S:
+            self._line(
+                f"epoch {self._epoch + 1}/{self.epochs}, batch {batch}/{self._batches}, step {step}: "
+                f"loss {means['loss']:.4f}, {means['images_per_s']:.1f} img/s"
+            )
+
+    def end_epoch(self, step: int, loss: float | None) -> None:
+        """The epoch's end (or the point it stopped): the bar closes, a line says where the run is."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+        elif self.enabled and loss is not None:
+            self._line(f"epoch {self._epoch + 1}/{self.epochs} done, step {step}: mean loss {loss:.4f}")
+
+    def _line(self, text: str) -> None:
+        minutes = (time.monotonic() - self._start) / 60.0
+        print(f"[{minutes:5.1f} min] {text}", file=self.stream, flush=True)
+        self._last_line = time.monotonic()
 
 
 def _truncate_after(path: Path, step: int) -> None:

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from datagen.format.atomic import write_text_atomic
 from datagen.format.objects import ObjectSetMeta, check_object_set
+from datagen.format.shards import MANIFEST_NAME
 from yolopose.checkpoint import (
     atomic_save,
     build_checkpoint,
@@ -44,7 +45,7 @@ from yolopose.checkpoint import (
     unwrap_model,
 )
 from yolopose.config import OptimConfig, ScheduleConfig, TrainConfig
-from yolopose.data.dataset import build_loader
+from yolopose.data.dataset import DataConfig, build_loader
 from yolopose.evaluate.evaluator import evaluate_model, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
@@ -60,7 +61,7 @@ from yolopose.runtime import (
 )
 from yolopose.train.engine import StepRecord, StepTotals, train_one_epoch
 from yolopose.train.feature_cache import cached_feature_loader
-from yolopose.train.logger import METRICS_NAME, RunLogger, learning_curve, plot_learning_curve
+from yolopose.train.logger import METRICS_NAME, RunLogger, TrainingProgress, learning_curve, plot_learning_curve
 
 LAST = "last.pt"
 LEARNING_CURVE = "learning_curve.png"
@@ -164,6 +165,17 @@ def learning_rates(
     return {"main": optim.lr * factor, "backbone": optim.backbone_lr * factor}
 
 
+def check_sources(data: DataConfig, key: str) -> None:
+    """Each source of the config section `key` is a dataset directory; else the override and command that fix it."""
+    for index, source in enumerate(data.sources):
+        if not (Path(source.path) / MANIFEST_NAME).is_file():
+            what = "does not exist" if not Path(source.path).exists() else f"is not a dataset (no {MANIFEST_NAME})"
+            raise ValueError(
+                f"{key}.sources.{index}.path: {source.path} {what}: give {key}.sources.{index}.path=DIR, a dataset "
+                "made by `datagen generate DIR --sequences 8` (or `datagen import-bop`, docs/bop.md)"
+            )
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -222,6 +234,9 @@ class Trainer:
             )
         self._set_learning_rates()
         self.logger = RunLogger(self.run_dir, env.is_main, resume_step=self.progress.step if checkpoint else None)
+        self.report = TrainingProgress(config.schedule.end_epoch(), enabled=env.is_main and config.run.progress)
+        if checkpoint is not None and env.is_main:
+            tqdm.write(f"resuming {checkpoint} from step {self.progress.step} ({self._position()})", file=sys.stderr)
         self._window = StepTotals()  # the steps since the last train log record
         self._stop = threading.Event()  # set by the preemption signal handler
         self._stopping = False  # every rank agreed to stop (preemption seen by any rank)
@@ -231,6 +246,7 @@ class Trainer:
 
     def _build_train_loader(self) -> DataLoader:
         config = self.config
+        check_sources(config.data, "data")
         loader = build_loader(
             config.data,
             keypoints=config.model.keypoints,
@@ -253,6 +269,7 @@ class Trainer:
     def _build_val_loader(self) -> DataLoader | None:
         if self.config.val is None or self.config.schedule.eval_every == 0:
             return None
+        check_sources(self.config.val.data, "val.data")
         # Evaluation ground truth holds every instance, invisible ones included (docs/evaluation.md).
         loader = build_loader(
             self.config.val.data.model_copy(update={"keep_all_instances": True}),
@@ -302,6 +319,13 @@ class Trainer:
         # Different dropout masks per rank; rank 0's stream is that of a single-process run.
         torch.manual_seed(self.config.run.seed + self.env.rank)
 
+    def _position(self) -> str:
+        """Where the run stands, epochs numbered from 1 as the progress bar and the final line number them."""
+        epochs = self.config.schedule.end_epoch()
+        if self.progress.epoch >= epochs or self._reached_max_steps():
+            return f"{self.progress.epoch} of {epochs} epochs done"
+        return f"epoch {self.progress.epoch + 1}/{epochs}, batch {self.progress.batch}/{len(self.loader)}"
+
     def _load_training_state(self, state: dict, path: Path) -> None:
         if "training" not in state:
             raise ValueError(f"{path} holds weights only (no optimizer state): it cannot be resumed")
@@ -327,8 +351,15 @@ class Trainer:
         if self.env.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_text_atomic(self.run_dir / CONFIG_NAME, self.config.model_dump_json(indent=2) + "\n")
+        if self.env.is_main and not self._to_train():
+            limit = "schedule.max_steps" if self._reached_max_steps() else "schedule.epochs (or stop_at_epoch)"
+            tqdm.write(
+                f"{self.run_dir} already finished ({self._position()}, step {self.progress.step}): nothing to do; "
+                f"raise {limit} to train further",
+                file=sys.stderr,
+            )
         try:
-            while self.progress.epoch < self.config.schedule.end_epoch() and not self._reached_max_steps():
+            while self._to_train():
                 finished = self._train_epoch()
                 if not finished:  # stopped inside the epoch: preemption or max_steps
                     self._save(LAST)
@@ -344,6 +375,9 @@ class Trainer:
                 f"preempted: saved {self.run_dir / LAST} at step {self.progress.step}; rerun to resume", file=sys.stderr
             )
         return TrainResult(self.run_dir, self.progress, preempted, self.last_eval)
+
+    def _to_train(self) -> bool:
+        return self.progress.epoch < self.config.schedule.end_epoch() and not self._reached_max_steps()
 
     def _learning_rates(self, step: int) -> dict[str, float]:
         config = self.config
@@ -367,25 +401,25 @@ class Trainer:
         if self._resume_rng is not None:
             restore_rng_state(self._resume_rng)
             self._resume_rng = None
-        show = self.env.is_main and self.config.run.progress
-        with tqdm(
-            total=len(self.loader), initial=self.progress.batch, desc=f"epoch {self.progress.epoch}", disable=not show
-        ) as bar:
-            train_one_epoch(
-                self.model,
-                self.criterion,
-                batches,
-                self.optimizer,
-                self.scaler,
-                self.device,
-                amp_dtype=self.amp_dtype,
-                grad_clip=self.config.optim.grad_clip,
-                after_step=lambda record: self._after_step(record, bar),
-            )
+        self.report.start_epoch(self.progress.epoch, len(self.loader), self.progress.batch)
+        train_one_epoch(
+            self.model,
+            self.criterion,
+            batches,
+            self.optimizer,
+            self.scaler,
+            self.device,
+            amp_dtype=self.amp_dtype,
+            grad_clip=self.config.optim.grad_clip,
+            after_step=self._after_step,
+        )
         self._flush_window()
-        return not self._stopping and self.progress.batch >= len(self.loader)
+        finished = not self._stopping and self.progress.batch >= len(self.loader)
+        if not finished:
+            self.report.end_epoch(self.progress.step, None)
+        return finished
 
-    def _after_step(self, record: StepRecord, bar: tqdm) -> bool:
+    def _after_step(self, record: StepRecord) -> bool:
         """Count, log and checkpoint the step; True ends the epoch (preemption on any rank, max_steps)."""
         self.progress.batch += 1
         self.progress.step += 1
@@ -393,10 +427,8 @@ class Trainer:
         follow_free_cores(self.device)
         self._window.add(record)
         self._stopping = self._sync_flags(record.terms["loss"])
-        if self.progress.step % self.config.run.log_every == 0:
-            means = self._flush_window()
-            bar.set_postfix(loss=f"{means['loss']:.4f}", img_s=f"{means['images_per_s']:.1f}")
-        bar.update(1)
+        means = self._flush_window() if self.progress.step % self.config.run.log_every == 0 else None
+        self.report.step(self.progress.step, self.progress.batch, means)
         if self._stopping or self._reached_max_steps():
             return True
         if self._checkpoint_due():
@@ -410,7 +442,7 @@ class Trainer:
         stop, nonfinite = all_reduce_sum(flags).tolist()
         if nonfinite:
             raise TrainingError(
-                f"the loss became non-finite at step {self.progress.step} (epoch {self.progress.epoch}); "
+                f"the loss became non-finite at step {self.progress.step} (epoch {self.progress.epoch + 1}); "
                 "lower optim.lr or check the data"
             )
         if stop > 0:  # another rank was signalled: stop here too
@@ -448,6 +480,7 @@ class Trainer:
         self.logger.log(
             "epoch", progress.step, epoch, {"loss": epoch_loss, "lr": self._learning_rates(progress.step - 1)["main"]}
         )
+        self.report.end_epoch(progress.step, epoch_loss)
         score = -epoch_loss
         last_epoch = epoch + 1 == schedule.end_epoch() or self._reached_max_steps()
         if self.val_loader is not None and ((epoch + 1) % schedule.eval_every == 0 or last_epoch):
@@ -480,8 +513,7 @@ class Trainer:
             self.logger.log("eval", self.progress.step, epoch, shared[0])
             # Kept current after every evaluation, so a run (or a killed one) always has its curve to look at.
             plot_learning_curve(learning_curve(self.run_dir / METRICS_NAME), self.run_dir / LEARNING_CURVE)
-            if self.config.run.progress:
-                tqdm.write(f"eval after epoch {epoch}: {summary_line(result)}", file=sys.stderr)
+            self.report.message(f"eval after epoch {epoch + 1}/{self.report.epochs}: {summary_line(result)}")
         if self.env.is_distributed:
             dist.broadcast_object_list(shared, src=0)
         self.last_eval = shared[0]
