@@ -158,7 +158,7 @@ def test_plain_detr_has_class_and_box_heads_only(meta):
     out = model(torch.rand(1, 3, 64, 64))
     assert set(out) == {"pred_logits", "pred_boxes", "aux_outputs"}
     with pytest.raises(ValueError, match="pose heads"):
-        postprocess(out, K[:1], torch.tensor([[64, 64]]), meta)
+        postprocess(out, K[:1], torch.tensor([[64, 64]]), meta.obj_ids)
 
 
 def test_resnet50_parameter_counts(meta):

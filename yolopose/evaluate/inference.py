@@ -90,7 +90,7 @@ def _infer_batch(
     frame_sizes = torch.stack([t["image_size"] for t in targets]).to(device)
     scene_ids = [int(t["scene_id"]) for t in targets]
     im_ids = [int(t["im_id"]) for t in targets]
-    detections = postprocess(outputs, frame_K, frame_sizes, model.meta, score_threshold, scene_ids, im_ids)
+    detections = postprocess(outputs, frame_K, frame_sizes, model.meta.obj_ids, score_threshold, scene_ids, im_ids)
     _synchronize(device)
     time_s = (time.perf_counter() - start) / len(images) if timed else -1.0
     timed = [dataclasses.replace(det, time_s=time_s) for det in detections]

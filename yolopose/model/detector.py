@@ -316,14 +316,15 @@ def postprocess(
     outputs: dict,
     K: Tensor,
     image_sizes: Tensor,
-    meta: ObjectSetMeta,
+    obj_ids: np.ndarray,
     score_threshold: float = 0.5,
     scene_ids: list[int] | None = None,
     im_ids: list[int] | None = None,
 ) -> list[ImageDetections]:
     """Model outputs -> ImageDetections per image, sorted by score, at image_sizes (B, 2) (h, w) with cameras K.
 
-    The class is the most probable object class (no-object excluded) and the score its probability. Boxes and
+    The class is the most probable object class (no-object excluded), named by `obj_ids` (class index -> BOP obj id:
+    the model's `meta.obj_ids`), and the score its probability. Boxes and
     keypoints are scaled to image_sizes and t is recomputed with K, so the caller may pass the original image
     size and camera instead of the resized ones. scene_id / im_id default to 0; time_s is left to the one
     inference loop (yolopose.evaluate.inference), which times forward and postprocess together.
@@ -334,7 +335,7 @@ def postprocess(
     batch = len(scores)
     scene_ids = [0] * batch if scene_ids is None else scene_ids
     im_ids = [0] * batch if im_ids is None else im_ids
-    obj_ids = torch.as_tensor(meta.obj_ids.astype(np.int64), device=labels.device)
+    obj_ids = torch.as_tensor(np.asarray(obj_ids, np.int64), device=labels.device)
     detections = []
     for b in range(batch):
         keep = torch.nonzero(scores[b] >= score_threshold).squeeze(1)
