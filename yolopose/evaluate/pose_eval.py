@@ -11,6 +11,7 @@ import json
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Protocol
 
@@ -19,6 +20,7 @@ import numpy as np
 from datagen.format.atomic import write_bytes_atomic
 from datagen.format.objects import ObjectSetMeta
 from yolopose.detections import ImageDetections
+from yolopose.evaluate.intervals import Interval, SceneErrors, intervals_json, intervals_text, scene_intervals
 from yolopose.evaluate.metrics import AUC_MAX_THRESHOLD, accuracy_at, accuracy_curve, add_error, adds_error, auc
 
 # The @0.1d metrics: the threshold is this fraction of the object's diameter.
@@ -79,6 +81,10 @@ class PoseEvalResult:
     class_mean: dict[str, float]
     pooled: dict[str, float]
     n_images: int
+    # One entry per ground-truth image, in the order evaluated: its ids and |#GT - #detections >= threshold|.
+    image_scene_id: np.ndarray  # (N,) int64
+    image_im_id: np.ndarray  # (N,) int64
+    image_cardinality: np.ndarray  # (N,) int64
     score_threshold: float
     cardinality_error: float  # mean over ground-truth images of |#GT - #detections with score >= threshold|
     time_ms_mean: float  # over all given ImageDetections with a known time; NaN if none
@@ -91,6 +97,30 @@ class PoseEvalResult:
     @property
     def n_missed(self) -> int:
         return int(np.sum(np.isnan(self.inst_score)))
+
+    @property
+    def scene_errors(self) -> SceneErrors:
+        """The per-instance errors and per-image counts by scene, what the intervals resample."""
+        return SceneErrors(
+            self.inst_scene_id,
+            self.inst_im_id,
+            self.obj_ids[self.inst_class],
+            self.adds,
+            self.add_s,
+            self.image_scene_id,
+            self.image_im_id,
+            self.image_cardinality,
+        )
+
+    @cached_property
+    def intervals(self) -> dict[str, Interval]:
+        """The class-mean AUC ADD-S / ADD(-S) and the cardinality error, each with its 95 % bootstrap interval over
+        the scenes (yolopose.evaluate.intervals); computed once, when first asked for."""
+        return scene_intervals(self.scene_errors)
+
+    @property
+    def n_scenes(self) -> int:
+        return len(np.unique(self.image_scene_id))
 
     def _row_label(self, c: int) -> str:
         # The paper's tables name objects without the YCB number prefix: "bowl*", not "024_bowl*".
@@ -122,6 +152,7 @@ class PoseEvalResult:
             f"(score >= {self.score_threshold:g}). "
             f"Inference time: {fmt(self.time_ms_mean)} ms/frame mean, {fmt(self.time_ms_median)} median "
             f"over {self.n_timed_images} images.",
+            f"MEAN and cardinality error: {intervals_text(self.intervals, self.n_scenes)}.",
         ]
         return "\n".join(lines) + "\n"
 
@@ -178,6 +209,7 @@ class PoseEvalResult:
             "n_missed": self.n_missed,
             "score_threshold": self.score_threshold,
             "cardinality_error": num(self.cardinality_error),
+            "intervals": intervals_json(self.intervals, self.n_scenes),
             "inference_time_ms": {
                 "mean": num(self.time_ms_mean),
                 "median": num(self.time_ms_median),
@@ -186,7 +218,8 @@ class PoseEvalResult:
         }
 
     def write(self, out_dir: str | Path) -> list[Path]:
-        """Write table.md, table.csv, metrics.json and accuracy_curve.png into out_dir, each atomically."""
+        """Write table.md, table.csv, metrics.json, accuracy_curve.png and the per-instance and per-image errors
+        (instances.csv, images.csv: what two evaluations are compared by) into out_dir, each atomically."""
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         paths = [out_dir / name for name in ("table.md", "table.csv", "metrics.json", "accuracy_curve.png")]
@@ -194,7 +227,7 @@ class PoseEvalResult:
         write_bytes_atomic(paths[1], self.to_csv().encode())
         write_bytes_atomic(paths[2], (json.dumps(self.to_json(), indent=2, allow_nan=False) + "\n").encode())
         self._plot_curves(paths[3])
-        return paths
+        return paths + self.scene_errors.write(out_dir)
 
     def _plot_curves(self, path: Path) -> None:
         # Imported here so that evaluating (and importing this module) does not pay for matplotlib; the
@@ -275,7 +308,7 @@ def evaluate_poses(
 
     seen: set[tuple[int, int]] = set()
     rows: list[tuple[int, int, int, float, float, float]] = []  # scene, im, class, score, add, adds
-    cardinality = []
+    cardinality: list[tuple[int, int, int]] = []  # scene, im, |#GT - #detections >= threshold|
     for scene_id, im_id, labels in ground_truth:
         key = (int(scene_id), int(im_id))
         if key in seen:
@@ -284,7 +317,7 @@ def evaluate_poses(
         classes = meta.class_index(labels.obj_id)
         dets = dets_by_image.get(key)
         # PoseCNN's protocol: poses are scored whatever the detection score; only counting uses the threshold.
-        cardinality.append(abs(len(classes) - (0 if dets is None else len(dets.above(score_threshold)))))
+        cardinality.append((*key, abs(len(classes) - (0 if dets is None else len(dets.above(score_threshold))))))
         for k, d in enumerate(match_image(labels, dets)):
             c = int(classes[k])
             if d < 0:
@@ -294,6 +327,7 @@ def evaluate_poses(
             rows.append((*key, c, float(dets.score[d]), add_error(*pose), adds_error(*pose)))
 
     table = np.array(rows, np.float64).reshape(-1, 6)
+    images = np.array(cardinality, np.int64).reshape(-1, 3)
     inst_class = table[:, 2].astype(np.int64)
     add, adds = table[:, 4], table[:, 5]
     symmetric = np.asarray(meta.symmetric, bool)
@@ -339,8 +373,11 @@ def evaluate_poses(
         class_mean=class_mean,
         pooled=pooled,
         n_images=len(seen),
+        image_scene_id=images[:, 0],
+        image_im_id=images[:, 1],
+        image_cardinality=images[:, 2],
         score_threshold=float(score_threshold),
-        cardinality_error=float(np.mean(cardinality)) if cardinality else float("nan"),
+        cardinality_error=float(np.mean(images[:, 2])) if len(images) else float("nan"),
         time_ms_mean=float(np.mean(times)) if times else float("nan"),
         time_ms_median=float(np.median(times)) if times else float("nan"),
         n_timed_images=len(times),
