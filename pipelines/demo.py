@@ -2,19 +2,28 @@
 
     python -m pipelines.demo --out runs/demo            # about 10 minutes on a 2-core CPU
     python -m pipelines.demo --out runs/demo --scale 3  # 3x the sequences and epochs, for users with more time
+    python -m pipelines.demo --out runs/demo_seed1 run.seed=1   # another training seed, the same data
 
 Built-in stand-in objects (no downloads), the recipe of docs/training.md ("A CPU recipe that generalizes"): training
-and held-out sequences come from different seeds, so the table measures frames the model has never seen. Writes
+and held-out sequences come from different seeds, so the table measures frames the model has never seen; the held-out
+set is 32 short sequences, and the table gives 95 % bootstrap intervals over them (yolopose.evaluate.intervals). Writes
 `data/train`, `data/test`, `run/` (checkpoints, metrics.jsonl, learning_curve.png, tensorboard/), `eval/` (table.md,
-table.csv, metrics.json, accuracy_curve.png, BOP CSV) and `overlays/` (ground truth green, predictions blue).
-Rerunning the same command resumes: finished data and epochs are kept.
+table.csv, metrics.json, accuracy_curve.png, instances.csv, images.csv, BOP CSV) and `overlays/` (ground truth
+green, predictions blue). Rerunning the same command resumes: finished data and epochs are kept.
 """
 
 import time
 from pathlib import Path
 
 from datagen.format.cli import OneLineParser
-from pipelines.recipe import HELD_OUT_SEED, TRAIN_SEED, RecipeData, generate_recipe_data
+from pipelines.recipe import (
+    HELD_OUT_FRAMES,
+    HELD_OUT_SEQUENCES,
+    TRAIN_SEED,
+    RecipeData,
+    generate_held_out,
+    generate_recipe_data,
+)
 from yolopose.config import builtin_config, load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
 from yolopose.predict import predict_path
@@ -32,7 +41,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
     parser.add_argument("--obj-ids", type=int, nargs="+", default=[1, 2, 3, 4, 5], help="built-in stand-in ids")
     parser.add_argument("--sequences", type=int, default=40, help="training sequences (x --scale)")
-    parser.add_argument("--test-sequences", type=int, default=4, help="held-out sequences (another seed)")
+    parser.add_argument("--test-sequences", type=int, default=HELD_OUT_SEQUENCES,
+                        help=f"held-out sequences of {HELD_OUT_FRAMES} frames (another seed)")  # fmt: skip
     parser.add_argument("--epochs", type=int, default=10, help="training epochs (x --scale)")
     parser.add_argument("--scale", type=int, default=1, help="multiply sequences and epochs: longer, better runs")
     parser.add_argument("--workers", type=int, default=2, help="generator processes")
@@ -49,8 +59,8 @@ def main() -> None:
     eval_every = max(1, epochs // 4)
     _step(start, f"generating {sequences} training sequences x {recipe.frames_per_sequence} frames -> {train_dir}")
     generate_recipe_data(recipe, train_dir, sequences, TRAIN_SEED, workers=args.workers)
-    _step(start, f"generating {args.test_sequences} held-out sequences (another seed) -> {test_dir}")
-    generate_recipe_data(recipe, test_dir, args.test_sequences, HELD_OUT_SEED, workers=args.workers)
+    _step(start, f"generating {args.test_sequences} held-out sequences x {HELD_OUT_FRAMES} frames -> {test_dir}")
+    generate_held_out(recipe, test_dir, args.test_sequences, workers=args.workers)
 
     overrides = [
         f"data.sources.0.path={train_dir}",

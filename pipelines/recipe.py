@@ -1,7 +1,9 @@
 """The CPU recipe's data: generated sequences rendered at the model input size (docs/training.md, "A CPU recipe that
 generalizes"). One home for its generator settings, used by the demo, benchmarks/generalize.py and the studies.
 
-Training and held-out sets differ only in their seed: other arrangements, lights and camera paths, same objects.
+Training and held-out sets differ in their seed: other arrangements, lights and camera paths, same objects. The
+held-out set is many short sequences (HELD_OUT_SEQUENCES x HELD_OUT_FRAMES): its figures come with a bootstrap
+interval over the sequences (yolopose.evaluate.intervals), and consecutive frames of one sequence tell little apart.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ from yolopose.config import builtin_config, load_config_tree
 CPU_INPUT_HW = tuple(load_config_tree(builtin_config("cpu"))["data"]["input_size"])
 TRAIN_SEED = 0
 HELD_OUT_SEED = 1
+# Many arrangements, few frames each: the interval resamples whole sequences, and a sequence's frames are alike.
+HELD_OUT_SEQUENCES = 32
+HELD_OUT_FRAMES = 4
 GENERATION_RECORD = "generation.json"
 
 
@@ -69,3 +74,16 @@ def generate_recipe_data(
     seconds = time.monotonic() - start
     write_text_atomic(record, json.dumps({"seconds": seconds}) + "\n")
     return seconds
+
+
+def generate_held_out(
+    recipe: RecipeData,
+    out: Path,
+    sequences: int = HELD_OUT_SEQUENCES,
+    *,
+    workers: int = 1,
+    progress: bool = True,
+) -> float:
+    """Generate (or resume) the held-out set: `sequences` short sequences of HELD_OUT_FRAMES frames, HELD_OUT_SEED."""
+    short = recipe.model_copy(update={"frames_per_sequence": HELD_OUT_FRAMES})
+    return generate_recipe_data(short, out, sequences, HELD_OUT_SEED, workers=workers, progress=progress)
