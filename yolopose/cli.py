@@ -15,6 +15,7 @@ from pathlib import Path
 from datagen.format.cli import EXIT_BAD_INPUT, INPUT_ERRORS, OneLineParser, one_line
 from yolopose.config import load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluate_results_csv, summary_line
+from yolopose.evaluate.intervals import intervals_text
 from yolopose.export import export_checkpoint
 from yolopose.predict import predict_path
 from yolopose.train.trainer import TrainingError, train
@@ -90,6 +91,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             *paths, **scoring, batch_size=args.batch_size, workers=args.workers, device=args.device
         )
     print(summary_line(result))
+    print(intervals_text(result.intervals, result.n_scenes))
     print(f"wrote {', '.join(sorted(p.name for p in args.out.iterdir()))} into {args.out}")
     return 0
 
