@@ -415,6 +415,27 @@ class Renderer:
         self._set_camera(world_from_cam, K)
         return self._silhouettes()
 
+    def render_depths(self, world_from_cam: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
+        """Each labeled object's depth rendered alone (n_objects, H, W) float32 metres, 0 where it is not: one depth
+        pass per object while the others wait behind the camera (the VSD renders of one image in one context)."""
+        self._set_camera(world_from_cam, K)
+        scene, nodes = self._pr_scene, self._object_nodes
+        poses = [scene.get_pose(node) for node in nodes]
+        behind = np.asarray(world_from_cam, np.float64).copy()
+        behind[:3, 3] -= 2.0 * ZFAR * behind[:3, 2]  # far behind the camera: clipped, never drawn
+        depths = np.zeros((len(nodes), self.height, self.width), np.float32)
+        try:
+            for node in nodes:
+                scene.set_pose(node, behind)
+            for k, node in enumerate(nodes):
+                scene.set_pose(node, poses[k])
+                depths[k] = self._offscreen.render(scene, flags=self._pyrender.RenderFlags.DEPTH_ONLY)
+                scene.set_pose(node, behind)
+        finally:
+            for node, pose in zip(nodes, poses, strict=True):
+                scene.set_pose(node, pose)
+        return depths
+
     def _set_camera(self, world_from_cam: np.ndarray, K: np.ndarray) -> None:  # noqa: N803
         if self._pr_scene is None:
             raise RuntimeError("call set_scene(scene) before render")
