@@ -77,7 +77,8 @@ def test_predict_on_shards_writes_json_and_overlays(trained, tmp_path):
     assert len(jsons) == 2 and len(list(out.glob("*.png"))) == 2
     record = json.loads(jsons[0].read_text())
     assert record["detections"], "a threshold of 0 keeps every query's best class"
-    assert record["time_s"] == -1  # the first images are the inference loop's timing warm-up
+    # The first images are the inference loop's timing warm-up: no time, and the reason, instead of a -1.
+    assert record["time_s"] is None and "warm the model up" in record["time_s_note"]
     det = record["detections"][0]
     assert det["obj_id"] in (1, 2, 3) and len(det["keypoints_2d"]) == 32
     assert np.allclose(np.asarray(det["R"]) @ np.asarray(det["R"]).T, np.eye(3), atol=1e-4)

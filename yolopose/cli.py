@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from datagen.format.cli import EXIT_BAD_INPUT, INPUT_ERRORS, OneLineParser, one_line
-from yolopose.config import load_train_config
+from yolopose.config import BUILTIN_CONFIG_DIR, load_config_tree, load_train_config, validate_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluate_results_csv, summary_line
 from yolopose.evaluate.intervals import intervals_text
 from yolopose.export import export_checkpoint
@@ -27,8 +27,13 @@ def _parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="yolopose", description="YOLOPose V2: train, evaluate, predict, export.")
     commands = parser.add_subparsers(dest="command", required=True)
 
-    train = commands.add_parser("train", help="train (or resume) a run from a YAML config")
-    train.add_argument("config", type=Path, help="YAML file, or a built-in config name: small, paper")
+    train = commands.add_parser(
+        "train",
+        help="train (or resume) a run from a YAML config",
+        epilog=builtin_configs_text(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    train.add_argument("config", type=Path, help="YAML file, or a built-in config name (listed below)")
     train.add_argument("overrides", nargs="*", help="dotted.key=value, e.g. optim.lr=2e-4 run.dir=runs/x")
     train.add_argument("--resume", type=Path, help="checkpoint to resume (default: RUN_DIR/last.pt if it exists)")
 
@@ -36,7 +41,10 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("checkpoint", type=Path, help="a checkpoint (.pt), or any method's BOP19 results CSV (.csv)")
     evaluate.add_argument("data_dir", type=Path, help="dataset directory of shards")
     evaluate.add_argument("--out", type=Path, required=True, help="output directory")
-    evaluate.add_argument("--score-threshold", type=float, default=0.5)
+    evaluate.add_argument("--score-threshold", type=float, default=0.5,
+                          help="the detections the cardinality error counts (score >= it; default 0.5); the AUCs "
+                               "and the BOP CSV take every detection, so evaluating the CSV gives the same "
+                               "table")  # fmt: skip
     evaluate.add_argument("--batch-size", type=int, default=1, help="1 gives the paper's ms/frame")
     evaluate.add_argument("--workers", type=int, default=2)
     evaluate.add_argument("--max-frames", type=int, help="an evenly spaced subset of the frames")
@@ -51,7 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     predict.add_argument("--out", type=Path, required=True, help="output directory")
     predict.add_argument("--camera", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
                          help="intrinsics of plain image files (shards carry their own)")  # fmt: skip
-    predict.add_argument("--score-threshold", type=float, default=0.5)
+    predict.add_argument("--score-threshold", type=float, default=0.5,
+                         help="the detections drawn and written to JSON: score >= it (default 0.5)")  # fmt: skip
     predict.add_argument("--max-frames", type=int, help="shards: an evenly spaced subset of the frames")
     predict.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
 
@@ -61,6 +70,22 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument("--opset", type=int, default=17)
     export.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
     return parser
+
+
+def builtin_configs_text() -> str:
+    """`train --help`'s list of the built-in configs, one line each, read from yolopose/configs/ (never stale)."""
+    lines = ["built-in configs (yolopose/configs/NAME.yaml):"]
+    for path in sorted(BUILTIN_CONFIG_DIR.glob("*.yaml")):
+        config = validate_train_config(load_config_tree(path), str(path))
+        first = path.read_text(encoding="utf-8").splitlines()[0].lstrip("# ")
+        purpose = first.split(" (")[0].split(":")[0]  # the first comment line's opening words
+        model, (h, w) = config.model, config.data.input_size
+        lines.append(
+            f"  {path.stem:6} {purpose}: {model.backbone}, {h} x {w} input, {model.enc_layers} + {model.dec_layers} "
+            f"layers, d {model.hidden_dim}, batch {config.loader.batch_size}, {config.schedule.epochs} epochs, "
+            f"device {config.run.device}"
+        )
+    return "\n".join(lines)
 
 
 def _train(args: argparse.Namespace) -> int:

@@ -6,7 +6,8 @@ edges run through the predicted 2D keypoints (IBB-32: the 4 collinear points of 
 points only, they lie on no edge), for the ground truth through the projected corners. The representation is the
 checkpoint's `model.keypoints`. The model sees the image resized to its input size (as the loader resizes);
 detections and drawings are in the pixels of the original image. The model runs in the one inference loop
-(yolopose.evaluate.inference), which also gives each image's `time_s` (-1 for the first two, its warm-up).
+(yolopose.evaluate.inference), which also gives each image's `time_s`; the first two images warm the model up and
+are not timed (`time_s` null in their JSON, with `time_s_note` saying why).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from yolopose.data.augment import to_model_input
 from yolopose.data.dataset import PoseDataset, image_tensor
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.evaluator import evaluation_data_config
-from yolopose.evaluate.inference import infer, per_image
+from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, infer, per_image
 from yolopose.runtime import select_device
 
 GT_COLOUR = (40, 200, 40)  # RGB
@@ -119,7 +120,7 @@ def detections_json(det: ImageDetections, meta: ObjectSetMeta, name: str, K: np.
         "scene_id": det.scene_id,
         "im_id": det.im_id,
         "K": np.asarray(K, np.float64).tolist(),
-        "time_s": det.time_s,
+        **_time_fields(det.time_s),
         "detections": [
             {
                 "obj_id": int(det.obj_id[k]),
@@ -133,6 +134,13 @@ def detections_json(det: ImageDetections, meta: ObjectSetMeta, name: str, K: np.
             for k, c in enumerate(classes)
         ],
     }
+
+
+def _time_fields(time_s: float) -> dict:
+    """`time_s`, or null and the reason when the image was not timed (the inference loop's warm-up)."""
+    if time_s >= 0:
+        return {"time_s": time_s}
+    return {"time_s": None, "time_s_note": f"not timed: the first {TIMING_WARMUP_BATCHES} images warm the model up"}
 
 
 def model_batch(item: InputImage, input_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, list[dict]]:

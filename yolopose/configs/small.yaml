@@ -1,5 +1,6 @@
-# CPU scale: ResNet18, 96 x 128 input, 2 + 2 transformer layers with d = 64, a small RotEst. Used by the demo
-# (pipelines/demo.py), the overfit benchmark and the tests; the optimizer and losses are the paper's.
+# The small test model: ResNet18 from scratch, 96 x 128 input, 2 + 2 transformer layers with d = 64, a small RotEst.
+# Used by the tests and the GPU benchmark's CPU smoke mode (benchmarks/gpu.py --smoke); the optimizer and losses are
+# the paper's. The demo, the overfit benchmark and the studies' smoke runs train the CPU recipe, cpu.yaml.
 model:
   backbone: resnet18
   # No pretrained weights offline: train the whole backbone with ordinary batch norm (frozen batch norm over random

@@ -35,7 +35,7 @@ from yolopose.evaluate.bop_results import (
     rows_of_data,
     write_bop_results_csv,
 )
-from yolopose.evaluate.inference import InferenceBatch, infer, per_image
+from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, InferenceBatch, infer, per_image
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
 from yolopose.model.detector import YOLOPose
 from yolopose.runtime import amp_dtype, select_device
@@ -201,7 +201,8 @@ def evaluate_inference(
         out_dir = Path(out_dir)
         evaluation.result.write(out_dir)
         csv_path = out_dir / bop_results_name(setup.loader.dataset.datasets[0].reader)
-        write_bop_results_csv(csv_path, [d.above(score_threshold) for d in evaluation.detections])
+        # Every detection the AUCs scored (all scores): `yolopose evaluate CSV` gives this evaluation's table.
+        write_bop_results_csv(csv_path, evaluation.detections)
     return evaluation.result
 
 
@@ -265,8 +266,13 @@ def evaluation_loader(
 def summary_line(result: PoseEvalResult) -> str:
     """One line for logs and the CLI: the paper's MEAN row plus cardinality and timing."""
     mean = result.class_mean
+    timing = (
+        f"{result.time_ms_mean:.1f} ms/frame"
+        if np.isfinite(result.time_ms_mean)
+        else f"ms/frame not measured (the first {TIMING_WARMUP_BATCHES} batches are timing warm-up)"
+    )
     return (
         f"AUC ADD-S {mean['auc_adds']:.1f}  AUC ADD(-S) {mean['auc_add_s']:.1f}  "
         f"(class mean over {int(np.sum(result.n_instances > 0))} objects, {result.n_images} images)  "
-        f"cardinality error {result.cardinality_error:.2f}  {result.time_ms_mean:.1f} ms/frame"
+        f"cardinality error {result.cardinality_error:.2f}  {timing}"
     )
