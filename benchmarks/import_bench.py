@@ -235,8 +235,8 @@ def main() -> None:
         f"model loading (fixed cost per import and worker, {len(obj_ids)} objects): {time.perf_counter() - start:.2f} s"
     )
     variants = {
-        "rgb -> jpeg": {},
-        "rgb -> png": {"image_encoding": "png"},
+        "rgb -> jpeg": {"with_depth": False, "with_masks": False},
+        "rgb -> png": {"image_encoding": "png", "with_depth": False, "with_masks": False},
         "rgb+depth+masks -> jpeg": {"with_depth": True, "with_masks": True},
     }
     for name, kwargs in variants.items():

@@ -8,19 +8,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from datagen import cli_bop, cli_ycbv
+from datagen.bop import ImportConfig
 from datagen.format.camera import Camera
 from datagen.format.cli import (
     EXIT_BAD_INPUT,
     INPUT_ERRORS,
+    ConfigError,
     OneLineParser,
     format_validation_error,
     int_list,
@@ -28,12 +31,13 @@ from datagen.format.cli import (
     one_line,
 )
 from datagen.format.realism import format_realism, realism_summary
-from datagen.format.shards import completed_shards
+from datagen.format.shards import MANIFEST_NAME, completed_shards, dataset_config
 from datagen.format.summary import dataset_summary, format_summary
-from datagen.format.verify import verify_dataset
+from datagen.format.verify import index_ranges, missing_shards, verify_dataset
 from datagen.generate import GenerationError, GeneratorConfig, generate_dataset
 from datagen.preview import write_contact_sheet
 from datagen.render_backend import RenderBackendError
+from datagen.ycbv import YcbvImportConfig
 
 # Bad input (`INPUT_ERRORS`) and the generator's own failures end as one line; anything else keeps its traceback.
 ONE_LINE_ERRORS = (*INPUT_ERRORS, RenderBackendError, GenerationError)
@@ -52,32 +56,79 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_generate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("generate", help="render a dataset of shards (resumes an interrupted run)")
+    p = sub.add_parser(
+        "generate",
+        help="render a dataset of shards (resumes an interrupted run)",
+        description="Render a dataset of shards. Flags override the --config file; the defaults shown are those of "
+        "a dataset made without either. Rerun on an existing OUT with no config flags to resume or complete it "
+        "with the config its manifest holds.",
+    )
     p.add_argument("out", type=Path, metavar="OUT", help="dataset directory (created, or resumed)")
-    p.add_argument("--config", type=Path, help="YAML file of GeneratorConfig fields; the flags below override it")
-    p.add_argument("--objects", help="'builtin' (stand-ins) or a BOP models directory (models_info.json + plys)")
+    p.add_argument("--config", type=Path, help="YAML file of GeneratorConfig fields (default: none)")
+    p.add_argument("--objects", help=_generator_help("'builtin' (stand-ins) or a BOP models directory", "objects"))
     p.add_argument("--obj-ids", type=int_list, help="comma-separated BOP object ids, e.g. 1,2,5 (default: all)")
-    p.add_argument("--sequences", type=int, dest="num_sequences", help="number of sequences (scenes)")
-    p.add_argument("--frames-per-sequence", type=int, help="frames rendered along each camera trajectory")
-    p.add_argument("--sequences-per-shard", type=int, help="whole sequences per shard file")
-    p.add_argument("--width", type=int, help="image width; intrinsics are scaled with it")
-    p.add_argument("--height", type=int, help="image height; intrinsics are scaled with it")
-    p.add_argument("--seed", type=int, help="dataset seed")
-    p.add_argument("--min-visib-fract", type=float, help="instances less visible than this are not labelled")
-    p.add_argument("--encoding", choices=["jpeg", "png"], dest="image_encoding", help="image encoding in shards")
-    p.add_argument("--jpeg-quality", type=int, help="JPEG quality 1..100")
-    p.add_argument("--depth", action=argparse.BooleanOptionalAction, dest="with_depth", help="store depth maps")
-    p.add_argument("--masks", action=argparse.BooleanOptionalAction, dest="with_masks", help="store visible masks")
-    p.add_argument("--backend", choices=["egl", "osmesa"], help="headless OpenGL backend")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
-    p.add_argument("--shard-range", type=_shard_range, help="START:STOP, only these shards (e.g. one per array task)")
+    p.add_argument(
+        "--sequences",
+        type=int,
+        dest="num_sequences",
+        help=_generator_help("number of sequences (scenes)", "num_sequences"),
+    )
+    p.add_argument(
+        "--frames-per-sequence",
+        type=int,
+        help=_generator_help("frames along each camera trajectory", "frames_per_sequence"),
+    )
+    p.add_argument(
+        "--sequences-per-shard", type=int, help=_generator_help("whole sequences per shard file", "sequences_per_shard")
+    )
+    camera = Camera()
+    p.add_argument("--width", type=int, help=f"image width; intrinsics are scaled with it (default: {camera.width})")
+    p.add_argument("--height", type=int, help=f"image height; intrinsics are scaled with it (default: {camera.height})")
+    p.add_argument("--seed", type=int, help=_generator_help("dataset seed", "seed"))
+    p.add_argument(
+        "--min-visib-fract",
+        type=float,
+        help=_generator_help("instances less visible are not labelled", "min_visib_fract"),
+    )
+    p.add_argument(
+        "--encoding",
+        choices=["jpeg", "png"],
+        dest="image_encoding",
+        help=_generator_help("image encoding in shards", "image_encoding"),
+    )
+    p.add_argument("--jpeg-quality", type=int, help=_generator_help("JPEG quality 1..100", "jpeg_quality"))
+    p.add_argument(
+        "--depth", action=argparse.BooleanOptionalAction, dest="with_depth", help="store depth maps (default: no)"
+    )
+    p.add_argument(
+        "--masks", action=argparse.BooleanOptionalAction, dest="with_masks", help="store visible masks (default: no)"
+    )
+    p.add_argument("--backend", choices=["egl", "osmesa"], help=_generator_help("headless OpenGL backend", "backend"))
+    p.add_argument(
+        "--workers", type=int, default=1, help="local worker processes, at most one per shard and core (default: 1)"
+    )
+    p.add_argument(
+        "--shard-range",
+        type=_shard_range,
+        help="START:STOP, only these shards, e.g. one per array task (default: all)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_generate)
 
 
+def _generator_help(text: str, field: str) -> str:
+    """A generate flag's help with the default of the GeneratorConfig field it sets."""
+    return f"{text} (default: {GeneratorConfig.model_fields[field].default})"
+
+
 def _add_verify(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("verify", help="check every shard against the manifest and the shard format")
+    p = sub.add_parser("verify", help="check every shard against the manifest, the shard plan and the shard format")
     p.add_argument("dataset", type=Path, metavar="DIR")
+    p.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help="accept planned shards that are not written yet (e.g. a job array still running)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_verify)
 
@@ -87,7 +138,9 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dataset", type=Path, metavar="DIR")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--realism", action="store_true", help="add realism statistics (poses, occlusion, clipped pixels)")
-    p.add_argument("--compare", type=Path, metavar="OTHER", help="realism statistics of DIR and OTHER side by side")
+    p.add_argument(
+        "--compare", type=Path, metavar="OTHER", help="realism statistics of DIR and OTHER side by side (default: none)"
+    )
     p.set_defaults(func=run_info)
 
 
@@ -95,9 +148,9 @@ def _add_preview(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("preview", help="write a contact sheet of frames with boxes, IBB keypoints and names")
     p.add_argument("dataset", type=Path, metavar="DIR")
     p.add_argument("--out", type=Path, required=True, help="output image: .png, or .jpg for JPEG")
-    p.add_argument("--frames", type=int, default=12, help="number of frames, evenly spread (default 12)")
-    p.add_argument("--columns", type=int, default=4, help="grid columns (default 4)")
-    p.add_argument("--indices", type=int_list, help="comma-separated frame indices instead of --frames")
+    p.add_argument("--frames", type=int, default=12, help="number of frames, evenly spread (default: 12)")
+    p.add_argument("--columns", type=int, default=4, help="grid columns (default: 4)")
+    p.add_argument("--indices", type=int_list, help="comma-separated frame indices instead of --frames (default: none)")
     p.set_defaults(func=run_preview)
 
 
@@ -112,11 +165,19 @@ def _shard_range(text: str) -> range:
 
 
 def generator_config(args: argparse.Namespace) -> GeneratorConfig:
-    """YAML config (if any), then every flag that was given, validated as one GeneratorConfig."""
+    """YAML config (if any), then every flag that was given, validated as one GeneratorConfig; with neither, on an
+    existing dataset, the config its manifest holds (so `datagen generate OUT` completes or resumes it)."""
     values = load_yaml_mapping(args.config, "GeneratorConfig fields") if args.config else {}
     flags = ("objects", "obj_ids", "num_sequences", "frames_per_sequence", "sequences_per_shard", "seed",
              "min_visib_fract", "image_encoding", "jpeg_quality", "with_depth", "with_masks", "backend")  # fmt: skip
-    values.update({name: getattr(args, name) for name in flags if getattr(args, name) is not None})
+    given = {name: getattr(args, name) for name in flags if getattr(args, name) is not None}
+    no_config = args.config is None and not given and args.width is None and args.height is None
+    if no_config and (args.out / MANIFEST_NAME).is_file():
+        config = stored_generator_config(args.out)
+        if config is None:
+            raise ConfigError(f"{args.out} is a dataset that datagen generate did not make; choose another OUT")
+        return config
+    values.update(given)
     if args.width is not None or args.height is not None:
         camera = Camera.model_validate(values.get("camera", {}))
         width = camera.width if args.width is None else args.width  # 0 is an error, not the default
@@ -126,13 +187,27 @@ def generator_config(args: argparse.Namespace) -> GeneratorConfig:
     return GeneratorConfig.model_validate(values)
 
 
+def stored_generator_config(root: Path) -> GeneratorConfig | None:
+    """The GeneratorConfig a generated dataset's manifest holds; None for a dataset of another writer (an import)."""
+    stored = {key: value for key, value in dataset_config(root).items() if key != "model_files"}
+    try:
+        return GeneratorConfig.model_validate(stored)
+    except ValidationError:
+        return None
+
+
 def run_generate(args: argparse.Namespace) -> int:
     config = generator_config(args)
     # A batch scheduler's SIGTERM (time limit, preemption) unwinds like Ctrl-C, so no temp shard is left behind.
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         records = generate_dataset(
-            config, args.out, shard_range=args.shard_range, workers=args.workers, progress=not args.no_progress
+            config,
+            args.out,
+            shard_range=args.shard_range,
+            workers=args.workers,
+            progress=not args.no_progress,
+            report=print,
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -152,14 +227,68 @@ def _raise_terminated(signum: int, _frame: object) -> NoReturn:
 def run_verify(args: argparse.Namespace) -> int:
     # Not a dataset at all is bad input (exit 2); a dataset with bad shards is a verification result (exit 1).
     shards = completed_shards(args.dataset)
-    problems = verify_dataset(args.dataset, progress=not args.no_progress)
+    planned, missing = missing_shards(args.dataset)
+    problems = verify_dataset(args.dataset, allow_partial=args.allow_partial, progress=not args.no_progress)
     for problem in problems:
         print(problem)
     if problems:
-        sys.stderr.write(f"datagen: {args.dataset}: {len(problems)} problem(s) found\n")
+        command = writer_command(args.dataset)
+        fix = f"; rerun `{command}` to complete or repair it" if command else ""
+        sys.stderr.write(f"datagen: {args.dataset}: {len(problems)} problem(s) found{fix}\n")
         return 1
-    print(f"{args.dataset}: ok ({len(shards)} shards)")
+    if planned is None:
+        print(f"{args.dataset}: ok ({len(shards)} shards; the manifest records no shard plan to check completeness)")
+    elif missing:
+        print(
+            f"{args.dataset}: ok as a partial set ({len(shards)} of {planned} planned shards; "
+            f"missing {index_ranges(missing)})"
+        )
+    else:
+        print(f"{args.dataset}: ok ({len(shards)} of {planned} planned shards)")
     return 0
+
+
+def writer_command(root: Path) -> str | None:
+    """The command line that completes (resumes) the dataset at `root`, as its manifest's config gives it: `datagen
+    generate ROOT` for a generated dataset, the import-bop / import-ycbv line with its flags for an import; None for
+    a dataset of another writer."""
+    if stored_generator_config(root) is not None:
+        return shlex.join(["datagen", "generate", str(root)])
+    stored = {key: value for key, value in dataset_config(root).items() if key != "selection_sha256"}
+    for command, config_type in (("import-bop", ImportConfig), ("import-ycbv", YcbvImportConfig)):
+        try:
+            config = config_type.model_validate(stored)
+        except ValidationError:
+            continue
+        return shlex.join(["datagen", command, *_config_arguments(command, config, root)])
+    return None
+
+
+def _config_arguments(command: str, config: BaseModel, out: Path) -> list[str]:
+    """The arguments of `datagen COMMAND` that give `config` (flags only where a field differs from its default);
+    the positional OUT is `out`."""
+    fields = type(config).model_fields
+    values = config.model_dump(mode="json")
+    arguments: list[str] = []
+    for action in _subparser(command)._actions:
+        if action.dest == "out":
+            arguments.append(str(out))
+        elif action.dest in fields and not action.option_strings:
+            arguments.append(str(values[action.dest]))
+        elif action.dest in fields and values[action.dest] != fields[action.dest].default:
+            value = values[action.dest]
+            if isinstance(value, bool):  # a switch, or --X / --no-X
+                flag = action.option_strings[0] if value else f"--no-{action.option_strings[0].removeprefix('--')}"
+                arguments.append(flag)
+            else:
+                text = ",".join(map(str, value)) if isinstance(value, list) else str(value)
+                arguments += [action.option_strings[0], text]
+    return arguments
+
+
+def _subparser(command: str) -> argparse.ArgumentParser:
+    subcommands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return subcommands.choices[command]
 
 
 def run_info(args: argparse.Namespace) -> int:

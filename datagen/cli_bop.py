@@ -45,9 +45,12 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
         choices=get_args(ImportConfig.model_fields["jpeg_subsampling"].annotation),
         dest="jpeg_subsampling",
     )
-    option("--depth", action="store_true", dest="with_depth")
-    option("--masks", action="store_true", dest="with_masks")
-    p.add_argument("--workers", type=int, default=1, help="worker processes, one shard each (default 1)")
+    option("--depth", action=argparse.BooleanOptionalAction, dest="with_depth")
+    option("--masks", action=argparse.BooleanOptionalAction, dest="with_masks")
+    option("--bop-dataset", metavar="NAME", dest="bop_dataset")
+    p.add_argument(
+        "--workers", type=int, default=1, help="worker processes, one shard each, at most one per core (default: 1)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_import)
 
@@ -56,7 +59,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export-bop", help="write a shard dataset as a BOP split (scene folders, JSON, rgb)")
     p.add_argument("dataset", type=Path, metavar="DIR", help="shard dataset directory")
     p.add_argument("out", type=Path, metavar="BOP_ROOT", help="BOP dataset root to write into")
-    p.add_argument("--split", default="train_synt", help="split folder name (default train_synt)")
+    p.add_argument("--split", default="train_synt", help="split folder name (default: train_synt)")
     p.add_argument(
         "--depth",
         action=argparse.BooleanOptionalAction,

@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     option("--masks", action="store_true", dest="with_masks")
     option("--model-points", choices=choices("model_points"), dest="model_points")
     option("--backend", choices=choices("render_backend"), dest="render_backend")
-    p.add_argument("--workers", type=int, default=1, help="worker processes, one shard each (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes, one shard each (default: 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_import)
 

@@ -42,6 +42,7 @@ from datagen.render import RenderConfig, Renderer
 from datagen.scene import SceneConfig
 from datagen.scene_sampling import prepare_objects
 from datagen.sequence import render_sequence
+from datagen.workers import worker_count
 
 # A shard is the unit of loss on a kill and of work per job; beyond this it is too coarse to resume cheaply.
 MAX_FRAMES_PER_SHARD = 10_000
@@ -219,11 +220,13 @@ def generate_dataset(
     shard_range: range | None = None,
     workers: int = 1,
     progress: bool = True,
+    report: Callable[[str], None] | None = None,
 ) -> list[ShardRecord]:
     """Generate (or resume) the shards of `shard_range` into `out_dir`; returns their records in shard order.
 
     The object set and the render backend are checked before anything is written, so bad input leaves no files.
-    Shards already in the manifest are skipped; the manifest must have been made with the same config.
+    Shards already in the manifest are skipped; the manifest must have been made with the same config. `report`
+    gets one line when some of the shards are there already ("resuming: ..." or "already complete: ...").
     """
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
@@ -238,9 +241,12 @@ def generate_dataset(
     check_model_files(out_dir, config.objects, checksums)
     prepare_objects(objects, config.scene)  # once here, so that workers read the per-object cache
     with open_renderer(config) as renderer:
-        init_dataset(out_dir, {**config.model_dump(mode="json"), "model_files": checksums})
+        init_dataset(out_dir, {**config.model_dump(mode="json"), "model_files": checksums}, config.num_shards)
         done = completed_shards(out_dir)
         todo = [s for s in shards if s not in done]
+        if report is not None and len(todo) < len(shards):
+            report(_resume_line(config, shards, len(shards) - len(todo)))
+        workers = worker_count(workers, len(todo))
         bar = tqdm(
             total=sum(config.shard_frames(s) for s in shards),
             initial=sum(config.shard_frames(s) for s in shards if s in done),
@@ -249,13 +255,22 @@ def generate_dataset(
             disable=not progress,
         )
         with bar:
-            if workers == 1 or len(todo) <= 1:
+            if workers == 1:
                 for shard_index in todo:
                     done[shard_index] = write_shard(config, out_dir, shard_index, objects, renderer, bar.update)
             else:
                 # The driver's renderer stays open only as the probe above; each worker opens its own.
-                done.update(_run_workers(config, out_dir, todo, min(workers, len(todo)), bar.update))
+                done.update(_run_workers(config, out_dir, todo, workers, bar.update))
     return [done[s] for s in shards]
+
+
+def _resume_line(config: GeneratorConfig, shards: range, present: int) -> str:
+    what = f"{len(shards)} shards" + (
+        "" if len(shards) == config.num_shards else f" in range {shards.start}:{shards.stop}"
+    )
+    if present == len(shards):
+        return f"already complete: nothing to do (all {what} present)"
+    return f"resuming: {present} of {what} present"
 
 
 def _run_workers(

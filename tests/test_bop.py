@@ -2,6 +2,7 @@
 
 import json
 import re
+import shlex
 import shutil
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from datagen.format.geometry import project_points
 from datagen.format.shards import DatasetError, DatasetReader, completed_shards
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.objects import load_bop_models
+from yolopose.evaluate.evaluator import bop_results_name
 
 FRAME_OBJ_IDS = [1, 6, 14, 19, 20]  # the objects in YCB-V test frame 48/1
 GEN_OBJ_IDS = [1, 6, 14]
@@ -184,11 +186,11 @@ def test_round_trip(exported: Path, generated: Path, ycbv_models_dir: Path, tmp_
         obj_ids=GEN_OBJ_IDS,
         frames_per_shard=4,
         image_encoding="png",
-        with_depth=True,
-        with_masks=True,
-    )
+    )  # depth and masks are not asked for: the export wrote them, so the import reads them back
     summary = import_bop(config, out, progress=False)
-    assert (summary.frames, summary.shards, summary.source) == (6, 2, f"bop:{exported.name}/train_synt")
+    name = exported.name.replace("_", "")  # the root folder's name, letters and digits only
+    assert (summary.frames, summary.shards, summary.source) == (6, 2, f"bop:{name}/train_synt")
+    assert summary.extras == ("depth", "mask_visib")
     before, after = DatasetReader(generated), DatasetReader(out)
     np.testing.assert_array_equal(before.scene_ids, after.scene_ids)
     np.testing.assert_array_equal(before.im_ids, after.im_ids)
@@ -668,3 +670,70 @@ def test_an_invisible_instance_is_imported(copied_root: Path, tmp_path: Path, yc
     config = ImportConfig(dataset_root=copied_root, split="test", models_dir=ycbv_models_dir)
     assert import_bop(config, tmp_path / "out", progress=False).invisible_instances == 1
     assert DatasetReader(tmp_path / "out").labels(0)[3].bbox_visib[2].tolist() == [-1, -1, -1, -1]
+
+
+def test_the_recorded_bop_dataset_name_names_the_results_file(
+    copied_root: Path, ycbv_models_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    def imported(root: Path, out: str, *flags: str) -> DatasetReader:
+        args = ["import-bop", str(root), "test", str(tmp_path / out), "--models", str(ycbv_models_dir), *flags]
+        assert datagen_main([*args, "--no-progress"]) == 0
+        return DatasetReader(tmp_path / out)
+
+    reader = imported(copied_root, "named")  # the root folder is called ycbv: BOP's name
+    assert reader.shard_attributes(0)["source"] == "bop:ycbv/test"
+    assert bop_results_name(reader) == "yolopose_ycbv-test.csv"
+    assert "note" not in capsys.readouterr().err
+
+    elsewhere = tmp_path / "My-Copy_2"
+    shutil.copytree(copied_root, elsewhere)
+    reader = imported(elsewhere, "unnamed")
+    assert bop_results_name(reader) == "yolopose_mycopy2-test.csv"
+    err = capsys.readouterr().err
+    assert "datagen: note: the root folder 'My-Copy_2' is not a BOP dataset name" in err and "--bop-dataset" in err
+
+    reader = imported(elsewhere, "given", "--bop-dataset", "ycbv")
+    assert bop_results_name(reader) == "yolopose_ycbv-test.csv"
+    assert datagen_main(["import-bop", str(elsewhere), "test", str(tmp_path / "bad"), "--bop-dataset", "ycb-v"]) == 2
+    assert "bop_dataset" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_reimporting_an_export_without_meshes_names_the_models_flag(
+    exported: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert datagen_main(["import-bop", str(exported), "train_synt", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("datagen: error: ") and "\n" not in err
+    assert f"{exported / 'models'} has models_info.json but no meshes" in err and "(--models DIR)" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_verify_names_an_unfinished_import_and_the_command_that_completes_it(
+    exported: Path, ycbv_models_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    out = tmp_path / "ds"
+    args = ["import-bop", str(exported), "train_synt", str(out), "--models", str(ycbv_models_dir), "--obj-ids",
+            "1,6,14", "--frames-per-shard", "2", "--no-progress"]  # fmt: skip
+    assert datagen_main(args) == 0
+    complete = completed_shards(out)
+    # An import stopped after shards 0 and 2 (a kill, a time limit): shard 1 is not in the manifest.
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["shards"] = [entry for entry in manifest["shards"] if entry["shard_index"] != 1]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    (out / complete[1].file).unlink()
+    capsys.readouterr()
+
+    assert datagen_main(["verify", str(out), "--no-progress"]) == 1
+    captured = capsys.readouterr()
+    assert "manifest.json: shards not written yet: 1 (1 of the 3 planned)" in captured.out
+    command = re.search(r"rerun `([^`]+)`", captured.err)
+    assert command, captured.err
+    words = shlex.split(command.group(1))
+    assert words[:5] == ["datagen", "import-bop", str(exported.absolute()), "train_synt", str(out)]
+    assert {"--depth", "--masks", "--obj-ids", "--frames-per-shard", "--models"} <= set(words)
+
+    assert datagen_main([*words[1:], "--no-progress"]) == 0
+    assert "3 shards (1 written, 2 already complete)" in capsys.readouterr().out
+    assert datagen_main(["verify", str(out), "--no-progress"]) == 0
+    assert f"{out}: ok (3 of 3 planned shards)" in capsys.readouterr().out
+    assert completed_shards(out) == complete  # the same shard, byte for byte

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -15,7 +18,10 @@ import cv2
 import pytest
 from test_generate import assert_same_dataset, leftovers, manifest_shards
 
+from datagen.cli import build_parser
+from datagen.format.shards import init_dataset
 from datagen.format.verify import verify_dataset
+from datagen.workers import usable_cores, worker_count
 
 BACKEND = "egl"
 # 3 built-in objects, 160x120 (intrinsics scaled), one sequence per shard.
@@ -173,7 +179,7 @@ def test_sigterm_stops_the_workers_and_leaves_no_temp_files(tmp_path: Path):
     root = tmp_path / "data"
     _start_and_kill(root, signal.SIGTERM, "2")
     assert leftovers(root) == [], "SIGTERM must remove the temp files of the shards in progress"
-    assert verify_dataset(root, progress=False) == []
+    assert verify_dataset(root, allow_partial=True, progress=False) == []  # what was written is whole
 
 
 def _bad_models_dir(tmp_path: Path) -> Path:
@@ -250,7 +256,9 @@ def test_resume_with_another_config_is_refused(small: Path, tmp_path: Path):
 @pytest.mark.parametrize("command", ["verify", "info", "preview"])
 def test_reading_commands_reject_a_missing_dataset(command: str, tmp_path: Path):
     extra = ["--out", str(tmp_path / "sheet.png")] if command == "preview" else []
-    assert_one_line_error(datagen(command, tmp_path / "nothing", *extra))
+    result = datagen(command, tmp_path / "nothing", *extra)
+    assert_one_line_error(result)
+    assert "not a dataset directory (make one with datagen generate or datagen import-bop)" in result.stderr
     assert not (tmp_path / "sheet.png").exists()
 
 
@@ -260,3 +268,89 @@ def test_a_negative_shard_range_is_read_as_a_range(tmp_path: Path):
     assert_one_line_error(result)
     assert "shard range -1:2 must be START:STOP with 0 <= START < STOP" in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def _rerun_command(stderr: str) -> list[str]:
+    """The `datagen ...` command a failed verify names (between backticks), as arguments of datagen()."""
+    command = re.search(r"rerun `([^`]+)`", stderr)
+    assert command, stderr
+    words = shlex.split(command.group(1))
+    assert words[0] == "datagen", words
+    return words[1:]
+
+
+def test_verify_names_the_missing_shards_of_a_job_array_and_the_command_that_completes_it(small: Path, tmp_path: Path):
+    root = tmp_path / "array"
+    first = datagen("generate", root, *SMALL, "--shard-range", "0:1", "--workers", "3")  # task 0 of a 2-task array
+    assert first.returncode == 0, first.stderr
+    assert "datagen: note: --workers 3 is more than the 1 shard(s) to write; using 1" in first.stderr
+    assert "resuming" not in first.stdout and "already complete" not in first.stdout
+
+    partial = datagen("verify", root, "--no-progress")
+    assert partial.returncode == 1, partial.stdout + partial.stderr
+    assert "manifest.json: shards not written yet: 1 (1 of the 2 planned)" in partial.stdout
+    rerun = _rerun_command(partial.stderr)
+    assert rerun == ["generate", str(root)]  # the manifest holds the config: no flags to repeat
+
+    allowed = datagen("verify", root, "--no-progress", "--allow-partial")
+    assert allowed.returncode == 0, allowed.stdout + allowed.stderr
+    assert f"{root}: ok as a partial set (1 of 2 planned shards; missing 1)" in allowed.stdout
+
+    again = datagen("generate", root, *SMALL, "--shard-range", "0:1")
+    assert again.returncode == 0, again.stderr
+    assert "already complete: nothing to do (all 1 shards in range 0:1 present)" in again.stdout
+
+    completed = datagen(*rerun, "--no-progress")
+    assert completed.returncode == 0, completed.stderr
+    assert "resuming: 1 of 2 shards present" in completed.stdout
+    complete = datagen("verify", root, "--no-progress")
+    assert complete.returncode == 0, complete.stdout + complete.stderr
+    assert f"{root}: ok (2 of 2 planned shards)" in complete.stdout
+    assert_same_dataset(root, small)  # the array's two runs give the one-run dataset
+
+    finished = datagen("generate", root, "--no-progress")
+    assert finished.returncode == 0, finished.stderr
+    assert "already complete: nothing to do (all 2 shards present)" in finished.stdout
+
+
+def test_generate_without_flags_refuses_a_dataset_it_did_not_make(tmp_path: Path):
+    root = tmp_path / "other"
+    init_dataset(root, {"benchmark": True}, planned_shards=1)
+    result = datagen("generate", root, "--no-progress")
+    assert_one_line_error(result)
+    assert "is a dataset that datagen generate did not make" in result.stderr
+
+
+def test_every_option_of_every_subcommand_states_its_default():
+    subcommands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    switches = (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._HelpAction)
+    for name, parser in subcommands.choices.items():
+        for action in parser._actions:
+            if not action.option_strings or isinstance(action, switches) or action.required:
+                continue
+            assert "(default" in (action.help or ""), f"datagen {name} {action.option_strings[0]}: {action.help!r}"
+    shown = datagen("generate", "--help")
+    assert shown.returncode == 0
+    text = " ".join(shown.stdout.split())
+    for fragment in ("number of sequences (scenes) (default: 100)", "JPEG quality 1..100 (default: 90)",
+                     "(default: 640)", "store depth maps (default: no)"):  # fmt: skip
+        assert fragment in text, fragment
+
+
+def test_worker_count_notes_a_request_beyond_the_cores(capsys: pytest.CaptureFixture):
+    cores = usable_cores()
+    assert worker_count(cores + 5, 10 * cores) == cores
+    assert capsys.readouterr().err == (
+        f"datagen: note: --workers {cores + 5} is more than the {cores} usable CPU cores; using {cores}\n"
+    )
+    assert worker_count(1, 10) == 1 and worker_count(3, 0) == 1  # nothing to write: nothing to say
+    assert capsys.readouterr().err == ""
+
+
+def test_info_compare_gives_units(small: Path):
+    result = datagen("info", small, "--compare", small)
+    assert result.returncode == 0, result.stderr
+    for row in ("visib_fract mean (0-1)", "occluded > 10 % (share)", "clipped pixels (share)",
+                "brightness luma 0-255 p10/50/90", "cam distance m p10/50/90", "elevation deg p10/50/90",
+                "upright per object (share):"):  # fmt: skip
+        assert row in result.stdout, row

@@ -89,7 +89,7 @@ def test_validation_error_is_one_line_first_problem_and_count():
 
 
 def test_field_help_shows_defaults_but_not_none_or_false():
-    assert field_help(_Inner, "lr") == "learning rate (default 0.0001)"
+    assert field_help(_Inner, "lr") == "learning rate (default: 0.0001)"
     assert field_help(_Outer, "name") == "run name"
     assert field_help(_Outer, "flag") == "a switch"
 

@@ -211,7 +211,7 @@ def test_realism_statistics_of_generated_and_real_shards(ycbv_models_dir: Path, 
         "touching",
         "clipped pixels",
         "brightness",
-        "elev deg",
+        "elevation deg",
         "002_master_chef_can",
     ):
         assert row in result.stdout

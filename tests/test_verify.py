@@ -25,9 +25,10 @@ from datagen.format.shards import (
     completed_shards,
     incomplete_files,
     init_dataset,
+    planned_shards,
 )
 from datagen.format.summary import dataset_summary, format_summary
-from datagen.format.verify import verify_dataset
+from datagen.format.verify import missing_shards, verify_dataset
 from yolopose.data.dataset import DataConfig, PoseDataset, SourceConfig
 
 BAD = "shard_000001.h5"
@@ -303,3 +304,29 @@ def test_shards_of_other_keypoints_are_refused_by_the_reader_and_verify(tmp_path
     problems = [p for p in verify(root) if "other keypoints_ibb" in p]
     assert len(problems) == 1 and re.match(mismatch(Path(BAD), Path("shard_000000.h5")), problems[0]), problems
     assert "\n" not in problems[0]
+
+
+def test_planned_shards_that_are_not_written_are_named(tmp_path: Path, objects):
+    root = tmp_path / "data"
+    init_dataset(root, CONFIG, planned_shards=5)
+    for s in (0, 2):  # e.g. two tasks of a five-task job array finished
+        write_shard(root, s, make_frames(100 + s, 2, scene_id=s), objects)
+    assert verify(root) == ["manifest.json: shards not written yet: 1, 3-4 (3 of the 5 planned)"]
+    assert verify_dataset(root, allow_partial=True, progress=False) == []
+    assert missing_shards(root) == (5, [1, 3, 4])
+    edit_manifest = json.loads((root / "manifest.json").read_text())
+    (root / "manifest.json").write_text(json.dumps({**edit_manifest, "planned_shards": 2}))
+    assert verify(root) == ["manifest.json: shards not written yet: 1 (1 of the 2 planned)",
+                            "manifest.json: lists shards 2 beyond the 2 planned shards"]  # fmt: skip
+    (root / "manifest.json").write_text(json.dumps({**edit_manifest, "planned_shards": "five"}))
+    assert verify(root) == [f"{root / 'manifest.json'}: planned_shards must be a positive integer"]
+
+
+def test_a_resume_records_the_plan_in_a_manifest_without_one(tmp_path: Path):
+    root = tmp_path / "data"
+    init_dataset(root, CONFIG)
+    assert planned_shards(root) is None and missing_shards(root) == (None, [])
+    init_dataset(root, CONFIG, planned_shards=3)
+    assert planned_shards(root) == 3
+    init_dataset(root, CONFIG, planned_shards=3)  # recorded once; the config check is unchanged
+    assert planned_shards(root) == 3

@@ -26,6 +26,7 @@ from datagen.format.codecs import PNG_END, image_encoding_of
 from datagen.format.label_rules import first_failure, geometry_rules, value_rules
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import Frame, ShardRecord, ShardWriter, completed_shards, init_dataset
+from datagen.workers import worker_count
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -51,6 +52,7 @@ class ImportSummary:
     shards_written: int
     shards_skipped: int  # already in the manifest (resume)
     obj_ids_restricted: bool = False  # whether obj_ids selected objects (only then can instances be dropped)
+    extras: tuple[str, ...] = ()  # what the shards hold beside the images: "depth", "mask_visib"
 
     def format(self) -> str:
         dropped = f"; {self.dropped_instances} of objects outside --obj-ids dropped" if self.obj_ids_restricted else ""
@@ -58,6 +60,7 @@ class ImportSummary:
             f"{self.out_dir}: {self.frames} frames from {self.scenes} scenes of {self.source}, "
             f"{self.instances} instances ({self.invisible_instances} with visib_fract 0, kept{dropped}); "
             f"{self.shards} shards ({self.shards_written} written, {self.shards_skipped} already complete)"
+            f"{''.join(f', with {e}' for e in self.extras)}"
         )
 
 
@@ -164,12 +167,14 @@ def write_import_shards(
     progress: bool,
 ) -> tuple[int, int]:
     """Write the checked frames as shards of `frames_per_shard` (resuming: shards in the manifest are skipped), one
-    worker process per shard; returns (shards, shards written now). `stored` is the manifest's config."""
+    worker process per shard (at most one per core); returns (shards, shards written now). `stored` is the
+    manifest's config."""
     k = frames_per_shard
     chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
-    init_dataset(out_dir, stored)
+    init_dataset(out_dir, stored, planned_shards=len(chunks))
     done = completed_shards(out_dir)
     todo = [(s, chunks[s]) for s in range(len(chunks)) if s not in done]
+    workers = worker_count(workers, len(todo))
     bar = tqdm(
         total=len(frames),
         initial=len(frames) - sum(len(chunk) for _, chunk in todo),

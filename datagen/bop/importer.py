@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import re
+import sys
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -40,6 +42,12 @@ from datagen.format.objects import ObjectSetMeta, read_models_info
 from datagen.format.shards import Frame, FrameLabels
 from datagen.objects import load_bop_models
 
+# BOP's dataset names (bop_toolkit's dataset_params): a results file is METHOD_DATASET-SPLIT.csv with one of them.
+BOP_DATASET_NAMES = ("lm", "lmo", "tless", "tudl", "tyol", "ruapc", "icmi", "icbin", "itodd", "hb", "hbs", "ycbv",
+                     "hope", "hopev2", "hot3d", "handal", "ipd", "xyzibd", "itoddmv")  # fmt: skip
+# Letters and digits only: '_' and '-' separate the parts of a results file name.
+BOP_NAME_PATTERN = r"^[a-z0-9]+$"
+
 
 class ImportConfig(BaseModel):
     """Everything that determines an imported dataset: the one spelling of the import options (the `datagen
@@ -49,20 +57,34 @@ class ImportConfig(BaseModel):
 
     dataset_root: Path = Field(description="BOP dataset root, e.g. .../ycbv")
     split: str = Field(min_length=1, description="split folder under the root: test, train_real, train_pbr, ...")
-    models_dir: Path | None = Field(None, description="BOP models dir (default ROOT/models, models_eval)")
+    models_dir: Path | None = Field(None, description="BOP models dir (default: ROOT/models, models_eval)")
     obj_ids: list[int] | None = Field(
         None, description="only these objects; other instances are dropped (default: all)"
     )
     scene_ids: list[int] | None = Field(None, description="comma-separated scene ids (default: all, or the lists')")
-    im_ids: list[int] | None = Field(None, description="comma-separated image ids, in every selected scene")
-    keyframes_file: Path | None = Field(None, description="YCB-V keyframe.txt (lines 0048/000001)")
-    targets_file: Path | None = Field(None, description="BOP targets JSON, e.g. test_targets_bop19.json")
+    im_ids: list[int] | None = Field(
+        None, description="comma-separated image ids, in every selected scene (default: all)"
+    )
+    keyframes_file: Path | None = Field(None, description="YCB-V keyframe.txt (lines 0048/000001) (default: none)")
+    targets_file: Path | None = Field(
+        None, description="BOP targets JSON, e.g. test_targets_bop19.json (default: none)"
+    )
     frames_per_shard: int = Field(500, gt=0, le=10_000, description="frames per shard file")
     image_encoding: Literal["jpeg", "png"] = Field("jpeg", description="image encoding in the shards")
     jpeg_quality: int = Field(95, ge=1, le=100, description="JPEG quality 1..100 (JPEG sources are stored unchanged)")
     jpeg_subsampling: Literal["420", "444"] = Field("444", description="JPEG chroma subsampling (444: full colour)")
-    with_depth: bool = Field(False, description="import depth/ (needs it in every scene)")
-    with_masks: bool = Field(False, description="import mask_visib/ as one label image")
+    with_depth: bool | None = Field(
+        None, description="import depth/ (default: if every selected scene has it, as export-bop writes it)"
+    )
+    with_masks: bool | None = Field(
+        None, description="import mask_visib/ as one label image (default: if every selected scene has it)"
+    )
+    bop_dataset: str | None = Field(
+        None,
+        pattern=BOP_NAME_PATTERN,
+        description="BOP dataset name (e.g. ycbv) recorded in the shards and naming results files "
+        "yolopose_NAME-SPLIT.csv (default: a BOP dataset name in the root's path, else the root folder's name)",
+    )
 
     @field_serializer("dataset_root", "models_dir", "keyframes_file", "targets_file")
     def _absolute(self, value: Path | None) -> str | None:
@@ -82,6 +104,20 @@ class ImportConfig(BaseModel):
         if not value or min(value) < 0:
             raise ValueError(f"an id list must be non-empty and non-negative (or omitted for all), got {value}")
         return sorted(set(value))
+
+    def with_bop_dataset(self) -> ImportConfig:
+        """This config with bop_dataset filled in: the root folder's name, lower case, letters and digits only
+        (`/data/bop/ycbv` -> ycbv); a note on stderr when that is not a BOP dataset name."""
+        if self.bop_dataset is not None:
+            return self
+        folder = self.dataset_root.expanduser().absolute().name
+        name = re.sub(r"[^a-z0-9]", "", folder.lower()) or "bop"
+        if name not in BOP_DATASET_NAMES:
+            sys.stderr.write(
+                f"datagen: note: the root folder {folder!r} is not a BOP dataset name ({', '.join(BOP_DATASET_NAMES)})"
+                f"; the shards record {name!r} (give --bop-dataset NAME for another)\n"
+            )
+        return self.model_copy(update={"bop_dataset": name})
 
     def with_models_dir(self) -> ImportConfig:
         """This config with models_dir filled in: BOP ships `models/` and `models_eval/`, the first with models_info."""
@@ -164,13 +200,19 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
         raise BopFormatError(
             f"obj_ids {unknown} are not in {models_info_path(config.models_dir)} (it has {sorted(all_ids)})"
         )
-    frames = _collect_frames(_Checks(config, all_ids, _dataset_camera(config.dataset_root)))
+    if not any(config.models_dir.glob("*.ply")):
+        raise BopFormatError(
+            f"{config.models_dir} has {models_info_path(config.models_dir).name} but no meshes (obj_*.ply), as "
+            "export-bop leaves it: give the models directory the shards were made from (--models DIR)"
+        )
+    config, frames = _collect_frames(_Checks(config, all_ids, _dataset_camera(config.dataset_root)))
     meta = load_bop_models(config.models_dir, config.obj_ids).meta()
     for frame in frames:
         classes = meta.class_index(frame.obj_id)
         K = np.broadcast_to(frame.camera.K, (len(classes), 3, 3))
         check_instance_labels(frame.where, frame.label_fields(), K=K, object_keypoints=meta.keypoints_ibb[classes])
-    source = f"bop:{config.dataset_root.absolute().name}/{config.split}"
+    config = config.with_bop_dataset()  # last: its note is for an import that goes ahead
+    source = f"bop:{config.bop_dataset}/{config.split}"
     stored = {**config.model_dump(mode="json"), "selection_sha256": selection_digest(frames)}
     shards, written = write_import_shards(
         Path(out_dir),
@@ -195,11 +237,13 @@ def import_bop(config: ImportConfig, out_dir: Path, *, workers: int = 1, progres
         shards_written=written,
         shards_skipped=shards - written,
         obj_ids_restricted=config.obj_ids is not None,
+        extras=tuple(name for name, on in (("depth", config.with_depth), ("mask_visib", config.with_masks)) if on),
     )
 
 
-def _collect_frames(checks: _Checks) -> list[_FrameSource]:
-    """All selected frames in (scene_id, im_id) order, fully validated."""
+def _collect_frames(checks: _Checks) -> tuple[ImportConfig, list[_FrameSource]]:
+    """The config with with_depth / with_masks decided, and all selected frames in (scene_id, im_id) order, fully
+    validated."""
     config = checks.config
     split_dir = DatasetPaths(config.dataset_root).split_dir(config.split)
     scenes = scene_folders(split_dir)
@@ -212,6 +256,8 @@ def _collect_frames(checks: _Checks) -> list[_FrameSource]:
         lists = [str(p) for p in (config.keyframes_file, config.targets_file) if p]
         origin = "scene_ids" if config.scene_ids is not None else " and ".join(lists)
         raise BopFormatError(f"scenes {missing} (from {origin}) have no folder in {split_dir}")
+    config = _with_present_extras(config, [scenes[s] for s in wanted_scenes])
+    checks = replace(checks, config=config)
     frames: list[_FrameSource] = []
     for scene_id in wanted_scenes:
         wanted = None if listed is None else sorted(im for s, im in listed if s == scene_id)
@@ -220,7 +266,17 @@ def _collect_frames(checks: _Checks) -> list[_FrameSource]:
         frames.extend(_scene_frames(checks, scenes[scene_id], scene_id, wanted))
     if not frames:
         raise BopFormatError(f"the selection names no frames of {split_dir}")
-    return frames
+    return config, frames
+
+
+def _with_present_extras(config: ImportConfig, scenes: list[ScenePaths]) -> ImportConfig:
+    """with_depth / with_masks left open (None) decided: on when every selected scene has depth/ (mask_visib/), as
+    export-bop writes them when the shards hold them."""
+    present = {
+        "with_depth": all(scene.depth_dir.is_dir() for scene in scenes),
+        "with_masks": all(scene.mask_visib_dir.is_dir() for scene in scenes),
+    }
+    return config.model_copy(update={k: v for k, v in present.items() if getattr(config, k) is None})
 
 
 def _dataset_camera(dataset_root: Path) -> Camera | None:

@@ -66,7 +66,7 @@ def field_help(model: type[BaseModel], name: str) -> str:
     default = field.default
     shown = not field.is_required() and field.default_factory is None
     shown = shown and default is not None and not isinstance(default, bool)
-    return f"{field.description}{f' (default {default})' if shown else ''}"
+    return f"{field.description}{f' (default: {default})' if shown else ''}"
 
 
 def load_yaml_mapping(path: Path, content: str = "fields") -> dict[str, Any]:

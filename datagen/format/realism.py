@@ -172,29 +172,33 @@ def format_realism(summaries: list[dict]) -> str:
             return f"{value['p10']:.{digits}f}/{value['p50']:.{digits}f}/{value['p90']:.{digits}f}".rjust(width)
         return (f"{value:.3f}" if isinstance(value, float) else str(value)).rjust(width)
 
+    # Units in the labels: "share" is a fraction of the instances (of the pixels, for clipped pixels), 0-1.
     rows = [
         ("frames sampled", "frames_sampled"),
-        ("visib_fract mean", "visib_fract_mean"),
-        ("occluded > 10 %", "occluded_over_10pct"),
-        ("upright", "upright_fraction"),
-        ("stacked", "stacked_fraction"),
-        ("touching", "touching_fraction"),
-        ("clipped pixels", "clipped_pixel_fraction"),
-        ("brightness p10/50/90", "brightness"),
-        ("cam dist p10/50/90", "camera_distance_m"),
-        ("elev deg p10/50/90", "camera_elevation_deg"),
+        ("visib_fract mean (0-1)", "visib_fract_mean"),
+        ("occluded > 10 % (share)", "occluded_over_10pct"),
+        ("upright (share)", "upright_fraction"),
+        ("stacked (share)", "stacked_fraction"),
+        ("touching (share)", "touching_fraction"),
+        ("clipped pixels (share)", "clipped_pixel_fraction"),
+        ("brightness luma 0-255 p10/50/90", "brightness"),
+        ("cam distance m p10/50/90", "camera_distance_m"),
+        ("elevation deg p10/50/90", "camera_elevation_deg"),
     ]
-    lines = ["realism".ljust(22) + "".join(Path(s["root"]).name[:width].rjust(width) for s in summaries)]
-    lines += [label.ljust(22) + "".join(cell(s[key]) for s in summaries) for label, key in rows]
-    lines.append("objects per frame".ljust(22) + "".join(cell(s["objects_per_frame"]["mean"]) for s in summaries))
-    lines.append("visib_fract histogram (fraction of instances per bin):")
+    label = 32
+    lines = ["realism".ljust(label) + "".join(Path(s["root"]).name[:width].rjust(width) for s in summaries)]
+    lines += [name.ljust(label) + "".join(cell(s[key]) for s in summaries) for name, key in rows]
+    lines.append(
+        "objects per frame (mean)".ljust(label) + "".join(cell(s["objects_per_frame"]["mean"]) for s in summaries)
+    )
+    lines.append("visib_fract histogram (share of instances per bin):")
     edges = summaries[0]["visib_fract_histogram"]["bin_edges"]
     totals = [max(sum(s["visib_fract_histogram"]["counts"]), 1) for s in summaries]
     for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
         values = [s["visib_fract_histogram"]["counts"][k] / total for s, total in zip(summaries, totals, strict=True)]
-        lines.append(f"  {lo:.1f}-{hi:.1f}".ljust(22) + "".join(f"{v:.3f}".rjust(width) for v in values))
-    lines.append("upright per object:")
+        lines.append(f"  {lo:.1f}-{hi:.1f}".ljust(label) + "".join(f"{v:.3f}".rjust(width) for v in values))
+    lines.append("upright per object (share):")
     names = sorted({name for s in summaries for name in s["upright_per_object"]})
     for name in names:
-        lines.append(f"  {name}".ljust(22) + "".join(cell(s["upright_per_object"].get(name)) for s in summaries))
+        lines.append(f"  {name}".ljust(label) + "".join(cell(s["upright_per_object"].get(name)) for s in summaries))
     return "\n".join(lines)

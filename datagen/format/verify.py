@@ -1,8 +1,10 @@
 """Check a dataset directory against docs/shard-format.md: manifest, checksums, schema, shapes, value ranges,
 geometry (keypoints and bbox_obj against the pose), images.
 
-`verify_dataset` returns a list of problems, each starting with the shard file it is about; an empty list means the
-dataset is complete and every shard can be read by DatasetReader with labels inside their valid ranges.
+`verify_dataset` returns a list of problems, each starting with the file it is about; an empty list means the
+dataset is complete (every shard of the writer's plan, `planned_shards` in the manifest, is listed) and every shard
+can be read by DatasetReader with labels inside their valid ranges. `missing_shards` names the planned shards that
+are not written yet (a job array's unfinished tasks, an interrupted run).
 """
 
 from __future__ import annotations
@@ -20,24 +22,36 @@ from datagen.format.label_rules import geometry_rules, value_rules
 from datagen.format.objects import ObjectSetMeta, ObjectSetMismatchError, check_object_set
 from datagen.format.shards import (
     INSTANCE_FIELDS,
+    MANIFEST_NAME,
     DatasetError,
     ShardRecord,
     completed_shards,
     incomplete_files,
+    planned_shards,
     read_object_meta,
 )
 from datagen.format.shards.schema import FRAME_FIELDS, SHARD_ATTRS, SHARD_FORMAT, SHARD_FORMAT_VERSION, TEMP_MARKER
 from datagen.format.shards.writer import file_sha256
 
 
-def verify_dataset(root: Path, *, progress: bool = True) -> list[str]:
-    """All problems found in the dataset at `root` (empty list = OK)."""
+def verify_dataset(root: Path, *, allow_partial: bool = False, progress: bool = True) -> list[str]:
+    """All problems found in the dataset at `root` (empty list = OK); `allow_partial` accepts planned shards that are
+    not written yet (the written ones are checked all the same)."""
     root = Path(root)
     try:
         records = list(completed_shards(root).values())
+        planned, missing = missing_shards(root)
     except DatasetError as err:
         return [str(err)]
     problems = []
+    if missing and not allow_partial:
+        problems.append(
+            f"{MANIFEST_NAME}: shards not written yet: {index_ranges(missing)} "
+            f"({len(missing)} of the {planned} planned)"
+        )
+    beyond = [r.shard_index for r in records if planned is not None and r.shard_index >= planned]
+    if beyond:
+        problems.append(f"{MANIFEST_NAME}: lists shards {index_ranges(beyond)} beyond the {planned} planned shards")
     first: tuple[str, ObjectSetMeta] | None = None  # the first readable shard's object set: all must have it
     for record in tqdm(records, desc=f"verify {root.name}", unit="shard", disable=not progress):
         shard_problems, meta = _verify_shard(root, record)
@@ -53,6 +67,27 @@ def verify_dataset(root: Path, *, progress: bool = True) -> list[str]:
             problems.append(str(err))
     problems += _unlisted_files(root)
     return problems
+
+
+def missing_shards(root: Path) -> tuple[int | None, list[int]]:
+    """(the planned shard count, the planned shard indices the manifest does not list); (None, []) when the
+    manifest records no plan."""
+    planned = planned_shards(root)
+    if planned is None:
+        return None, []
+    done = completed_shards(root)
+    return planned, [s for s in range(planned) if s not in done]
+
+
+def index_ranges(indices: list[int]) -> str:
+    """Sorted shard indices as a short list of runs: [1, 2, 3, 7] -> '1-3, 7'."""
+    runs: list[list[int]] = []
+    for index in indices:
+        if runs and index == runs[-1][1] + 1:
+            runs[-1][1] = index
+        else:
+            runs.append([index, index])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
 def _verify_shard(root: Path, record: ShardRecord) -> tuple[list[str], ObjectSetMeta | None]:

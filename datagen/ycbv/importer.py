@@ -84,7 +84,9 @@ class YcbvImportConfig(BaseModel):
     models_dir: Path = Field(description="BOP ycbv models dir (models_info.json, obj_XXXXXX.ply in mm)")
     split: Literal["data", "data_syn"] = Field("data", description="data (real videos) or data_syn (synthetic)")
     image_set: str | None = Field(
-        None, description="image set: a name under ROOT/image_sets (keyframe, train, trainval) or a file"
+        None,
+        description="image set: a name under ROOT/image_sets (keyframe, train, trainval) or a file "
+        "(default: every frame with a -meta.mat)",
     )
     scene_ids: list[int] | None = Field(None, description="comma-separated video ids (default: all, or the set's)")
     obj_ids: list[int] | None = _field("obj_ids")

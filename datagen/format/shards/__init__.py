@@ -10,6 +10,7 @@ from datagen.format.shards.manifest import (
     dataset_config,
     incomplete_files,
     init_dataset,
+    planned_shards,
 )
 from datagen.format.shards.reader import DatasetReader
 from datagen.format.shards.schema import (
@@ -39,6 +40,7 @@ __all__ = [
     "dataset_config",
     "incomplete_files",
     "init_dataset",
+    "planned_shards",
     "read_object_meta",
     "remove_orphaned_temp_files",
     "shard_file_name",

@@ -28,10 +28,16 @@ from datagen.format.shards.schema import (
 
 # fcntl locks exclude other processes only; this excludes other threads of the same process.
 _MANIFEST_THREAD_LOCK = threading.Lock()
+# The manifest key of the writer's shard plan (see init_dataset).
+PLANNED_SHARDS_KEY = "planned_shards"
 
 
-def init_dataset(dataset_dir: Path, config: dict) -> None:
-    """Create a dataset directory with its manifest, or check that an existing one was made with the same config."""
+def init_dataset(dataset_dir: Path, config: dict, planned_shards: int | None = None) -> None:
+    """Create a dataset directory with its manifest, or check that an existing one was made with the same config.
+
+    `planned_shards`: how many shards the complete dataset has (the generator's or importer's plan), recorded so that
+    `datagen verify` can name the shards still missing; a manifest made without it gets it on resume.
+    """
     dataset_dir = Path(dataset_dir)
     config = json_normalised(config, f"the config of dataset {dataset_dir}")
     try:
@@ -40,16 +46,20 @@ def init_dataset(dataset_dir: Path, config: dict) -> None:
         raise DatasetError(f"cannot create dataset directory {dataset_dir}: {err.strerror}") from None
     with manifest_lock(dataset_dir):
         if (dataset_dir / MANIFEST_NAME).exists():
-            differences = _config_differences(read_manifest(dataset_dir).get("config"), config)
+            manifest = read_manifest(dataset_dir)
+            differences = _config_differences(manifest.get("config"), config)
             if differences:
                 raise DatasetError(
-                    f"dataset {dataset_dir} was made with a different config: differs in keys {differences}"
+                    f"dataset {dataset_dir} was made with a different config: differs in keys {differences}; "
+                    "give the options it was made with, or write into another directory"
                 )
+            if planned_shards is not None and PLANNED_SHARDS_KEY not in manifest:
+                _write_manifest(dataset_dir, {**manifest, PLANNED_SHARDS_KEY: planned_shards})
             return
-        _write_manifest(
-            dataset_dir,
-            {"format": DATASET_FORMAT, "version": DATASET_FORMAT_VERSION, "config": config, "shards": []},
-        )
+        manifest = {"format": DATASET_FORMAT, "version": DATASET_FORMAT_VERSION, "config": config, "shards": []}
+        if planned_shards is not None:
+            manifest[PLANNED_SHARDS_KEY] = planned_shards
+        _write_manifest(dataset_dir, manifest)
 
 
 def check_output_dir(dataset_dir: Path) -> None:
@@ -71,6 +81,14 @@ def check_output_dir(dataset_dir: Path) -> None:
 def dataset_config(dataset_dir: Path) -> dict:
     """The dataset-level config stored in the manifest by init_dataset."""
     return read_manifest(Path(dataset_dir))["config"]
+
+
+def planned_shards(dataset_dir: Path) -> int | None:
+    """How many shards the complete dataset has, as its writer planned them; None if the manifest does not say."""
+    value = read_manifest(Path(dataset_dir)).get(PLANNED_SHARDS_KEY)
+    if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+        raise DatasetError(f"{Path(dataset_dir) / MANIFEST_NAME}: {PLANNED_SHARDS_KEY} must be a positive integer")
+    return value
 
 
 def completed_shards(dataset_dir: Path) -> dict[int, ShardRecord]:
@@ -98,7 +116,9 @@ def manifest_records(dataset_dir: Path) -> list[ShardRecord]:
 def read_manifest(dataset_dir: Path) -> dict:
     path = dataset_dir / MANIFEST_NAME
     if not path.is_file():
-        raise DatasetError(f"{path} is missing: not a dataset directory (create one with init_dataset)")
+        raise DatasetError(
+            f"{path} is missing: not a dataset directory (make one with datagen generate or datagen import-bop)"
+        )
     try:
         manifest = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
