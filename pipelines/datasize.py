@@ -6,7 +6,7 @@ Nested training subsets of sequences (the paper: 16, 32, 48, 64, 80 of YCB-V's 8
 previous one plus 16 more), every subset supplemented with the same synthetic set; one model per subset, all tested
 on the same held-out sequences: AUC of ADD-S and ADD(-S) (class means) and the cardinality error per subset.
 
-Data: `real_train` / `real_test` name imported BOP shards (`datagen bop import`, scene_id = BOP scene = video);
+Data: `real_train` / `real_test` name imported BOP shards (`datagen import-bop`, scene_id = BOP scene = video);
 without them the generator films each arrangement as a sequence (scene_id = sequence) with `generated.seed` for
 training and another seed for the test sequences. `synthetic` names shards of the synthetic supplement; without it
 the generator renders single-frame arrangements (like PoseCNN's synthetic images) with a third seed. The order in

@@ -1,6 +1,6 @@
 # The paper's scale (GPU machines; documented, not run on the CPU): YOLOPose A on 16 .. 80 of YCB-V's 80 training
 # videos, each + the complete synthetic set, tested on the 12 test videos. Import the shards first (docs/bop.md):
-#   datagen bop import ... --out data/ycbv_train_real ; ... data/ycbv_test ; ... data/ycbv_train_synt
+#   datagen import-bop BOP_ROOT train_real data/ycbv_train_real  (then test data/ycbv_test, train_synt data/ycbv_train_synt)
 # then run one part per GPU job:  yolopose-study-datasize run paper --part $SLURM_ARRAY_TASK_ID
 # and, when all five have finished:  yolopose-study-datasize aggregate paper
 out: runs/datasize_paper

@@ -7,9 +7,10 @@ no in-plane rotation: the rotated visible box could only be recomputed exactly f
 does not decode. There is no flip: a mirror image is not a pose of the same (chiral) object.
 
 Pixel conventions (OpenCV / BOP): integer pixel coordinates are pixel centres, so an image of width W spans
-[-0.5, W - 0.5] in point coordinates (keypoints, K), while boxes are pixel extents in the edge frame [0, W]
-(a box x, y, w, h covers pixels x .. x + w - 1). An affine is stored in the edge frame as e' = s * e + shift; in point
-coordinates it is u' = s * (u + 0.5) + shift - 0.5. cv2.resize and cv2.warpAffine use the same convention.
+[-0.5, W - 0.5] in point coordinates (keypoints, K), while boxes are mapped as values of the edge frame [0, W]
+(a box x, y, w, h is BOP's: x and x + w are the centres of its first and last pixel columns). An affine is stored
+in the edge frame as e' = s * e + shift; in point coordinates it is u' = s * (u + 0.5) + shift - 0.5. cv2.resize
+and cv2.warpAffine use the same convention.
 """
 
 from __future__ import annotations
