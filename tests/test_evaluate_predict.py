@@ -37,10 +37,12 @@ def test_evaluate_writes_tables_metrics_curve_and_bop_csv(trained, tmp_path, cap
     assert main(["evaluate", str(checkpoint), str(data), "--out", str(out), "--score-threshold", "0.0",
                  "--workers", "0", "--device", "cpu"]) == 0  # fmt: skip
     assert "AUC ADD-S" in capsys.readouterr().out
-    names = {"table.md", "table.csv", "metrics.json", "accuracy_curve.png", "yolopose_synth-test.csv"}
+    names = {"table.md", "table.csv", "metrics.json", "accuracy_curve.png", "yolopose_synth-test.csv",
+             "instances.csv", "images.csv", "bop_table.md", "bop_table.csv"}  # fmt: skip
     assert {p.name for p in out.iterdir()} == names
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["n_images"] == 6 and metrics["score_threshold"] == 0.0
+    assert metrics["AR_MSSD"] is not None and metrics["AR_VSD"] is None  # BOP's AR; VSD needs --models
     assert metrics["cardinality_error"] is not None
     assert metrics["inference_time_ms"]["images"] == 4  # the first 2 batches (of 1) are timing warm-up
     rows = (out / "yolopose_synth-test.csv").read_text().splitlines()

@@ -7,13 +7,16 @@ exits with status 2 before anything is written. Under torchrun every process run
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from datagen.format.cli import EXIT_BAD_INPUT, INPUT_ERRORS, OneLineParser, one_line
+from datagen.format.shards import DatasetReader
 from yolopose.config import BUILTIN_CONFIG_DIR, load_config_tree, load_train_config, validate_train_config
+from yolopose.evaluate.bop_scores import BopScoring, ObjectMeshes, read_bop_targets
 from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluate_results_csv, summary_line
 from yolopose.evaluate.intervals import intervals_text
 from yolopose.export import export_checkpoint
@@ -49,6 +52,12 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--workers", type=int, default=2)
     evaluate.add_argument("--max-frames", type=int, help="an evenly spaced subset of the frames")
     evaluate.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    evaluate.add_argument("--models", type=Path,
+                          help="BOP models directory of the data's objects (or 'builtin'): BOP's VSD from depth "
+                               "renders (data with depth) and MSSD / MSPD over the mesh vertices")  # fmt: skip
+    evaluate.add_argument("--bop-targets", type=Path,
+                          help="BOP targets file (test_targets_bop19.json) for BOP's AR (default: each image's "
+                               "instances with visib_fract >= 0.1)")  # fmt: skip
     evaluate.add_argument("--ignore-unknown-rows", action="store_true",
                           help="results CSV: skip (and count) rows of images or objects not in the data instead of "
                                "refusing them")  # fmt: skip
@@ -107,18 +116,42 @@ def _evaluate(args: argparse.Namespace) -> int:
     _check_threshold(args.score_threshold)
     paths = (args.checkpoint, args.data_dir, args.out)
     scoring = {"score_threshold": args.score_threshold, "max_frames": args.max_frames}
-    if args.checkpoint.suffix.lower() == ".csv":  # another method's poses: nothing to run, only to score
-        result = evaluate_results_csv(*paths, **scoring, ignore_unknown_rows=args.ignore_unknown_rows, report=print)
-    elif args.ignore_unknown_rows:
-        raise ValueError("--ignore-unknown-rows applies to a results CSV, not to a checkpoint")
-    else:
-        result = evaluate_checkpoint(
-            *paths, **scoring, batch_size=args.batch_size, workers=args.workers, device=args.device
-        )
+    bop_lines: list[str] = []
+    targets = None if args.bop_targets is None else read_bop_targets(args.bop_targets)
+    with _object_meshes(args.models, args.data_dir) as meshes:
+        scoring["bop"] = BopScoring(meshes, targets, report=bop_lines.append)
+        if args.checkpoint.suffix.lower() == ".csv":  # another method's poses: nothing to run, only to score
+            unknown = args.ignore_unknown_rows
+            result = evaluate_results_csv(*paths, **scoring, ignore_unknown_rows=unknown, report=print)
+        elif args.ignore_unknown_rows:
+            raise ValueError("--ignore-unknown-rows applies to a results CSV, not to a checkpoint")
+        else:
+            result = evaluate_checkpoint(
+                *paths, **scoring, batch_size=args.batch_size, workers=args.workers, device=args.device
+            )
     print(summary_line(result))
     print(intervals_text(result.intervals, result.n_scenes))
+    print(*bop_lines, sep="\n")
     print(f"wrote {', '.join(sorted(p.name for p in args.out.iterdir()))} into {args.out}")
     return 0
+
+
+@contextlib.contextmanager
+def _object_meshes(models: Path | None, data_dir: Path) -> Iterator[ObjectMeshes | None]:
+    """--models: the data's meshes for BOP's VSD. The one place the yolopose command reaches the renderer
+    (datagen.pose_render), imported only when the flag is given (docs/architecture.md)."""
+    if models is None:
+        yield None
+        return
+    from datagen.pose_render import ObjectMeshes as Meshes
+    from datagen.render_backend import RenderBackendError
+
+    objects = DatasetReader(data_dir, verify_checksums=False).objects
+    try:
+        with Meshes.of(models, objects, f"the data {data_dir}") as meshes:
+            yield meshes
+    except RenderBackendError as err:
+        raise OSError(f"--models {models}: {err}") from None
 
 
 def _predict(args: argparse.Namespace) -> int:

@@ -35,6 +35,7 @@ from yolopose.evaluate.bop_results import (
     rows_of_data,
     write_bop_results_csv,
 )
+from yolopose.evaluate.bop_scores import BopScoring
 from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, InferenceBatch, infer, per_image
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
 from yolopose.model.detector import YOLOPose
@@ -170,8 +171,10 @@ def evaluate_checkpoint(
     max_frames: int | None = None,
     scene_ids: list[int] | None = None,
     device: str = "auto",
+    bop: BopScoring | None = None,
 ) -> PoseEvalResult:
-    """Evaluate a checkpoint on a dataset directory and write the tables, curves and BOP CSV into out_dir.
+    """Evaluate a checkpoint on a dataset directory and write the tables, curves and BOP CSV into out_dir (with
+    `bop`, BOP's AR too: yolopose.evaluate.bop_scores).
 
     Everything is checked (checkpoint, data, object set) before out_dir is created, so bad input writes nothing.
     """
@@ -184,11 +187,16 @@ def evaluate_checkpoint(
         max_frames=max_frames,
         scene_ids=scene_ids,
     )
-    return evaluate_inference(setup.inference(), setup, out_dir, score_threshold=score_threshold)
+    return evaluate_inference(setup.inference(), setup, out_dir, score_threshold=score_threshold, bop=bop)
 
 
 def evaluate_inference(
-    batches: Iterable[InferenceBatch], setup: ModelOnData, out_dir: str | Path | None, *, score_threshold: float
+    batches: Iterable[InferenceBatch],
+    setup: ModelOnData,
+    out_dir: str | Path | None,
+    *,
+    score_threshold: float,
+    bop: BopScoring | None = None,
 ) -> PoseEvalResult:
     """Score the batches of `setup.inference()` and write evaluate_checkpoint's tables, curves and BOP CSV into
     out_dir (None: score only). A caller that needs more of the same pass (benchmarks.diagnose) hands its batches."""
@@ -203,14 +211,14 @@ def evaluate_inference(
         csv_path = out_dir / bop_results_name(setup.loader.dataset.datasets[0].reader)
         # Every detection the AUCs scored (all scores): `yolopose evaluate CSV` gives this evaluation's table.
         write_bop_results_csv(csv_path, evaluation.detections)
+    if bop is not None:  # BOP's AR from the same detections (every score: each target keeps its top estimates)
+        source = setup.loader.dataset.datasets[0]
+        bop.score(source.reader, source.frames, evaluation.detections, out_dir)
     return evaluation.result
 
 
 def bop_results_name(reader: DatasetReader) -> str:
-    """`yolopose_ycbv-test.csv` for shards imported from BOP's ycbv/test, `yolopose_synth-test.csv` otherwise.
-
-    The dataset name is the one the import recorded in the shards' source (`bop:NAME/SPLIT`, import-bop's
-    `--bop-dataset`, by default the root folder's name), not the folder the shards are in."""
+    """`yolopose_ycbv-test.csv` for shards imported from BOP's ycbv/test, `yolopose_synth-test.csv` otherwise."""
     source = str(reader.shard_attributes(0)["source"])
     dataset, _, split = source.removeprefix("bop:").partition("/")
     if not source.startswith("bop:") or not dataset or not split:
@@ -227,8 +235,10 @@ def evaluate_results_csv(
     max_frames: int | None = None,
     ignore_unknown_rows: bool = False,
     report: Callable[[str], None] | None = None,
+    bop: BopScoring | None = None,
 ) -> PoseEvalResult:
-    """Score any method's BOP19 results CSV (poses in mm) against a dataset of shards: the same tables and curve.
+    """Score any method's BOP19 results CSV (poses in mm) against a dataset of shards: the same tables and curve
+    (with `bop`, BOP's AR too).
 
     The ground truth is every instance of the selected frames (invisible ones included), the object set the data's.
     Rows of images or objects that are not in the data are an error naming the line; with `ignore_unknown_rows` they
@@ -249,8 +259,11 @@ def evaluate_results_csv(
         ground_truth.append((scene_id, im_id, GroundTruth(labels.obj_id, labels.R, labels.t)))
     if not {row.image for row in rows} & {(scene_id, im_id) for scene_id, im_id, _ in ground_truth}:
         raise BopResultsError(f"{results_csv}: no row is of one of the {len(frames)} evaluated frames of {data_dir}")
-    result = evaluate_poses(ground_truth, detections_by_image(rows), reader.objects, score_threshold)
+    detections = detections_by_image(rows)
+    result = evaluate_poses(ground_truth, detections, reader.objects, score_threshold)
     result.write(Path(out_dir))
+    if bop is not None:
+        bop.score(reader, frames, detections, out_dir)
     return result
 
 
