@@ -1,13 +1,18 @@
-"""Loading a DETR COCO checkpoint and a torchvision ResNet checkpoint, built in tmp_path with their exact key sets."""
+"""Loading a DETR COCO checkpoint and a torchvision ResNet checkpoint, built in tmp_path with their exact key sets;
+a backbone built for pretrained weights that gets none is refused."""
+
+import subprocess
+import sys
 
 import pytest
 import torch
 import torchvision
 import trimesh
 
+from datagen.format.cli import EXIT_BAD_INPUT
 from datagen.objects import ObjectSet, make_object_model
 from yolopose.model.detector import ModelConfig, build_model
-from yolopose.model.pretrained import load_pretrained
+from yolopose.model.pretrained import DETR_R50_CHECKPOINT, check_pretrained_start, load_pretrained
 
 POSE_PREFIXES = ("keypoint_embed.", "translation_embed.", "rotest.")
 
@@ -86,3 +91,50 @@ def test_unknown_checkpoint_is_an_error(meta, tmp_path):
     model = build_model(ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=1), meta)
     with pytest.raises(ValueError, match="neither a DETR checkpoint"):
         load_pretrained(model, path)
+
+
+def test_the_paper_setting_without_weights_is_a_one_line_error(tmp_path):
+    """`yolopose train paper` as the config ships (no `pretrained`): refused before any data is read."""
+    run_dir = tmp_path / "run"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "yolopose.cli",
+            "train",
+            "paper",
+            f"data.sources.0.path={tmp_path / 'absent'}",
+            f"run.dir={run_dir}",
+        ],  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == EXIT_BAD_INPUT
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr
+    for part in ("frozen batch norm", "pretrained=PATH", DETR_R50_CHECKPOINT, "model.backbone_from_scratch=true"):
+        assert part in lines[0]
+    assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    ("settings", "pretrained", "refused"),
+    [
+        ({}, None, True),  # ResNet50, DETR's frozen batch norm and stem, no weights
+        ({"backbone_frozen_stages": 0}, None, True),  # frozen batch norm and stem still
+        ({"backbone_from_scratch": True}, None, False),  # from scratch on purpose
+        ({}, "detr-r50-e632da11.pth", False),
+        ({"backbone_weights": "resnet50.pth"}, None, False),
+        ({"backbone": "efficientnet_lite0"}, None, False),  # packaged ImageNet weights by default
+        ({"backbone": "efficientnet_lite0", "backbone_weights": "none"}, None, True),
+        ({"backbone": "timm:resnet10t"}, None, True),  # a timm model without packaged weights
+    ],
+)
+def test_a_frozen_backbone_needs_weights(settings, pretrained, refused):
+    config = ModelConfig(**settings)
+    if refused:
+        with pytest.raises(ValueError, match=f"set pretrained=PATH to DETR's COCO checkpoint {DETR_R50_CHECKPOINT}"):
+            check_pretrained_start(config, pretrained)
+    else:
+        check_pretrained_start(config, pretrained)

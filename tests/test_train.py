@@ -37,8 +37,11 @@ TINY = [
     "model.rotest_hidden_dim=64",
     "model.rotest_layers=2",
     "loader.batch_size=2",
-    "optim.backbone_lr=0",  # a frozen backbone: most of a CPU step is its backward and AdamW update
-    "model.backbone_from_scratch=false",  # frozen batch norm too, so the frozen backbone's features stay fixed
+    # The packaged ImageNet EfficientNet-Lite0 with DETR's frozen batch norm (a pretrained start), frozen as a whole:
+    # most of a CPU step would be its backward and AdamW update, and the frozen backbone's features stay fixed.
+    "model.backbone=efficientnet_lite0",
+    "model.backbone_from_scratch=false",
+    "optim.backbone_lr=0",
     "run.log_every=1",
     "run.progress=false",
 ]
@@ -89,7 +92,7 @@ def wait_for_step(proc: subprocess.Popen, run_dir: Path, step: int, timeout: flo
 
 def test_short_training_run_decreases_the_loss(dataset, tmp_path):
     config = load_train_config(
-        SMALL, [*TINY, f"data.sources.0.path={dataset}", f"run.dir={tmp_path / 'run'}", "optim.lr=5e-4",
+        SMALL, [*TINY, f"data.sources.0.path={dataset}", f"run.dir={tmp_path / 'run'}", "optim.lr=1e-3",
                 "schedule.epochs=8", "schedule.lr_drop_epochs=[7]", f"val.data.sources=[{{path: {dataset}}}]",
                 "val.score_threshold=0.0", "schedule.eval_every=8"],
     )  # fmt: skip
@@ -102,7 +105,7 @@ def test_short_training_run_decreases_the_loss(dataset, tmp_path):
     assert (tmp_path / "run" / LAST).is_file() and (tmp_path / "run" / "best.pt").is_file()
     assert any((tmp_path / "run" / "tensorboard").iterdir())
     lr = [r["lr_main"] for r in read_metrics(tmp_path / "run" / "metrics.jsonl", "train")]
-    assert lr[27] == pytest.approx(5e-4) and lr[28] == pytest.approx(5e-5)  # dropped at epoch 7 (step 29)
+    assert lr[27] == pytest.approx(1e-3) and lr[28] == pytest.approx(1e-4)  # dropped at epoch 7 (step 29)
 
 
 def test_resume_after_sigkill_continues_identically(dataset, tmp_path):

@@ -6,6 +6,7 @@
 out: runs/datasize_paper
 base_config: paper
 train_overrides:
+  - pretrained=weights/detr-r50-e632da11.pth  # DETR's COCO checkpoint (yolopose/configs/paper.yaml), the paper's start
   - model.variant=A
   - run.progress=false
 subsets: [16, 32, 48, 64, 80]

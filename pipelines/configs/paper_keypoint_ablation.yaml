@@ -6,6 +6,7 @@
 out: runs/keypoint_ablation_paper
 base_config: paper
 train_overrides:
+  - pretrained=weights/detr-r50-e632da11.pth  # DETR's COCO checkpoint (yolopose/configs/paper.yaml), the paper's start
   - run.progress=false
 representations: [fps8, bb8, ibb32]
 train_data: data/ycbv_train

@@ -11,17 +11,24 @@ from __future__ import annotations
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
 from yolopose.model.backbone import PACKAGED_TIMM_BACKBONES, timm_model_name
 
+if TYPE_CHECKING:
+    from yolopose.model.detector import ModelConfig
+
 BACKBONE_PREFIX = "backbone.0.body."
 NO_WEIGHTS = "none"
 PACKAGED = "packaged"
 # Keys of a classifier's head (timm, torchvision): never part of the feature extractor.
 HEAD_PREFIXES = ("fc.", "classifier.", "conv_head.", "bn2.", "head.")
+# The paper's start: DETR R50 trained on COCO (github.com/facebookresearch/detr, "Model Zoo").
+DETR_R50_CHECKPOINT = "detr-r50-e632da11.pth"
+DETR_R50_URL = f"https://dl.fbaipublicfiles.com/detr/{DETR_R50_CHECKPOINT}"
 
 
 @dataclass
@@ -140,6 +147,28 @@ def load_backbone_weights(model: nn.Module, backbone: str, weights: str | None) 
             f"the file must hold {backbone}'s state dict in {source}'s keys"
         )
     return report
+
+
+def check_pretrained_start(model: ModelConfig, pretrained: str | None) -> None:
+    """ValueError (one line) where a fresh run's backbone is built for pretrained weights but gets none.
+
+    Without `backbone_from_scratch` the backbone has DETR's pretrained setting: frozen batch norm (an identity over
+    random statistics) and a frozen stem and first stages (random filters that never train). Weights come from
+    `pretrained` (a DETR or torchvision checkpoint) or `model.backbone_weights` (unset: the packaged ImageNet weights
+    where a pinned package ships them).
+    """
+    packaged = model.backbone in PACKAGED_TIMM_BACKBONES
+    own_weights = model.backbone_weights not in (None, NO_WEIGHTS) or (model.backbone_weights is None and packaged)
+    if model.backbone_from_scratch or pretrained is not None or own_weights:
+        return
+    stages = model.backbone_frozen_stages
+    frozen = "frozen batch norm, a frozen stem" + (f" and {stages} frozen first stage(s)" if stages else "")
+    raise ValueError(
+        f"model.backbone {model.backbone} has {frozen} (DETR's pretrained setting) but no weights: set "
+        f"pretrained=PATH to DETR's COCO checkpoint {DETR_R50_CHECKPOINT} ({DETR_R50_URL}; the paper's start) or "
+        "model.backbone_weights=PATH, or train from scratch on purpose with model.backbone_from_scratch=true "
+        "(trainable batch norm and stages)"
+    )
 
 
 def load_detr_state(model: nn.Module, state: dict[str, Tensor]) -> LoadReport:

@@ -49,7 +49,7 @@ from yolopose.data.dataset import DataConfig, build_loader
 from yolopose.evaluate.evaluator import evaluate_model, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
-from yolopose.model.pretrained import load_backbone_weights, load_pretrained
+from yolopose.model.pretrained import check_pretrained_start, load_backbone_weights, load_pretrained
 from yolopose.runtime import (
     DistEnv,
     all_reduce_sum,
@@ -202,6 +202,8 @@ class Trainer:
         seed_everything(config.run.seed)  # the same initial weights on every rank
         self.loader = self._build_train_loader()
         self.meta: ObjectSetMeta = self.loader.dataset.objects
+        if resume is None and self._last_checkpoint() is None:  # a fresh run: before the slow part, the loaders
+            check_pretrained_start(config.model, config.pretrained)
         self.val_loader = self._build_val_loader()
         self.model = self._build_model()
         self.criterion = build_criterion(config.loss, self.meta, config.model.keypoints).to(self.device)
