@@ -20,7 +20,7 @@ from datagen.format.objects import (
     ibb_keypoints,
 )
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
-from yolopose.data.augment import AugmentConfig, GeometricConfig, PhotometricConfig
+from yolopose.data.augment import AugmentConfig, GeometricConfig, PhotometricConfig, sample_geometric
 from yolopose.data.dataset import (
     DataConfig,
     DataError,
@@ -156,15 +156,35 @@ def test_targets_follow_the_contract(datasets):
     assert len(empty["labels"]) == 0 and empty["keypoints"].shape == (0, 32, 2) and empty["boxes"].shape == (0, 4)
 
 
-def _check_projection(target, objects, representation="ibb32", atol_px=1e-3):
+def drawn_zoom(config: DataConfig, rng_seed: int, index: int) -> float:
+    """The zoom that `all_instances(dataset, rng_seed)` draws for frame `index` (load's first draw)."""
+    rng = np.random.default_rng([rng_seed, index])
+    return sample_geometric(rng, config.augment.geometric, config.input_size).sx
+
+
+def image_camera(target, zoom: float) -> tuple[np.ndarray, np.ndarray]:
+    """The zoomed image's own camera and translations, from labels that read the zoom as a nearer camera."""
+    K, t = target["K"].double().numpy().copy(), target["t"].double().numpy().copy()
+    K[0, :2] *= zoom
+    K[1, 1] *= zoom
+    t[:, 2] *= zoom
+    return K, t
+
+
+def _check_projection(target, objects, representation="ibb32", atol_px=1e-3, zoom=1.0):
     h, w = target["image_size"].tolist()
-    K = target["K"].double().numpy()
-    R, t = target["R"].double().numpy(), target["t"].double().numpy()
+    K, t = image_camera(target, zoom)
+    R = target["R"].double().numpy()
     points = objects.keypoints(representation)[target["labels"].numpy()].astype(np.float64)
     keypoints = target["keypoints"].double().numpy() * [w, h]
     np.testing.assert_allclose(project_points(points, R, t, K), keypoints, atol=atol_px)
-    centroid = project_points(np.zeros((len(t), 1, 3)), R, t, K)[:, 0]
-    np.testing.assert_allclose(target["centroid"].double().numpy() * [w, h], centroid, atol=atol_px)
+    centroid = target["centroid"].double().numpy() * [w, h]
+    np.testing.assert_allclose(project_points(np.zeros((len(t), 1, 3)), R, t, K)[:, 0], centroid, atol=atol_px)
+    # The labels' own camera and depth put the centroid there too: translation recovery sees a consistent pair.
+    label_K, label_t = target["K"].double().numpy(), target["t"].double().numpy()
+    np.testing.assert_allclose(
+        project_points(np.zeros((len(t), 1, 3)), R, label_t, label_K)[:, 0], centroid, atol=atol_px
+    )
 
 
 def test_resize_updates_K_consistently(datasets):
@@ -188,9 +208,9 @@ def test_resize_updates_K_consistently(datasets):
 def test_other_keypoint_representations_are_projected(datasets, representation):
     config = config_for(datasets["a"], augment=GEOMETRIC_ONLY)
     dataset = PoseDataset(config.sources[0], config, representation)
-    for _, target in all_instances(dataset, rng_seed=3):
+    for i, (_, target) in enumerate(all_instances(dataset, rng_seed=3)):
         assert target["keypoints"].shape[1] == 8
-        _check_projection(target, dataset.objects, representation)
+        _check_projection(target, dataset.objects, representation, zoom=drawn_zoom(config, 3, i))
     if representation == "bb8":
         ibb = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]))
         np.testing.assert_allclose(dataset[2][1]["keypoints"], ibb[2][1]["keypoints"][:, :8], atol=1e-5)
@@ -202,7 +222,8 @@ def test_geometric_augmentation_keeps_labels_consistent(datasets):
     plain = PoseDataset(config.sources[0], config_for(datasets["a"]))
     dropped = kept = 0
     for i, (_, target) in enumerate(all_instances(dataset, rng_seed=5)):
-        _check_projection(target, dataset.objects)
+        zoom = drawn_zoom(config, 5, i)
+        _check_projection(target, dataset.objects, zoom=zoom)
         n = len(target["labels"])
         kept += n
         dropped += len(plain[i][1]["labels"]) - n
@@ -211,7 +232,7 @@ def test_geometric_augmentation_keeps_labels_consistent(datasets):
         assert np.all(low >= -1e-4) and np.all(high <= np.array([640, 480]) + 1e-4) and np.all(boxes[:, 2:] > 0)
         # Visible keypoints lie inside their instance's visible box: those inside the output image and inside the
         # source image as the affine K_new @ inv(K_src) maps it (in edge coordinates, point + 0.5).
-        M = target["K"].double().numpy() @ np.linalg.inv(K_SRC)
+        M = image_camera(target, zoom)[0] @ np.linalg.inv(K_SRC)
         scale = M[[0, 1], [0, 1]]
         shift = M[[0, 1], [2, 2]] - 0.5 * scale + 0.5
         src_low, src_high = np.maximum(shift, 0), np.minimum(scale * SRC_HW[::-1] + shift, [640, 480])
@@ -220,6 +241,25 @@ def test_geometric_augmentation_keeps_labels_consistent(datasets):
         within = np.all((edges >= low[:, None] - 1e-3) & (edges <= high[:, None] + 1e-3), axis=2)
         assert np.all(within[inside])
     assert kept > 5 and dropped > 0  # strong zoom and shifts push some instances out
+
+
+def test_a_zoom_labels_the_depth_of_a_nearer_camera(datasets):
+    """Zoomed by s, an object looks s times nearer to the model (which never sees K): t_z / s, t_x and t_y as they
+    were, and the focal lengths of the unzoomed image, the principal point where the zoom moved it."""
+    config = config_for(datasets["a"], augment=GEOMETRIC_ONLY)
+    dataset = PoseDataset(config.sources[0], config)
+    plain = PoseDataset(config.sources[0], config_for(datasets["a"]))
+    compared = 0
+    for i, (_, target) in enumerate(all_instances(dataset, rng_seed=5)):
+        zoom, before = drawn_zoom(config, 5, i), plain[i][1]
+        K, plain_K = target["K"].double().numpy(), before["K"].double().numpy()
+        np.testing.assert_allclose(K[[0, 1], [0, 1]], plain_K[[0, 1], [0, 1]])
+        assert zoom != 1.0 and not np.allclose(K[:2, 2], plain_K[:2, 2])
+        if torch.equal(target["obj_id"], before["obj_id"]):  # the same instances (the crop dropped none)
+            t, plain_t = target["t"].double().numpy(), before["t"].double().numpy()
+            np.testing.assert_allclose(t, plain_t * [1.0, 1.0, 1.0 / zoom], rtol=1e-6)
+            compared += len(t)
+    assert compared > 5
 
 
 def test_augmented_image_follows_the_labels(tmp_path):
@@ -288,6 +328,22 @@ def test_scene_selection_and_max_frames(datasets):
     assert [(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(subset)] == [(1, 0), (2, 0), (2, 3)]
     with pytest.raises(DataError, match=r"scene ids \[7\]"):
         PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[0, 7]), config)
+
+
+def test_held_out_scenes_are_whole_sequences_apart(datasets):
+    """exclude_scene_ids leaves whole sequences out of a source; a val source with those scene_ids serves them."""
+    config = config_for(datasets["a"])
+    train = PoseDataset(SourceConfig(path=datasets["a"], exclude_scene_ids=[1]), config)
+    val = PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[1]), config)
+    everything = PoseDataset(SourceConfig(path=datasets["a"]), config)
+    train_frames = {(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(train)}
+    val_frames = {(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(val)}
+    assert {scene for scene, _ in train_frames} == {0, 2} and {scene for scene, _ in val_frames} == {1}
+    assert train_frames | val_frames == {(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(everything)}
+    with pytest.raises(DataError, match=r"excluded scene ids \[7\]"):
+        PoseDataset(SourceConfig(path=datasets["a"], exclude_scene_ids=[7]), config)
+    with pytest.raises(ValidationError, match=r"scene ids \[1\] are both selected"):
+        SourceConfig(path=datasets["a"], scene_ids=[0, 1], exclude_scene_ids=[1])
 
 
 def test_sources_must_share_the_object_set(datasets):
@@ -454,7 +510,9 @@ def test_generated_shards_project_consistently(tmp_path):
     config = config_for(tmp_path / "gen", input_size=(240, 320), augment=GEOMETRIC_ONLY)
     dataset = PoseDataset(config.sources[0], config)
     instances = 0
-    for _, target in list(all_instances(dataset)) + list(all_instances(dataset, rng_seed=1)):
+    for _, target in all_instances(dataset):
         _check_projection(target, dataset.objects)
         instances += len(target["labels"])
+    for i, (_, target) in enumerate(all_instances(dataset, rng_seed=1)):
+        _check_projection(target, dataset.objects, zoom=drawn_zoom(config, 1, i))
     assert instances > 0

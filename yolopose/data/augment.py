@@ -2,7 +2,8 @@
 the resize to the model input that training, evaluation and prediction share (`to_model_input`).
 
 Geometric augmentation is limited to per-axis scale plus translation. Such an affine on the image is exactly a new
-camera matrix (fx*s, cx*s + shift), so R and t stay valid and every label can be transformed in closed form. There is
+camera matrix (fx*s, cx*s + shift), so R and t stay valid and every label can be transformed in closed form. As the
+model never sees K, a zoom's t_z and K labels are those of a camera s times nearer (`nearer_camera`). There is
 no in-plane rotation: the rotated visible box could only be recomputed exactly from the visible mask, which the loader
 does not decode. There is no flip: a mirror image is not a pose of the same (chiral) object.
 
@@ -152,6 +153,23 @@ def sample_geometric(rng: np.random.Generator, config: GeometricConfig, out_hw: 
     centre = np.array([out_hw[1], out_hw[0]]) / 2.0
     tx, ty = (1.0 - scale) * centre + shift
     return ImageAffine(scale, scale, float(tx), float(ty))
+
+
+def nearer_camera(K: np.ndarray, t: np.ndarray, zoom: float) -> tuple[np.ndarray, np.ndarray]:
+    """The camera and translation labels (K', t' (n, 3)) of an image zoomed by `zoom` about a point, read as the
+    unzoomed camera `zoom` times nearer: t_z / zoom, K' with the focal lengths divided by `zoom` again (the principal
+    point stays where the zoom moved it), t_x, t_y unchanged, so the centroid projects where it is in the image.
+
+    The model regresses t_z from appearance and never sees K: under the zoomed camera's K (t_z unchanged) a zoomed
+    object would be an object that looks `zoom` times nearer but is labelled at its old depth. Exact for the centroid;
+    for the other points the weak-perspective reading (an object's depth extent small against t_z).
+    """
+    K = np.array(K, np.float64)
+    K[0, :2] /= zoom
+    K[1, 1] /= zoom
+    t = np.array(t, np.float64)
+    t[:, 2] /= zoom
+    return K, t
 
 
 def warp_image(image: np.ndarray, affine: ImageAffine, out_hw: tuple[int, int]) -> np.ndarray:

@@ -32,6 +32,7 @@ from yolopose.data.augment import (
     AugmentConfig,
     ImageAffine,
     clip_boxes,
+    nearer_camera,
     photometric,
     sample_geometric,
     to_model_input,
@@ -50,7 +51,18 @@ class SourceConfig(BaseModel):
     path: Path
     weight: float = Field(1.0, gt=0.0)
     scene_ids: list[int] | None = Field(None, description="sequences to use; None for all")
+    exclude_scene_ids: list[int] = Field(
+        default_factory=list,
+        description="sequences left out, e.g. held out for validation (a val source with these scene_ids)",
+    )
     max_frames: int | None = Field(None, ge=1, description="evenly spaced subset of the selected frames")
+
+    @model_validator(mode="after")
+    def _disjoint_scenes(self) -> SourceConfig:
+        both = sorted(set(self.scene_ids or ()) & set(self.exclude_scene_ids))
+        if both:
+            raise ValueError(f"scene ids {both} are both selected (scene_ids) and left out (exclude_scene_ids)")
+        return self
 
 
 class DataConfig(BaseModel):
@@ -103,13 +115,17 @@ def sample_rng(seed: int, key: SampleKey) -> np.random.Generator:
 
 
 def select_frames(scene_ids: np.ndarray, source: SourceConfig) -> np.ndarray:
-    """Indices of the frames of `source` to use: its sequences, then an evenly spaced subset of max_frames."""
+    """Indices of the frames of `source` to use: its sequences less the excluded ones, then an evenly spaced subset
+    of max_frames."""
     frames = np.arange(len(scene_ids))
-    if source.scene_ids is not None:
-        missing = sorted(set(source.scene_ids) - set(np.unique(scene_ids).tolist()))
+    present = set(np.unique(scene_ids).tolist())
+    for what, ids in (("scene ids", source.scene_ids or ()), ("excluded scene ids", source.exclude_scene_ids)):
+        missing = sorted(set(ids) - present)
         if missing:
-            raise DataError(f"{source.path}: scene ids {missing} are not in the dataset")
+            raise DataError(f"{source.path}: {what} {missing} are not in the dataset")
+    if source.scene_ids is not None:
         frames = frames[np.isin(scene_ids, source.scene_ids)]
+    frames = frames[~np.isin(scene_ids[frames], source.exclude_scene_ids)]
     if source.max_frames is not None and source.max_frames < len(frames):
         frames = frames[np.linspace(0, len(frames) - 1, source.max_frames).round().astype(np.int64)]
     if len(frames) == 0:
@@ -156,7 +172,7 @@ class PoseDataset(Dataset):
         image, K, affine = to_model_input(image, K, out_hw, geometric)
         if augment is not None:
             image = photometric(image, rng, augment.photometric)
-        target = self._target(labels, affine, K)
+        target = self._target(labels, affine, K, 1.0 if geometric is None else geometric.sx)
         target["scene_id"] = torch.tensor(scene_id, dtype=torch.int64)
         target["im_id"] = torch.tensor(im_id, dtype=torch.int64)
         return image_tensor(image), target
@@ -167,7 +183,8 @@ class PoseDataset(Dataset):
         scene_id, im_id, K, labels = self.reader.labels(frame)
         return scene_id, im_id, K, labels, decode_image(self.reader.image_bytes(frame))
 
-    def _target(self, labels: FrameLabels, affine: ImageAffine, K: np.ndarray) -> dict[str, torch.Tensor]:
+    def _target(self, labels: FrameLabels, affine: ImageAffine, K: np.ndarray, zoom: float) -> dict[str, torch.Tensor]:
+        """The labels of the model-input image (camera K) that `affine` made, of which `zoom` is augmentation's."""
         h, w = self.config.input_size
         boxes, kept_area = clip_boxes(affine.boxes(np.asarray(labels.bbox_visib, np.float64)), (h, w))
         # Cropping removes visible pixels; the kept share of the visible box approximates the kept share of them.
@@ -190,6 +207,8 @@ class PoseDataset(Dataset):
         centroid = project_points(np.zeros((len(t), 1, 3)), R, t, K)[:, 0]
         scale = np.array([w, h], np.float64)
         boxes = boxes[keep]
+        if zoom != 1.0:  # the image's keypoints and centroid, but depth and K of a camera `zoom` times nearer
+            K, t = nearer_camera(K, t, zoom)
         cxcywh = np.concatenate([boxes[:, :2] + boxes[:, 2:] / 2.0, boxes[:, 2:]], axis=1) / np.tile(scale, 2)
         return {
             "labels": torch.from_numpy(classes.astype(np.int64)),
