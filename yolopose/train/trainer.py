@@ -199,11 +199,11 @@ class Trainer:
             # One fixed input size: let cuDNN pick its fastest kernels once; TF32 matmuls outside autocast.
             torch.backends.cudnn.benchmark = True
             torch.set_float32_matmul_precision("high")
+        if resume is None and self._last_checkpoint() is None:  # a fresh run: before the slow part, the loaders
+            check_pretrained_start(config.model, config.pretrained)
         seed_everything(config.run.seed)  # the same initial weights on every rank
         self.loader = self._build_train_loader()
         self.meta: ObjectSetMeta = self.loader.dataset.objects
-        if resume is None and self._last_checkpoint() is None:  # a fresh run: before the slow part, the loaders
-            check_pretrained_start(config.model, config.pretrained)
         self.val_loader = self._build_val_loader()
         self.model = self._build_model()
         self.criterion = build_criterion(config.loss, self.meta, config.model.keypoints).to(self.device)
