@@ -15,6 +15,18 @@ from yolopose.runtime import FreeCoreThreads
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
 
 
+def test_mixed_precision_dtypes():
+    """float32 (None) on the CPU or with amp off; 'auto' is bfloat16 where the GPU computes in it, else float16."""
+    from yolopose.runtime import amp_dtype
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda", 0)
+    assert amp_dtype(cpu, True, "auto") is None and amp_dtype(cuda, False, "bfloat16") is None
+    assert amp_dtype(cuda, True, "float16") == torch.float16 and amp_dtype(cuda, True, "bfloat16") == torch.bfloat16
+    if torch.cuda.is_available():
+        expected = torch.bfloat16 if torch.cuda.is_bf16_supported(including_emulation=False) else torch.float16
+        assert amp_dtype(cuda, True, "auto") == expected
+
+
 def settle(threads: FreeCoreThreads, seconds: float) -> None:
     """Let one load reading span `seconds` of the machine's present state."""
     threads.update()  # starts a fresh reading window if one is due

@@ -108,8 +108,10 @@ class RunConfig(StrictConfig):
     dir: str = Field("runs/train", min_length=1, description="checkpoints, metrics.jsonl, tensorboard/")
     seed: int = Field(0, ge=0)
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    amp: bool = Field(True, description="mixed precision (autocast); used on CUDA only")
-    amp_dtype: Literal["float16", "bfloat16"] = Field("float16", description="float16 adds a GradScaler")
+    amp: bool = Field(True, description="mixed precision (autocast) on CUDA; false: float32")
+    amp_dtype: Literal["auto", "float16", "bfloat16"] = Field(
+        "auto", description="auto: bfloat16 where the GPU supports it, else float16 (which adds a GradScaler)"
+    )
     compile: bool = Field(False, description="torch.compile the model")
     deterministic: bool = Field(False, description="deterministic algorithms (bit-identical resume, slower on GPU)")
     log_every: int = Field(10, gt=0, description="steps between train log records")

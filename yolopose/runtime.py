@@ -59,9 +59,14 @@ def select_device(preference: str, local_rank: int) -> torch.device:
 
 
 def amp_dtype(device: torch.device, enabled: bool, dtype_name: str) -> torch.dtype | None:
-    """The autocast dtype of a run (RunConfig.amp, .amp_dtype) on `device`; None (full precision) if off or not CUDA."""
+    """The autocast dtype of a run (RunConfig.amp, .amp_dtype) on `device`; None (float32) if off or not CUDA.
+
+    'auto' is bfloat16 where the GPU computes in it (Ampere and later), else float16 (which adds a GradScaler).
+    """
     if not enabled or device.type != "cuda":
         return None
+    if dtype_name == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported(including_emulation=False) else torch.float16
     return AMP_DTYPES[dtype_name]
 
 
