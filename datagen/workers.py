@@ -7,7 +7,8 @@ A worker beyond the shards still to write has nothing to do, and one beyond the 
 from __future__ import annotations
 
 import os
-import sys
+
+from datagen.format.cli import note
 
 
 def usable_cores() -> int:
@@ -23,5 +24,5 @@ def worker_count(requested: int, shards: int) -> int:
     count = max(1, min(requested, shards, cores))
     if shards and count < requested:
         reason = f"{shards} shard(s) to write" if shards <= cores else f"{cores} usable CPU cores"
-        sys.stderr.write(f"datagen: note: --workers {requested} is more than the {reason}; using {count}\n")
+        note(f"--workers {requested} is more than the {reason}; using {count}")
     return count

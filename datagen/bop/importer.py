@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -36,6 +35,7 @@ from datagen.bop.io import (
 )
 from datagen.bop.selection import check_split, listed_frames
 from datagen.format.camera import Camera
+from datagen.format.cli import note
 from datagen.format.codecs import decode_image, decode_single_channel
 from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta, read_models_info
@@ -113,9 +113,9 @@ class ImportConfig(BaseModel):
         folder = self.dataset_root.expanduser().absolute().name
         name = re.sub(r"[^a-z0-9]", "", folder.lower()) or "bop"
         if name not in BOP_DATASET_NAMES:
-            sys.stderr.write(
-                f"datagen: note: the root folder {folder!r} is not a BOP dataset name ({', '.join(BOP_DATASET_NAMES)})"
-                f"; the shards record {name!r} (give --bop-dataset NAME for another)\n"
+            note(
+                f"the root folder {folder!r} is not a BOP dataset name ({', '.join(BOP_DATASET_NAMES)}); "
+                f"the shards record {name!r} (give --bop-dataset NAME for another)"
             )
         return self.model_copy(update={"bop_dataset": name})
 

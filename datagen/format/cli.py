@@ -52,6 +52,11 @@ def one_line(err: BaseException | str) -> str:
     return " ".join(str(err).split()) or type(err).__name__
 
 
+def note(message: str, tool: str = "datagen") -> None:
+    """A one-line `TOOL: note: ...` on stderr: something the run adjusted or noticed that the user should know."""
+    sys.stderr.write(f"{tool}: note: {one_line(message)}\n")
+
+
 def int_list(text: str) -> list[int]:
     """An argparse type: '1,2,5' -> [1, 2, 5]."""
     try:
