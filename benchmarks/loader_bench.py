@@ -2,7 +2,9 @@
 
 Both go through the same PoseDataset resize / augmentation / target code, MixedSampler and collate; only the frame
 reader differs (shards: h5py + JPEG decode; folder: cv2.imread + json.load + keypoint projection). The inputs are
-synthetic 640 x 480 frames written by this script, so it runs without the generator.
+synthetic 640 x 480 frames written by this script, so it runs without the generator. It also times the readers'
+start-up check of every shard against its manifest (SHA-256, datagen.format.shards.manifest.shard_damage) and gives
+it as MB/s and as a share of one loader epoch (a training epoch takes at least as long as its loader's).
 
     python benchmarks/loader_bench.py [--frames 96] [--epochs 3] [--batch-size 8] [--dir /tmp/loader_bench]
 """
@@ -21,10 +23,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from torch.utils.data import DataLoader, Dataset
 
+from datagen.format.atomic import file_sha256
 from datagen.format.camera import Camera
 from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
+from datagen.format.shards.manifest import manifest_records
 from yolopose.data.augment import AugmentConfig
 from yolopose.data.dataset import (
     DataConfig,
@@ -188,6 +192,19 @@ class FolderDataset(PoseDataset):
         return raw["scene_id"], raw["im_id"], K_frame, labels, image
 
 
+def checksum_seconds(shards: Path, repeats: int = 3) -> float:
+    """Median seconds of hashing every shard of `shards` as the readers' check does (file_sha256; the files were
+    just written, so from the page cache: the hash's own cost, not the disk's)."""
+    files = [shards / record.file for record in manifest_records(shards)]
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for path in files:
+            file_sha256(path)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
 def epoch_rate(loader, epoch: int) -> float:
     """Images per second of one epoch of `loader`."""
     loader.sampler.set_epoch(epoch)
@@ -273,6 +290,8 @@ def main() -> None:
             f"wrote {args.frames} frames in {time.perf_counter() - start:.1f} s: "
             f"shards {shard_mb:.1f} MB (JPEG), folder {png_mb:.1f} MB (PNG + JSON)"
         )
+        hash_s = checksum_seconds(shards)
+        print(f"checksum: SHA-256 of {shard_mb:.1f} MB of shards in {hash_s:.3f} s = {shard_mb / hash_s:.0f} MB/s")
         config = DataConfig(sources=[SourceConfig(path=shards)])
         shard_data = PoseDataset(config.sources[0], config)
         folder_data = FolderDataset(folder, config, shard_data.objects)
@@ -292,6 +311,7 @@ def main() -> None:
             print(f"{'total ' + step:<16} {shard_ms:>16.1f} {folder_ms:>16.1f} {folder_ms / shard_ms:>6.2f}")
         print(f"DataLoader, batch {args.batch_size}: medians over epochs; ratio = median of per-epoch shards / folder")
         print(f"{'augment':<8} {'workers':>7} {'shards img/s':>13} {'folder img/s':>13} {'ratio':>6}")
+        shard_rates = {}
         for augment in (True, False):
             config = DataConfig(sources=[SourceConfig(path=shards)], augment=AugmentConfig(enabled=augment))
             for workers in args.workers:
@@ -300,10 +320,17 @@ def main() -> None:
                 folder_data = MixedDataset([FolderDataset(folder, config, objects)])
                 folder_loader = build_loader(config, batch_size=args.batch_size, workers=workers, dataset=folder_data)
                 shard_rate, folder_rate, ratio = compare(shard_loader, folder_loader, args.epochs)
+                shard_rates[augment, workers] = shard_rate
                 print(
                     f"{str(augment):<8} {workers:>7} {shard_rate:>13.1f} {folder_rate:>13.1f} {ratio:>6.2f}", flush=True
                 )
                 del shard_loader, folder_loader
+        for (augment, workers), rate in shard_rates.items():
+            epoch_s = args.frames / rate
+            print(
+                f"checksum at start-up: {100 * hash_s / epoch_s:.1f}% of one shard-loader epoch "
+                f"({epoch_s:.2f} s at {rate:.1f} img/s, augment {augment}, {workers} workers)"
+            )
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from datagen.format.cli import (
     INPUT_ERRORS,
     ConfigError,
     OneLineParser,
+    add_no_verify_checksums,
     format_validation_error,
     int_list,
     load_yaml_mapping,
@@ -141,6 +142,7 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--compare", type=Path, metavar="OTHER", help="realism statistics of DIR and OTHER side by side (default: none)"
     )
+    add_no_verify_checksums(p)
     p.set_defaults(func=run_info)
 
 
@@ -292,10 +294,11 @@ def _subparser(command: str) -> argparse.ArgumentParser:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    summary = dataset_summary(args.dataset)
+    summary = dataset_summary(args.dataset, verify_checksums=args.verify_checksums)
     realism = []
     if args.realism or args.compare:
-        realism = [realism_summary(root) for root in (args.dataset, args.compare) if root is not None]
+        roots = (args.dataset, args.compare)
+        realism = [realism_summary(r, verify_checksums=args.verify_checksums) for r in roots if r is not None]
         summary["realism"] = realism
     if args.json:
         print(json.dumps(summary, indent=2, default=str))

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import get_args
 
 from datagen.bop import ImportConfig, export_bop, import_bop
-from datagen.format.cli import field_help, int_list
+from datagen.format.cli import add_no_verify_checksums, field_help, int_list
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -73,6 +73,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
         help="write mask_visib/ (default: if the shards hold masks)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_no_verify_checksums(p)
     p.set_defaults(func=run_export)
 
 
@@ -96,6 +97,7 @@ def run_export(args: argparse.Namespace) -> int:
         with_depth=args.with_depth,
         with_masks=args.with_masks,
         progress=not args.no_progress,
+        verify_checksums=args.verify_checksums,
     )
     print(summary.format())
     return 0

@@ -33,10 +33,10 @@ from datagen.format.shards import (
     ShardRecord,
     ShardWriter,
     check_output_dir,
-    completed_shards,
     dataset_config,
     init_dataset,
 )
+from datagen.format.shards.manifest import listed_intact_shards
 from datagen.objects import ObjectSet, load_object_set, model_files
 from datagen.render import RenderConfig, Renderer
 from datagen.scene import SceneConfig
@@ -225,8 +225,10 @@ def generate_dataset(
     """Generate (or resume) the shards of `shard_range` into `out_dir`; returns their records in shard order.
 
     The object set and the render backend are checked before anything is written, so bad input leaves no files.
-    Shards already in the manifest are skipped; the manifest must have been made with the same config. `report`
-    gets one line when some of the shards are there already ("resuming: ..." or "already complete: ...").
+    Shards already in the manifest are skipped once their files match their entries (size and SHA-256); a missing or
+    damaged one is rendered again, byte-identical to the lost one. The manifest must have been made with the same
+    config. `report` gets one line per damaged shard, and one when some of the shards are there already
+    ("resuming: ..." or "already complete: ...").
     """
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
@@ -242,7 +244,7 @@ def generate_dataset(
     prepare_objects(objects, config.scene)  # once here, so that workers read the per-object cache
     with open_renderer(config) as renderer:
         init_dataset(out_dir, {**config.model_dump(mode="json"), "model_files": checksums}, config.num_shards)
-        done = completed_shards(out_dir)
+        done = listed_intact_shards(out_dir, shards, report)
         todo = [s for s in shards if s not in done]
         if report is not None and len(todo) < len(shards):
             report(_resume_line(config, shards, len(shards) - len(todo)))

@@ -28,6 +28,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Generic, NoReturn, TypeVar
 
@@ -36,6 +37,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 from datagen.format.cli import INPUT_ERRORS
+from datagen.format.locks import held_lock
 from yolopose.cli import EXIT_BAD_INPUT, EXIT_TRAINING_FAILED
 from yolopose.config import ConfigError, apply_override, format_validation_error, parse_override
 from yolopose.train import TrainingError
@@ -44,6 +46,7 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 PARTS_DIR = "parts"
 METRICS_NAME = "metrics.json"
 CONFIG_RECORD = "study_config.json"
+PARTS_LOCK_NAME = "parts.lock"  # one locked range per part being run (datagen.format.locks)
 
 
 class StudyError(RuntimeError):
@@ -278,8 +281,11 @@ def run_study(study: Study, config: C, out: Path, part: int | None = None) -> li
     study.prepare(config, out)
     skipped = {}
     for name in chosen:
+        # One process per part: a second (a requeued job-array task whose first instance still runs) is refused.
+        lock = held_lock(out / PARTS_LOCK_NAME, f"part {name} of {out} is being run", index=names.index(name))
         try:
-            run_step(part_dir(out, name) / METRICS_NAME, lambda n=name: study.run_part(config, out, n), f"part {name}")
+            with lock:
+                run_step(part_dir(out, name) / METRICS_NAME, partial(study.run_part, config, out, name), f"part {name}")
         except PartSkipped as reason:
             log(f"skip part {name}: {reason}")
             skipped[name] = str(reason)

@@ -374,10 +374,12 @@ def test_reader_rejects_unusable_directories(tmp_path: Path, objects):
     write_shard(tmp_path, 0, make_frames(0, 1), objects)
     with h5py.File(tmp_path / "shard_000000.h5", "r+") as shard:
         del shard["im_id"]
-    with pytest.raises(DatasetError, match="shard_000000.h5 is not a complete shard"):
+    with pytest.raises(DatasetError, match="shard_000000.h5: sha256 checksum does not match the manifest"):
         DatasetReader(tmp_path)
+    with pytest.raises(DatasetError, match="shard_000000.h5 is not a complete shard"):
+        DatasetReader(tmp_path, verify_checksums=False)
     (tmp_path / "shard_000000.h5").unlink()
-    with pytest.raises(DatasetError, match="shard_000000.h5 is listed .* but missing"):
+    with pytest.raises(DatasetError, match="shard_000000.h5: listed in the manifest but the file is missing"):
         DatasetReader(tmp_path)
 
 
@@ -449,7 +451,7 @@ def test_a_second_writer_of_the_same_shard_stops_and_leaves_the_first_alone(tmp_
     first.start()
     try:
         assert ready.wait(60)
-        with pytest.raises(DatasetError, match=rf"another writer is writing .*shard_000000.h5 \(pid {first.pid}\)"):
+        with pytest.raises(DatasetError, match=rf"another writer is writing .*shard_000000.h5 \(pid {first.pid} on "):
             ShardWriter(tmp_path, 0, objects=objects, source="generated", seed=0, config=CONFIG)
         assert len(list(tmp_path.glob("shard_000000.h5.tmp-*"))) == 1  # the first writer's file is intact
     finally:

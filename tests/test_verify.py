@@ -103,7 +103,7 @@ def test_a_wrong_keypoint_shape_is_found(dataset: Path):
         shard.create_dataset("keypoints_2d", data=np.zeros((count, 8, 2), np.float32))
 
     edit(dataset, eight_keypoints)
-    assert_only_bad_shard(verify(dataset), "keypoints_2d is (", "expected (", "sha256")
+    assert_only_bad_shard(verify(dataset), "keypoints_2d is (", "expected (", "the manifest says")
 
 
 def test_instance_slices_that_do_not_cover_the_instances_are_found(dataset: Path):
@@ -264,15 +264,18 @@ def test_a_visible_box_outside_the_amodal_box_is_found(dataset: Path, grow_px: f
     assert verify(dataset) == ([problem] if found else [])
 
 
-def test_the_reader_verifies_checksums_on_open_when_asked(dataset: Path, objects):
+def test_the_reader_verifies_checksums_on_open_unless_told_not_to(dataset: Path, objects):
     edit(dataset, lambda shard: shard["t"].__setitem__(0, shard["t"][0] * 1.01))
-    assert len(DatasetReader(dataset)) == 7  # off by default: opening reads only the small arrays
-    with pytest.raises(DatasetError, match=rf"{BAD} does not match its size / sha256 in .*manifest\.json"):
-        DatasetReader(dataset, verify_checksums=True)
-    # Training's startup check opens its sources this way.
+    message = rf"{BAD}: sha256 checksum does not match the manifest"
+    with pytest.raises(DatasetError, match=message):
+        DatasetReader(dataset)
+    assert len(DatasetReader(dataset, verify_checksums=False)) == 7  # sizes only: the edit kept the size
+    # The loaders (training, evaluation, predict) open their sources through data.verify_checksums.
     config = DataConfig(sources=[SourceConfig(path=dataset)], input_size=(48, 64))
-    with pytest.raises(DatasetError, match="does not match its size / sha256"):
-        PoseDataset(config.sources[0], config, verify_checksums=True)
+    with pytest.raises(DatasetError, match=message):
+        PoseDataset(config.sources[0], config)
+    unchecked = config.model_copy(update={"verify_checksums": False})
+    assert len(PoseDataset(unchecked.sources[0], unchecked)) == 7
 
 
 def test_an_invisible_instance_with_the_no_box_passes(tmp_path: Path, objects):

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-from datagen.format.cli import EXIT_BAD_INPUT, INPUT_ERRORS, OneLineParser, one_line
+from datagen.format.cli import EXIT_BAD_INPUT, INPUT_ERRORS, OneLineParser, add_no_verify_checksums, one_line
 from datagen.format.shards import DatasetReader
 from yolopose.config import BUILTIN_CONFIG_DIR, load_config_tree, load_train_config, validate_train_config
 from yolopose.evaluate.bop_scores import BopScoring, ObjectMeshes, read_bop_targets
@@ -52,6 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--workers", type=int, default=2)
     evaluate.add_argument("--max-frames", type=int, help="an evenly spaced subset of the frames")
     evaluate.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    add_no_verify_checksums(evaluate)
     evaluate.add_argument("--models", type=Path,
                           help="BOP models directory of the data's objects (or 'builtin'): BOP's VSD from depth "
                                "renders (data with depth) and MSSD / MSPD over the mesh vertices")  # fmt: skip
@@ -72,6 +73,7 @@ def _parser() -> argparse.ArgumentParser:
                          help="the detections drawn and written to JSON: score >= it (default 0.5)")  # fmt: skip
     predict.add_argument("--max-frames", type=int, help="shards: an evenly spaced subset of the frames")
     predict.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    add_no_verify_checksums(predict)
 
     export = commands.add_parser("export", help="ONNX export, checked against PyTorch with onnxruntime")
     export.add_argument("checkpoint", type=Path)
@@ -115,7 +117,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     _check_positive(batch_size=args.batch_size, max_frames=args.max_frames)
     _check_threshold(args.score_threshold)
     paths = (args.checkpoint, args.data_dir, args.out)
-    scoring = {"score_threshold": args.score_threshold, "max_frames": args.max_frames}
+    scoring = {
+        "score_threshold": args.score_threshold,
+        "max_frames": args.max_frames,
+        "verify_checksums": args.verify_checksums,
+    }
     bop_lines: list[str] = []
     targets = None if args.bop_targets is None else read_bop_targets(args.bop_targets)
     with _object_meshes(args.models, args.data_dir) as meshes:
@@ -165,6 +171,7 @@ def _predict(args: argparse.Namespace) -> int:
         score_threshold=args.score_threshold,
         max_frames=args.max_frames,
         device=args.device,
+        verify_checksums=args.verify_checksums,
     )
     print(f"wrote detections and overlays of {written} images to {args.out}")
     return 0

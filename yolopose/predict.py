@@ -195,6 +195,7 @@ def predict_path(
     score_threshold: float = 0.5,
     max_frames: int | None = None,
     device: str = "auto",
+    verify_checksums: bool = True,
 ) -> int:
     """Write NAME.json and NAME.png per input image into out_dir; returns the number of images.
 
@@ -206,7 +207,7 @@ def predict_path(
     torch_device = select_device(device, 0)
     model, config, meta = load_trained_model(checkpoint, torch_device)
     if (input_path / MANIFEST_NAME).is_file():
-        data = evaluation_data_config(config.data, input_path, max_frames)
+        data = evaluation_data_config(config.data, input_path, max_frames, verify_checksums=verify_checksums)
         dataset = PoseDataset(data.sources[0], data, config.model.keypoints)
         check_object_set(dataset.objects, meta, str(input_path))
         inputs = shard_inputs(dataset)

@@ -63,6 +63,7 @@ def export_bop(
     with_depth: bool | None = None,
     with_masks: bool | None = None,
     progress: bool = True,
+    verify_checksums: bool = True,
 ) -> ExportSummary:
     """Write the frames of a shard dataset as the BOP split `<out_root>/<split>`, one scene folder per scene_id.
 
@@ -73,7 +74,7 @@ def export_bop(
     """
     check_split(split)
     shards_dir, paths = Path(shards_dir), DatasetPaths(Path(out_root))
-    with DatasetReader(shards_dir) as reader:
+    with DatasetReader(shards_dir, verify_checksums=verify_checksums) as reader:
         first = reader[0]
         with_depth = _resolve_optional("depth", with_depth, first.depth is not None, shards_dir)
         with_masks = _resolve_optional("mask_visib", with_masks, first.mask_visib is not None, shards_dir)

@@ -110,9 +110,11 @@ def _stats(values: list[float]) -> dict | None:
             "p90": float(np.percentile(a, 90)), "min": float(a.min()), "max": float(a.max())}  # fmt: skip
 
 
-def realism_summary(root: Path, *, max_frames: int = 1000, max_images: int = 100) -> dict:
+def realism_summary(
+    root: Path, *, max_frames: int = 1000, max_images: int = 100, verify_checksums: bool = True
+) -> dict:
     """The realism statistics of the dataset at `root` (JSON-serialisable)."""
-    with DatasetReader(Path(root)) as reader:
+    with DatasetReader(Path(root), verify_checksums=verify_checksums) as reader:
         meta = reader.objects
         index = {int(i): k for k, i in enumerate(meta.obj_ids.tolist())}
         names = dict(zip(meta.obj_ids.tolist(), meta.names, strict=True))

@@ -14,9 +14,9 @@ VISIBILITY_BINS = 10
 _BAR_WIDTH = 40
 
 
-def dataset_summary(root: Path) -> dict:
+def dataset_summary(root: Path, *, verify_checksums: bool = True) -> dict:
     """Frames, sequences, instances (in all and per object name), visibility histogram and image sizes of `root`."""
-    with DatasetReader(Path(root)) as reader:
+    with DatasetReader(Path(root), verify_checksums=verify_checksums) as reader:
         labels = FrameLabels.concatenate([reader.shard_labels(k) for k in range(len(reader.shards))])
         attributes = [reader.shard_attributes(k) for k in range(len(reader.shards))]
         objects = reader.objects

@@ -30,8 +30,8 @@ from datagen.format.shards import (
     planned_shards,
     read_object_meta,
 )
+from datagen.format.shards.manifest import shard_damage
 from datagen.format.shards.schema import FRAME_FIELDS, SHARD_ATTRS, SHARD_FORMAT, SHARD_FORMAT_VERSION, TEMP_MARKER
-from datagen.format.shards.writer import file_sha256
 
 
 def verify_dataset(root: Path, *, allow_partial: bool = False, progress: bool = True) -> list[str]:
@@ -95,12 +95,8 @@ def _verify_shard(root: Path, record: ShardRecord) -> tuple[list[str], ObjectSet
     path = root / record.file
     if not path.is_file():
         return ["listed in the manifest but the file is missing"], None
-    problems = []
-    size = path.stat().st_size
-    if size != record.bytes:
-        problems.append(f"size is {size} bytes, the manifest says {record.bytes}")
-    if file_sha256(path) != record.sha256:
-        problems.append("sha256 checksum does not match the manifest (corrupted or replaced file)")
+    damage = shard_damage(root, record)
+    problems = [] if damage is None else [damage]
     try:
         with h5py.File(path, "r", locking=False) as shard:
             meta = _object_meta(shard, problems)

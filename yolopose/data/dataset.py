@@ -80,6 +80,9 @@ class DataConfig(BaseModel):
     )
     epoch_length: int | None = Field(None, ge=1, description="draws per training epoch; None: all selected frames")
     augment: AugmentConfig = AugmentConfig()
+    verify_checksums: bool = Field(
+        True, description="check every shard's SHA-256 against its manifest when opened; false for verified data"
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -138,7 +141,7 @@ class PoseDataset(Dataset):
     (docs/architecture.md, "Model inputs and training targets"; the model converts and normalises uint8 itself).
 
     `dataset[i]` serves frame i without augmentation; `load(i, rng)` augments with `rng` when augmentation is on.
-    `verify_checksums`: check every shard against the manifest's SHA-256 first (training's startup check).
+    The shards are checked against their manifest when opened (`config.verify_checksums`, DatasetReader).
     """
 
     def __init__(
@@ -146,13 +149,11 @@ class PoseDataset(Dataset):
         source: SourceConfig,
         config: DataConfig,
         keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
-        *,
-        verify_checksums: bool = False,
     ) -> None:
         self.source = source
         self.config = config
         self.keypoints = keypoints
-        self.reader = DatasetReader(source.path, verify_checksums=verify_checksums)
+        self.reader = DatasetReader(source.path, verify_checksums=config.verify_checksums)
         self.objects: ObjectSetMeta = self.reader.objects
         self.frames = select_frames(np.asarray(self.reader.scene_ids), source)
         self._keypoints_3d = self.objects.keypoints(keypoints).astype(np.float64)
@@ -377,10 +378,9 @@ def build_dataset(
     keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
     seed: int = 0,
     train: bool = True,
-    verify_checksums: bool = False,
 ) -> MixedDataset:
     """All sources of `config` as one MixedDataset with `keypoints` targets (augmenting only for training)."""
-    sources = [PoseDataset(s, config, keypoints, verify_checksums=verify_checksums) for s in config.sources]
+    sources = [PoseDataset(s, config, keypoints) for s in config.sources]
     return MixedDataset(sources, seed=seed, augment=train)
 
 
@@ -395,7 +395,6 @@ def build_loader(
     world_size: int = 1,
     train: bool = True,
     dataset: MixedDataset | None = None,
-    verify_checksums: bool = False,
 ) -> DataLoader:
     """A DataLoader of (images, K, targets) batches; call `loader.sampler.set_epoch(epoch)` before each epoch.
 
@@ -403,10 +402,9 @@ def build_loader(
     batch dropped. Evaluation (`train=False`): every selected frame once, in order, unaugmented.
     `keypoints` is the model's representation (TrainConfig.model.keypoints). `dataset` replaces
     `build_dataset(config, keypoints=keypoints, seed=seed, train=train)` (e.g. sources read by another reader).
-    `verify_checksums` checks every shard's SHA-256 against its manifest when the readers open (training does).
     """
     if dataset is None:
-        dataset = build_dataset(config, keypoints=keypoints, seed=seed, train=train, verify_checksums=verify_checksums)
+        dataset = build_dataset(config, keypoints=keypoints, seed=seed, train=train)
     if train:
         length = config.epoch_length or len(dataset)
         weights = [s.weight for s in config.sources]

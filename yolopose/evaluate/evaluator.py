@@ -115,14 +115,16 @@ def evaluation_data_config(
     data_dir: str | Path,
     max_frames: int | None = None,
     scene_ids: list[int] | None = None,
+    verify_checksums: bool = True,
 ) -> DataConfig:
     """One dataset directory (its `scene_ids` only, when given) at the training input size, every instance kept, no
-    augmentation."""
+    augmentation; its shards' checksums verified unless `verify_checksums` is False (not the training's setting)."""
     return DataConfig(
         sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames, scene_ids=scene_ids)],
         input_size=train_data.input_size,
         keep_all_instances=True,
         augment={"enabled": False},
+        verify_checksums=verify_checksums,
     )
 
 
@@ -152,10 +154,11 @@ def model_on_data(
     workers: int = 0,
     max_frames: int | None = None,
     scene_ids: list[int] | None = None,
+    verify_checksums: bool = True,
 ) -> ModelOnData:
     """The checkpoint's model on `device` and an evaluation loader over data_dir; data of other objects is refused."""
     model, config, meta = load_trained_model(checkpoint, device)
-    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames, scene_ids)
+    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames, scene_ids, verify_checksums)
     check_object_set(loader.dataset.objects, meta, str(data_dir))
     return ModelOnData(model, config, loader, device)
 
@@ -171,6 +174,7 @@ def evaluate_checkpoint(
     max_frames: int | None = None,
     scene_ids: list[int] | None = None,
     device: str = "auto",
+    verify_checksums: bool = True,
     bop: BopScoring | None = None,
 ) -> PoseEvalResult:
     """Evaluate a checkpoint on a dataset directory and write the tables, curves and BOP CSV into out_dir (with
@@ -186,6 +190,7 @@ def evaluate_checkpoint(
         workers=workers,
         max_frames=max_frames,
         scene_ids=scene_ids,
+        verify_checksums=verify_checksums,
     )
     return evaluate_inference(setup.inference(), setup, out_dir, score_threshold=score_threshold, bop=bop)
 
@@ -235,6 +240,7 @@ def evaluate_results_csv(
     max_frames: int | None = None,
     ignore_unknown_rows: bool = False,
     report: Callable[[str], None] | None = None,
+    verify_checksums: bool = True,
     bop: BopScoring | None = None,
 ) -> PoseEvalResult:
     """Score any method's BOP19 results CSV (poses in mm) against a dataset of shards: the same tables and curve
@@ -245,7 +251,7 @@ def evaluate_results_csv(
     are dropped and `report` gets one line counting them. A CSV without a row for any selected frame is an error.
     """
     rows = read_bop_results_rows(results_csv)
-    reader = DatasetReader(Path(data_dir))
+    reader = DatasetReader(Path(data_dir), verify_checksums=verify_checksums)
     images = set(zip(reader.scene_ids.tolist(), reader.im_ids.tolist(), strict=True))
     rows, ignored = rows_of_data(
         rows, images, set(reader.objects.obj_ids.tolist()), data_dir, ignore_unknown=ignore_unknown_rows
@@ -274,8 +280,9 @@ def evaluation_loader(
     workers: int,
     max_frames: int | None = None,
     scene_ids: list[int] | None = None,
+    verify_checksums: bool = True,
 ) -> DataLoader:
-    data = evaluation_data_config(config.data, data_dir, max_frames, scene_ids)
+    data = evaluation_data_config(config.data, data_dir, max_frames, scene_ids, verify_checksums)
     return build_loader(data, keypoints=config.model.keypoints, batch_size=batch_size, workers=workers, train=False)
 
 

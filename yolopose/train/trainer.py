@@ -15,6 +15,7 @@ work lives in yolopose.train.engine.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import random
@@ -34,6 +35,7 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
 from datagen.format.atomic import write_text_atomic
+from datagen.format.locks import run_folder_lock
 from datagen.format.objects import ObjectSetMeta, check_object_set
 from datagen.format.shards import MANIFEST_NAME
 from yolopose.checkpoint import (
@@ -258,7 +260,6 @@ class Trainer:
             rank=self.env.rank,
             world_size=self.env.world_size,
             train=True,
-            verify_checksums=True,  # the startup check: a corrupted shard fails here, not mid-run
         )
         if len(loader) == 0:
             raise ValueError(
@@ -281,7 +282,6 @@ class Trainer:
             rank=self.env.rank,
             world_size=self.env.world_size,
             train=False,
-            verify_checksums=True,
         )
         check_object_set(loader.dataset.objects, self.meta, "val.data")
         return loader
@@ -554,9 +554,12 @@ class Trainer:
 def train(config: TrainConfig, resume: str | Path | None = None) -> TrainResult:
     """Train (or resume) a run in this process, joining the torchrun job if there is one."""
     env = init_distributed(config.run.device)
+    # One job per run folder: rank 0 holds its lock for the job's ranks, which write into it together.
+    lock = run_folder_lock(config.run.dir, "training") if env.is_main else contextlib.nullcontext()
     try:
-        result = Trainer(config, env, resume).fit()
-        barrier()  # no rank destroys the group while another is still in a collective
+        with lock:
+            result = Trainer(config, env, resume).fit()
+            barrier()  # no rank destroys the group while another is still in a collective
         return result
     finally:
         cleanup_distributed()

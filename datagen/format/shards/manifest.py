@@ -1,21 +1,21 @@
 """The dataset manifest: `manifest.json` lists the complete shards and holds the dataset config.
 
 A shard is listed only after it was written, fsynced and renamed into place, so anything the manifest lists is
-complete and anything else is an interrupted write. Updates hold an fcntl lock (also across machines on NFS).
+complete and anything else is an interrupted write. Updates hold the manifest lock (datagen.format.locks), and
+`shard_damage` checks a listed file against its entry (size, SHA-256).
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
-import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
-from datagen.format.atomic import write_text_atomic
+from datagen.format.atomic import file_sha256, write_text_atomic
+from datagen.format.locks import acquire, release
 from datagen.format.shards.schema import (
     DATASET_FORMAT,
     DATASET_FORMAT_VERSION,
@@ -26,8 +26,8 @@ from datagen.format.shards.schema import (
     json_normalised,
 )
 
-# fcntl locks exclude other processes only; this excludes other threads of the same process.
-_MANIFEST_THREAD_LOCK = threading.Lock()
+# Shard files whose SHA-256 matched in this process (shard_damage): (device, inode, size, mtime_ns, sha256).
+_VERIFIED: set[tuple[int, int, int, int, str]] = set()
 # The manifest key of the writer's shard plan (see init_dataset).
 PLANNED_SHARDS_KEY = "planned_shards"
 
@@ -150,18 +150,74 @@ def add_to_manifest(dataset_dir: Path, record: ShardRecord) -> None:
 
 @contextmanager
 def manifest_lock(dataset_dir: Path) -> Iterator[None]:
-    """Exclusive lock for manifest updates: POSIX (fcntl) locks also work across machines on NFS."""
+    """Exclusive lock for manifest updates (datagen.format.locks: also across machines on NFS); waits its turn."""
     path = dataset_dir / LOCK_NAME
-    with _MANIFEST_THREAD_LOCK:
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            raise DatasetError(f"cannot write to dataset directory {dataset_dir}: {err.strerror}") from None
-        try:
-            fcntl.lockf(fd, fcntl.LOCK_EX)
-            yield
-        finally:
-            os.close(fd)  # closing releases the lock
+    try:
+        fd = acquire(path, f"manifest of {dataset_dir}", wait=True)
+    except OSError as err:
+        raise DatasetError(f"cannot write to dataset directory {dataset_dir}: {err.strerror}") from None
+    try:
+        yield
+    finally:
+        release(path, fd)
+
+
+def shard_damage(dataset_dir: Path, record: ShardRecord, *, checksum: bool = True) -> str | None:
+    """What is wrong with a listed shard's file against its manifest entry, or None: missing, another size, or
+    (with `checksum`) another SHA-256.
+
+    The hash reads every byte, so it is computed once per file and process: a file that passed is remembered by its
+    identity (device, inode), size and modification time, and any write to it makes it checked again.
+    """
+    path = Path(dataset_dir) / record.file
+    try:
+        stat = path.stat()
+    except FileNotFoundError:
+        return "listed in the manifest but the file is missing"
+    except OSError as err:
+        return f"cannot be read ({err.strerror})"
+    if stat.st_size != record.bytes:
+        return f"size is {stat.st_size} bytes, the manifest says {record.bytes}"
+    if not checksum:
+        return None
+    if _identity(stat, record.sha256) in _VERIFIED:
+        return None
+    try:
+        digest = file_sha256(path)
+    except OSError as err:
+        return f"cannot be read ({err.strerror})"
+    if digest != record.sha256:
+        return "sha256 checksum does not match the manifest (corrupted or replaced file)"
+    _VERIFIED.add(_identity(stat, record.sha256))
+    return None
+
+
+def remember_verified(dataset_dir: Path, record: ShardRecord) -> None:
+    """A shard this process has just written and hashed (ShardWriter.commit): shard_damage need not hash it again."""
+    _VERIFIED.add(_identity((Path(dataset_dir) / record.file).stat(), record.sha256))
+
+
+def _identity(stat: os.stat_result, sha256: str) -> tuple[int, int, int, int, str]:
+    return stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, sha256
+
+
+def listed_intact_shards(
+    dataset_dir: Path,
+    shards: Iterable[int],
+    report: Callable[[str], None] | None = None,
+    redo: str = "generating it again",
+) -> dict[int, ShardRecord]:
+    """The manifest's shards whose files match their entries; each listed one of `shards` that does not is dropped
+    (to be written again) and reported as 'FILE: damage; {redo}'."""
+    done = completed_shards(dataset_dir)
+    for shard_index in shards:
+        record = done.get(shard_index)
+        damage = None if record is None else shard_damage(dataset_dir, record)
+        if damage is not None:
+            del done[shard_index]
+            if report is not None:
+                report(f"{Path(dataset_dir) / record.file}: {damage}; {redo}")
+    return done
 
 
 def _config_differences(old: object, new: object, path: str = "") -> list[str]:

@@ -12,7 +12,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from datagen.format.atomic import file_sha256
 from datagen.format.codecs import (
     CodecError,
     decode_depth,
@@ -20,7 +19,7 @@ from datagen.format.codecs import (
     decode_png16,
 )
 from datagen.format.objects import ObjectSetMeta, check_object_set
-from datagen.format.shards.manifest import manifest_records
+from datagen.format.shards.manifest import manifest_records, shard_damage
 from datagen.format.shards.schema import (
     FRAME_FIELDS,
     INSTANCE_FIELDS,
@@ -54,17 +53,23 @@ class DatasetReader:
 
     Files are opened lazily and per process (handles are keyed by os.getpid()), so a reader built before a fork, as
     torch DataLoader workers do, opens its own handles in each worker. Pickling drops the handles too.
-    `verify_checksums`: check every shard's size and SHA-256 against the manifest on open (reads every byte once).
+    Every shard is checked against its manifest entry when the reader is built: its size always, and its SHA-256
+    (every byte read once per file and process, manifest.shard_damage) unless `verify_checksums` is False, for data
+    verified already; a damaged shard is refused in one line naming it.
     """
 
-    def __init__(self, root: Path, *, verify_checksums: bool = False) -> None:
+    def __init__(self, root: Path, *, verify_checksums: bool = True) -> None:
         self.root = Path(root)
         self.shards: list[ShardRecord] = manifest_records(self.root)
         if not self.shards:
             raise DatasetError(f"{self.root / MANIFEST_NAME} lists no shards")
-        if verify_checksums:
-            for position in range(len(self.shards)):
-                self._verify_checksum(position)
+        for record in self.shards:
+            damage = shard_damage(self.root, record, checksum=verify_checksums)
+            if damage is not None:
+                raise DatasetError(
+                    f"{self.root / record.file}: {damage}; check the dataset with datagen verify "
+                    "(rerunning datagen generate regenerates a generated shard)"
+                )
         self._handles: dict[int, dict[int, h5py.File]] = {}
         self._arrays: dict[int, _ShardArrays] = {}
         scene_ids, im_ids, image_sizes = [], [], []
@@ -169,16 +174,6 @@ class DatasetReader:
         i = int(i) % count
         position = int(np.searchsorted(self._offsets, i, side="right")) - 1
         return position, i - int(self._offsets[position])
-
-    def _verify_checksum(self, position: int) -> None:
-        path, record = self._path(position), self.shards[position]
-        if not path.is_file():
-            raise DatasetError(f"{path} is listed in {self.root / MANIFEST_NAME} but missing")
-        if path.stat().st_size != record.bytes or file_sha256(path) != record.sha256:
-            raise DatasetError(
-                f"{path} does not match its size / sha256 in {self.root / MANIFEST_NAME} "
-                "(corrupted or replaced file); check it with datagen verify"
-            )
 
     def _path(self, position: int) -> Path:
         return self.root / self.shards[position].file

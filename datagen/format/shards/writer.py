@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 from importlib.metadata import PackageNotFoundError, version
@@ -21,8 +20,9 @@ from datagen.format.codecs import (
     encode_png16,
     image_encoding_of,
 )
+from datagen.format.locks import LockHeldError, acquire, release
 from datagen.format.objects import ObjectSetMeta
-from datagen.format.shards.manifest import add_to_manifest, manifest_lock, read_manifest
+from datagen.format.shards.manifest import add_to_manifest, manifest_lock, read_manifest, remember_verified
 from datagen.format.shards.schema import (
     FRAME_FIELDS,
     INSTANCE_FIELDS,
@@ -49,33 +49,21 @@ def _package_version() -> str:
         return "yolopose (not installed)"
 
 
-PID_BYTES = 8
-
-
 def lock_shard(dataset_dir: Path, shard_index: int) -> int:
-    """An exclusive lock on writing one shard; returns the fd that holds it (closing it releases the lock).
+    """An exclusive lock on writing one shard; returns the fd that holds it (ShardWriter releases it).
 
-    One byte range per shard index in `writers.lock` (8 bytes: the writer's pid), so a second writer of the same
-    shard, e.g. the same command started twice, fails at once naming the first one's pid instead of deleting its temp
-    file, and no lock file per shard is left behind. POSIX (fcntl) locks work across machines on NFS and end with the
-    process; a process writes one shard at a time (closing any fd of the file drops all of its locks on it).
+    One range per shard index in `writers.lock` (datagen.format.locks), so a second writer of the same shard, e.g. the
+    same command started twice, fails at once naming the first one (pid, host, start time) instead of deleting its
+    temp file, and no lock file per shard is left behind. A process writes one shard at a time.
     """
     dataset_dir = Path(dataset_dir)
-    offset = PID_BYTES * shard_index
+    what = f"another writer is writing {dataset_dir / shard_file_name(shard_index)}"
     try:
-        fd = os.open(dataset_dir / WRITERS_LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        return acquire(dataset_dir / WRITERS_LOCK_NAME, what, index=shard_index)
+    except LockHeldError as err:
+        raise DatasetError(str(err)) from None
     except OSError as err:
         raise DatasetError(f"cannot write to dataset directory {dataset_dir}: {err.strerror}") from None
-    try:
-        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, PID_BYTES, offset)
-    except OSError:
-        holder = os.pread(fd, PID_BYTES, offset).strip(b"\0 ").decode(errors="replace") or "unknown"
-        os.close(fd)
-        raise DatasetError(
-            f"another writer is writing {dataset_dir / shard_file_name(shard_index)} (pid {holder})"
-        ) from None
-    os.pwrite(fd, str(os.getpid()).encode().ljust(PID_BYTES, b" "), offset)
-    return fd
 
 
 def remove_orphaned_temp_files(dataset_dir: Path, shard_index: int) -> list[Path]:
@@ -234,6 +222,7 @@ class ShardWriter:
                 os.replace(self.temp_path, self.path)
                 fsync_directory(self.dataset_dir)
                 add_to_manifest(self.dataset_dir, record)
+            remember_verified(self.dataset_dir, record)
         except BaseException:
             self.abort()
             raise
@@ -251,7 +240,7 @@ class ShardWriter:
 
     def _release_lock(self) -> None:
         if self._lock_fd is not None:
-            os.close(self._lock_fd)  # closing releases the lock
+            release(self.dataset_dir / WRITERS_LOCK_NAME, self._lock_fd, index=self.shard_index)
             self._lock_fd = None
 
     def _check_frame(self, frame: Frame, where: str) -> tuple[int, int]:
