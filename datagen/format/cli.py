@@ -52,6 +52,11 @@ def one_line(err: BaseException | str) -> str:
     return " ".join(str(err).split()) or type(err).__name__
 
 
+def note(message: str, tool: str = "datagen") -> None:
+    """A one-line `TOOL: note: ...` on stderr: something the run adjusted or noticed that the user should know."""
+    sys.stderr.write(f"{tool}: note: {one_line(message)}\n")
+
+
 def add_no_verify_checksums(parser: argparse.ArgumentParser) -> None:
     """`--no-verify-checksums` (args.verify_checksums False): read shards without hashing them against the manifest
     (their sizes are still checked), for data verified already; every command that reads shards takes it."""
