@@ -11,6 +11,7 @@ from conftest import box_object_meta
 from scipy.spatial.transform import Rotation
 
 from benchmarks.bop_scores_bench import native_frame, perturbed
+from datagen.bop import ImportConfig, export_bop, import_bop
 from datagen.format.objects import read_models_info
 from datagen.format.shards import DatasetReader
 from datagen.format.symmetry import MAX_SYM_DISC_STEP, symmetry_transforms
@@ -224,7 +225,8 @@ def test_vsd_equals_bop_toolkits_formula_on_a_real_depth_frame(ycbv_dir: Path, m
         diameter = models_info[int(i)]["diameter"] / 1000.0
         ours = vsd_errors(ests[k], gts[k], depth, K, diameter)
         bop = _bop_vsd(ests[k] * 1000.0, gts[k] * 1000.0, depth * 1000.0, K, 15.0, VSD_TAUS, diameter * 1000)
-        np.testing.assert_allclose(ours, bop, atol=2e-3, err_msg=str(i))  # float32 rounding of bop's differences
+        # Equal: no pixel's depth difference lies within bop's float32 rounding of delta on this frame.
+        np.testing.assert_allclose(ours, bop, rtol=0, atol=1e-9, err_msg=str(i))
         assert 0 < ours[0] < 1 and np.all(np.diff(ours) <= 0)  # a larger tolerance forgives more
         # The true pose agrees with itself whatever the depth says.
         np.testing.assert_array_equal(vsd_errors(gts[k], gts[k], depth, K, diameter), 0.0)
@@ -309,14 +311,21 @@ def test_bop_targets_file_is_read_and_bad_entries_are_named(tmp_path: Path) -> N
 
 @pytest.fixture(scope="module")
 def rendered(ycbv_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Two rendered frames of three real YCB-V objects, with depth."""
+    """A BOP test set with depth, imported: two rendered frames of three real YCB-V objects exported as BOP's
+    test split and read back by import-bop."""
     config = GeneratorConfig(
         objects=str(ycbv_models_dir), obj_ids=[2, 5, 14], num_sequences=1, frames_per_sequence=2, with_depth=True
     )
     config = config.model_copy(update={"camera": config.camera.scaled(160, 120)})
-    out = tmp_path_factory.mktemp("rendered") / "ds"
-    generate_dataset(config, out, progress=False)
-    return out
+    work = tmp_path_factory.mktemp("rendered")
+    generate_dataset(config, work / "generated", progress=False)
+    export_bop(work / "generated", work / "bop", "test", progress=False)
+    imported = ImportConfig(
+        dataset_root=work / "bop", split="test", models_dir=ycbv_models_dir, obj_ids=[2, 5, 14], with_depth=True
+    )
+    import_bop(imported, work / "ds", progress=False)
+    assert DatasetReader(work / "ds")[0].depth is not None
+    return work / "ds"
 
 
 def _results_csv(data: Path, path: Path, shift_mm: float = 0.0) -> Path:
@@ -348,6 +357,9 @@ def test_evaluate_writes_bop_ar_with_vsd_from_the_renderer(
     assert "BOP: AR 1.000  AR_VSD 1.000" in printed
     table = (out / "bop_table.md").read_text()
     assert "| ALL (pooled) | 1.000 | 1.000 | 1.000 | 1.000 |" in table
+    targets = int(metrics["bop"]["n_targets"])
+    rows = [line for line in table.splitlines() if line.startswith("| 0")]  # one per object, e.g. | 003_cracker_box |
+    assert len(rows) == 3 and sum(int(row.split("|")[-2]) for row in rows) == targets > 0
     # Shifted by 30 mm, the poses fail the tighter thresholds of every error.
     shifted = _results_csv(rendered, tmp_path / "shifted.csv", shift_mm=30.0)
     assert main(["evaluate", str(shifted), str(rendered), "--out", str(out), "--models", str(ycbv_models_dir)]) == 0

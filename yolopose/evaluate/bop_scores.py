@@ -469,7 +469,7 @@ def evaluate_bop(
                 ests = ests[np.argsort(-dets.score[ests], kind="stable")[: len(valid)]]
             n_estimates += len(ests)
             chosen.append((c, ests, instances, np.isin(instances, valid)))
-        depths = _render_image(image, dets, chosen, meshes) if with_vsd else None
+        depths = _render_image(image, dets, chosen, meshes, diameters) if with_vsd else None
         for c, ests, instances, valid in chosen:
             if len(ests) == 0:
                 continue
@@ -522,11 +522,21 @@ class _ImageDepths:
     render_s: float
 
 
-def _render_image(image: BopImage, dets: ImageDetections | None, chosen: list, meshes: ObjectMeshes) -> _ImageDepths:
-    """All renders VSD needs in one image, in one call (one renderer context): the scored estimates and the
-    instances of the targets' objects."""
-    est = sorted({int(e) for _, ests, _, _ in chosen for e in ests})
-    inst = sorted({int(i) for _, ests, instances, _ in chosen if len(ests) for i in instances})
+def _render_image(
+    image: BopImage, dets: ImageDetections | None, chosen: list, meshes: ObjectMeshes, diameters: np.ndarray
+) -> _ImageDepths:
+    """All renders VSD needs in one image, in one call (one renderer context): each scored estimate and instance of
+    its object whose bounding spheres' images overlap (the other pairs get VSD 1 unrendered, as in bop_toolkit)."""
+    pairs = [
+        (int(e), int(g))
+        for c, ests, instances, _ in chosen
+        for e in ests
+        for g in instances
+        if sphere_projections_overlap(
+            diameters[c] / 2, np.asarray(dets.t[e], np.float64), np.asarray(image.t[g], np.float64)
+        )
+    ]
+    est, inst = sorted({e for e, _ in pairs}), sorted({g for _, g in pairs})
     start = time.perf_counter()
     obj_ids = np.concatenate([np.asarray(dets.obj_id)[est] if est else [], np.asarray(image.obj_id)[inst]])
     R = np.concatenate([np.asarray(dets.R)[est] if est else np.zeros((0, 3, 3)), np.asarray(image.R)[inst]])  # noqa: N806
