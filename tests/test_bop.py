@@ -716,6 +716,10 @@ def test_verify_names_an_unfinished_import_and_the_command_that_completes_it(
             "1,6,14", "--frames-per-shard", "2", "--no-progress"]  # fmt: skip
     assert datagen_main(args) == 0
     complete = completed_shards(out)
+    damaged = out / complete[2].file  # and shard 2 damaged on disk: a rerun writes it again
+    data = bytearray(damaged.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    damaged.write_bytes(bytes(data))
     # An import stopped after shards 0 and 2 (a kill, a time limit): shard 1 is not in the manifest.
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["shards"] = [entry for entry in manifest["shards"] if entry["shard_index"] != 1]
@@ -726,6 +730,7 @@ def test_verify_names_an_unfinished_import_and_the_command_that_completes_it(
     assert datagen_main(["verify", str(out), "--no-progress"]) == 1
     captured = capsys.readouterr()
     assert "manifest.json: shards not written yet: 1 (1 of the 3 planned)" in captured.out
+    assert f"{complete[2].file}: sha256 checksum does not match the manifest" in captured.out
     command = re.search(r"rerun `([^`]+)`", captured.err)
     assert command, captured.err
     words = shlex.split(command.group(1))
@@ -733,7 +738,10 @@ def test_verify_names_an_unfinished_import_and_the_command_that_completes_it(
     assert {"--depth", "--masks", "--obj-ids", "--frames-per-shard", "--models"} <= set(words)
 
     assert datagen_main([*words[1:], "--no-progress"]) == 0
-    assert "3 shards (1 written, 2 already complete)" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "3 shards (2 written, 1 already complete)" in captured.out
+    assert f"datagen: note: {damaged}: sha256 checksum does not match the manifest" in captured.err
+    assert "importing it again" in captured.err
     assert datagen_main(["verify", str(out), "--no-progress"]) == 0
     assert f"{out}: ok (3 of 3 planned shards)" in capsys.readouterr().out
-    assert completed_shards(out) == complete  # the same shard, byte for byte
+    assert completed_shards(out) == complete  # the same shards, byte for byte

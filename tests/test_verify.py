@@ -317,6 +317,14 @@ def test_planned_shards_that_are_not_written_are_named(tmp_path: Path, objects):
     assert verify(root) == ["manifest.json: shards not written yet: 1, 3-4 (3 of the 5 planned)"]
     assert verify_dataset(root, allow_partial=True, progress=False) == []
     assert missing_shards(root) == (5, [1, 3, 4])
+    (root / "shard_000003.h5.tmp-4242").write_bytes(b"running")  # a task still writing its shard: expected
+    (root / "shard_000000.h5.tmp-4243").write_bytes(b"stale")  # of a shard that is listed already: a leftover
+    assert verify_dataset(root, allow_partial=True, progress=False) == [
+        "shard_000000.h5.tmp-4243: incomplete (temp file of an interrupted writer, not in the manifest)"
+    ]
+    assert len(verify(root)) == 3  # a complete set may hold no temp file at all
+    for temp in root.glob("*.tmp-*"):
+        temp.unlink()
     edit_manifest = json.loads((root / "manifest.json").read_text())
     (root / "manifest.json").write_text(json.dumps({**edit_manifest, "planned_shards": 2}))
     assert verify(root) == ["manifest.json: shards not written yet: 1 (1 of the 2 planned)",

@@ -22,10 +22,12 @@ from PIL import Image
 from tqdm import tqdm
 
 from datagen.bop.io import BopFormatError
+from datagen.format.cli import note
 from datagen.format.codecs import PNG_END, image_encoding_of
 from datagen.format.label_rules import first_failure, geometry_rules, value_rules
 from datagen.format.objects import ObjectSetMeta
-from datagen.format.shards import Frame, ShardRecord, ShardWriter, completed_shards, init_dataset
+from datagen.format.shards import Frame, ShardRecord, ShardWriter, init_dataset
+from datagen.format.shards.manifest import listed_intact_shards
 from datagen.workers import worker_count
 
 Item = TypeVar("Item")
@@ -166,13 +168,14 @@ def write_import_shards(
     workers: int,
     progress: bool,
 ) -> tuple[int, int]:
-    """Write the checked frames as shards of `frames_per_shard` (resuming: shards in the manifest are skipped), one
+    """Write the checked frames as shards of `frames_per_shard` (resuming: shards in the manifest are skipped once
+    their files match their entries; a missing or damaged one is written again, with a note), one
     worker process per shard (at most one per core); returns (shards, shards written now). `stored` is the
     manifest's config."""
     k = frames_per_shard
     chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
     init_dataset(out_dir, stored, planned_shards=len(chunks))
-    done = completed_shards(out_dir)
+    done = listed_intact_shards(out_dir, range(len(chunks)), note, "importing it again")  # damaged: written again
     todo = [(s, chunks[s]) for s in range(len(chunks)) if s not in done]
     workers = worker_count(workers, len(todo))
     bar = tqdm(

@@ -29,6 +29,7 @@ from datagen.format.shards import (
     incomplete_files,
     planned_shards,
     read_object_meta,
+    shard_file_name,
 )
 from datagen.format.shards.manifest import shard_damage
 from datagen.format.shards.schema import FRAME_FIELDS, SHARD_ATTRS, SHARD_FORMAT, SHARD_FORMAT_VERSION, TEMP_MARKER
@@ -36,7 +37,7 @@ from datagen.format.shards.schema import FRAME_FIELDS, SHARD_ATTRS, SHARD_FORMAT
 
 def verify_dataset(root: Path, *, allow_partial: bool = False, progress: bool = True) -> list[str]:
     """All problems found in the dataset at `root` (empty list = OK); `allow_partial` accepts planned shards that are
-    not written yet (the written ones are checked all the same)."""
+    not written yet, and their files being written (the written ones are checked all the same)."""
     root = Path(root)
     try:
         records = list(completed_shards(root).values())
@@ -65,7 +66,9 @@ def verify_dataset(root: Path, *, allow_partial: bool = False, progress: bool = 
             check_object_set(meta, first[1], record.file, first[0])
         except ObjectSetMismatchError as err:
             problems.append(str(err))
-    problems += _unlisted_files(root)
+    # A partial set may hold the files of its missing shards being written (a job array's running tasks).
+    pending = {shard_file_name(index) for index in missing} if allow_partial else set()
+    problems += _unlisted_files(root, pending)
     return problems
 
 
@@ -256,9 +259,12 @@ def _check_encoded(shard: h5py.File, counts: np.ndarray) -> list[str]:
     return problems
 
 
-def _unlisted_files(root: Path) -> list[str]:
+def _unlisted_files(root: Path, pending: set[str]) -> list[str]:
+    """Shard and temp files the manifest does not list, except those of the shard files named in `pending`."""
     problems = []
     for path in incomplete_files(root):
+        if path.name.partition(TEMP_MARKER)[0] in pending:
+            continue
         if TEMP_MARKER in path.name:
             problems.append(f"{path.name}: incomplete (temp file of an interrupted writer, not in the manifest)")
         else:
