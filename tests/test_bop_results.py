@@ -83,6 +83,24 @@ def test_rejects_bad_files(tmp_path):
         read_bop_results_csv(path)
 
 
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"scene_id,im_id\n", "the first line must be the BOP19 header"),
+        (f"{BOP19_HEADER}\n1,1,1,0.5,1 0 0 0 1 0 0 0 1,0 0 500\n".encode(), ":2: expected 7 comma-separated fields"),
+        (f"{BOP19_HEADER}\n1,1,1,0.5,1 0 0 0 1 0 0 0 1,0 0 500,0.1\n".encode("utf-16"), "not UTF-8 text (byte 0xff"),
+        (f"{BOP19_HEADER}\n1,1,1,0.5,1 0 0 0 1 0 0 0 1,0 0 5\xe9,0.1\n".encode("latin-1"), "not UTF-8 text (byte 0xe9"),
+    ],
+    ids=["header", "fields", "utf-16", "latin-1"],
+)
+def test_every_error_names_the_file(tmp_path, content, message):
+    path = tmp_path / "results.csv"
+    path.write_bytes(content)
+    with pytest.raises(BopResultsError) as info:
+        read_bop_results_csv(path)
+    assert str(info.value).startswith(str(path)) and message in str(info.value), info.value
+
+
 def test_times_within_a_millisecond_are_one_image_time(tmp_path):
     """bop_toolkit accepts per-image times that differ by under 1 ms (its writers round them)."""
     path = tmp_path / "near.csv"

@@ -1,5 +1,6 @@
 """Checkpoints: atomic, safe to load (weights_only), RNG states and object sets round-trip exactly."""
 
+import os
 import random
 
 import numpy as np
@@ -79,11 +80,31 @@ def test_bad_checkpoints_raise_one_line_errors(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
     garbage = tmp_path / "garbage.pt"
-    garbage.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="cannot be read") as info:
+    garbage.write_bytes(np.random.default_rng(0).bytes(5000))
+    with pytest.raises(CheckpointError, match=rf"^{garbage} is not a checkpoint \(neither a torch zip archive"):
         load_checkpoint(garbage)
-    assert "\n" not in str(info.value)
     foreign = tmp_path / "foreign.pt"
     torch.save({"model": {}}, foreign)
     with pytest.raises(CheckpointError, match="not a yolopose checkpoint"):
         load_checkpoint(foreign)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(foreign.read_bytes()[:-200])
+    with pytest.raises(CheckpointError, match=rf"^{truncated} is a damaged torch zip archive") as info:
+        load_checkpoint(truncated)
+    assert "\n" not in str(info.value)
+
+
+class _RunsACommand:
+    def __reduce__(self):
+        return (os.system, ("echo this must never run",))
+
+
+@pytest.mark.parametrize("zip_format", [True, False], ids=["zip", "legacy"])
+def test_a_checkpoint_holding_code_is_refused_without_advice_to_load_it_unsafely(tmp_path, zip_format):
+    path = tmp_path / "evil.pt"
+    torch.save({"model": _RunsACommand()}, path, _use_new_zipfile_serialization=zip_format)
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    message = str(info.value)
+    assert message.startswith(f"{path} is not a yolopose checkpoint: it holds Python objects"), message
+    assert "system" in message and "weights_only" not in message and "\n" not in message

@@ -8,7 +8,9 @@ does not break when a class is renamed.
 from __future__ import annotations
 
 import json
+import pickle
 import random
+import re
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,8 @@ from yolopose.model.detector import YOLOPose, build_model
 
 CHECKPOINT_FORMAT = "yolopose-checkpoint"
 CHECKPOINT_VERSION = 1
+# torch.save's legacy (non-zip) format starts with this pickled magic number (torch.serialization.MAGIC_NUMBER).
+_LEGACY_MAGIC = pickle.dumps(0x1950A86A20F9469CFC6C, protocol=2)
 
 
 class CheckpointError(ValueError):
@@ -32,8 +36,16 @@ def atomic_save(state: dict, path: str | Path) -> None:
     """Write durably (fsync) to a temp file, then rename: a kill or power loss leaves the old checkpoint or the new."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open_atomic(path, fsync=True) as handle:
-        torch.save(state, handle)
+    try:
+        with open_atomic(path, fsync=True) as handle:
+            torch.save(state, handle)
+    except RuntimeError as err:
+        # torch's writer reports a failed write (a full disk) as a RuntimeError about stream positions; the OSError
+        # it caught says what happened.
+        cause = err.__context__
+        if isinstance(cause, OSError):
+            raise OSError(cause.errno, f"{cause.strerror} (the previous {path.name} is unchanged)", str(path)) from None
+        raise
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
@@ -41,15 +53,48 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    container = _torch_container(path)
+    if container is None:
+        raise CheckpointError(f"{path} is not a checkpoint (neither a torch zip archive nor a legacy torch file)")
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # torch raises many types for truncated or foreign files
-        raise CheckpointError(f"{path} cannot be read as a checkpoint: {str(err).splitlines()[0]}") from None
+    except pickle.UnpicklingError as err:
+        # torch's message advises retrying with weights_only=False, which would run whatever the file holds.
+        raise CheckpointError(
+            f"{path} is not a yolopose checkpoint: it holds Python objects that a safe (weights-only) load refuses"
+            f"{_refused_object(str(err))}; yolopose checkpoints hold tensors, numbers and strings only"
+        ) from None
+    except Exception as err:  # torch raises many types for truncated or damaged files
+        raise CheckpointError(f"{path} is a damaged {container} (truncated or corrupted): {_first_line(err)}") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a yolopose checkpoint")
     if state.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} has checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
     return state
+
+
+def _torch_container(path: Path) -> str | None:
+    """'torch zip archive' or 'legacy torch file' by the file's first bytes; None for any other file."""
+    try:
+        with open(path, "rb") as stream:
+            head = stream.read(len(_LEGACY_MAGIC))
+    except OSError as err:
+        raise CheckpointError(f"{path} cannot be read: {err.strerror}") from None
+    if head.startswith(b"PK\x03\x04"):
+        return "torch zip archive"
+    return "legacy torch file" if head == _LEGACY_MAGIC else None
+
+
+def _refused_object(message: str) -> str:
+    """' (GLOBAL x.y)' from torch's weights-only refusal, '' where it names none."""
+    found = re.search(r"GLOBAL ([\w.]+)", message)
+    return f" ({found.group(1)})" if found else ""
+
+
+def _first_line(err: Exception) -> str:
+    """The first line of torch's error, without its advice to load with weights_only=False."""
+    line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return "a safe load failed" if "weights_only" in line else line
 
 
 def meta_to_state(meta: ObjectSetMeta) -> dict:

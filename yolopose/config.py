@@ -114,6 +114,11 @@ class RunConfig(StrictConfig):
     )
     compile: bool = Field(False, description="torch.compile the model")
     deterministic: bool = Field(False, description="deterministic algorithms (bit-identical resume, slower on GPU)")
+    threads: int | None = Field(
+        None,
+        ge=1,
+        description="torch CPU threads, fixed (a bit-identical CPU resume needs it); None: follow the free cores",
+    )
     log_every: int = Field(10, gt=0, description="steps between train log records")
     progress: bool = Field(True, description="tqdm progress bar on rank 0")
 

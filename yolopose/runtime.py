@@ -175,13 +175,25 @@ class FreeCoreThreads:
 
 
 _free_core_threads: FreeCoreThreads | None = None
+_threads_fixed = False
+
+
+def fix_threads(threads: int | None) -> None:
+    """`run.threads`: torch's CPU threads set to `threads` and left there (follow_free_cores stops following the free
+    cores), so every step's floating-point reductions split the same way: a resumed CPU run then repeats the
+    losses bit for bit. None: threads follow the free cores."""
+    global _threads_fixed
+    if threads is not None:
+        torch.set_num_threads(threads)
+    _threads_fixed = threads is not None
 
 
 def follow_free_cores(device: torch.device) -> None:
     """Once per training step or inference batch on the CPU: torch's threads follow the free cores
-    (FreeCoreThreads); one controller per process, as torch's thread count is per process."""
+    (FreeCoreThreads), unless fix_threads fixed them; one controller per process, as torch's thread count is per
+    process."""
     global _free_core_threads
-    if device.type != "cpu":
+    if device.type != "cpu" or _threads_fixed:
         return
     if _free_core_threads is None:
         _free_core_threads = FreeCoreThreads()

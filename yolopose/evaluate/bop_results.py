@@ -118,7 +118,11 @@ def read_bop_results_rows(path: str | Path) -> list[BopResultRow]:
     times differ by 1 ms or more (BOP requires one time per image; bop_toolkit tolerates less than 1 ms).
     """
     path = Path(path)
-    lines = path.read_text().splitlines()
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as err:
+        byte = f"byte {err.object[err.start]:#04x} at offset {err.start}"
+        raise BopResultsError(f"{path}: not a BOP19 results CSV: not UTF-8 text ({byte})") from None
     if not lines or lines[0].strip() != BOP19_HEADER:
         raise BopResultsError(f"{path}: the first line must be the BOP19 header {BOP19_HEADER!r}")
     rows: list[BopResultRow] = []

@@ -58,6 +58,7 @@ from yolopose.runtime import (
     amp_dtype,
     barrier,
     cleanup_distributed,
+    fix_threads,
     follow_free_cores,
     init_distributed,
 )
@@ -554,6 +555,7 @@ class Trainer:
 def train(config: TrainConfig, resume: str | Path | None = None) -> TrainResult:
     """Train (or resume) a run in this process, joining the torchrun job if there is one."""
     env = init_distributed(config.run.device)
+    fix_threads(config.run.threads)
     # One job per run folder: rank 0 holds its lock for the job's ranks, which write into it together.
     lock = run_folder_lock(config.run.dir, "training") if env.is_main else contextlib.nullcontext()
     try:
