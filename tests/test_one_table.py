@@ -37,15 +37,16 @@ def test_evaluating_the_csv_equals_evaluating_the_checkpoint(trained, tmp_path, 
     assert by_csv["cardinality_error"] == by_checkpoint["cardinality_error"]
     printed = capsys.readouterr().out.splitlines()
     summaries = [line for line in printed if line.startswith("AUC ADD-S") and "ms/frame" in line]
-    assert len(summaries) == 2 and summaries[0] == summaries[1]  # the CSV carries the images' times too
+    assert len(summaries) == 2 and summaries[0].rsplit("  ", 1)[0] == summaries[1].rsplit("  ", 1)[0]
 
 
 def test_too_few_frames_to_time_say_so_instead_of_nan(trained, tmp_path, capsys):
     checkpoint, data = trained
     args = ["--max-frames", "2", "--device", "cpu", "--workers", "0"]
     assert main(["evaluate", str(checkpoint), str(data), "--out", str(tmp_path / "e"), *args]) == 0
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     assert "nan" not in out and "ms/frame not measured (the first 2 batches are timing warm-up)" in out
+    assert "evaluate: batches 2/2 done in" in err  # progress of the pass, on stderr
 
 
 def test_train_help_lists_every_builtin_config():

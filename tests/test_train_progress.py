@@ -9,7 +9,9 @@ import io
 import pytest
 
 from tests.test_train import SMALL, TINY, make_dataset
+from yolopose import progress as progress_module
 from yolopose.cli import main
+from yolopose.progress import progress_over
 from yolopose.train.logger import TrainingProgress
 
 
@@ -65,3 +67,15 @@ def test_progress_off_prints_nothing():
     progress.end_epoch(1, 0.5)
     progress.message("eval")
     assert stream.getvalue() == ""
+
+
+def test_a_long_loop_in_a_log_file_prints_lines_and_its_end(monkeypatch):
+    monkeypatch.setattr(progress_module, "LINE_INTERVAL_S", 0.0)  # a line at every item
+    stream = io.StringIO()
+    assert list(progress_over(range(3), 3, "evaluate: batches", stream=stream, interactive=False)) == [0, 1, 2]
+    lines = stream.getvalue().splitlines()
+    assert [line.split(" (")[0] for line in lines[:3]] == [f"evaluate: batches {i}/3" for i in (1, 2, 3)]
+    assert lines[3].startswith("evaluate: batches 3/3 done in") and "\r" not in stream.getvalue()
+    bar = io.StringIO()
+    assert list(progress_over(iter("ab"), 2, "predict: images", stream=bar, interactive=True)) == ["a", "b"]
+    assert "predict: images" in bar.getvalue() and "2/2" in bar.getvalue()

@@ -34,6 +34,7 @@ from yolopose.data.dataset import PoseDataset, image_tensor
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.evaluator import evaluation_data_config
 from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, infer, per_image
+from yolopose.progress import progress_over
 from yolopose.runtime import select_device
 
 GT_COLOUR = (40, 200, 40)  # RGB
@@ -210,14 +211,14 @@ def predict_path(
         data = evaluation_data_config(config.data, input_path, max_frames, verify_checksums=verify_checksums)
         dataset = PoseDataset(data.sources[0], data, config.model.keypoints)
         check_object_set(dataset.objects, meta, str(input_path))
-        inputs = shard_inputs(dataset)
+        inputs, total = shard_inputs(dataset), len(dataset.frames)
     else:
         files = image_files(input_path)
         if camera is None:
             raise ValueError("image files carry no intrinsics: pass --camera FX FY CX CY")
         # The first image is read and its camera checked (Camera.validated) before out_dir exists.
         inputs = file_inputs(files, camera)
-        inputs = itertools.chain([next(inputs)], inputs)
+        inputs, total = itertools.chain([next(inputs)], inputs), len(files)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # Two passes over the inputs, one for the model and one for the files: tee holds the item between them.
@@ -225,7 +226,7 @@ def predict_path(
     batches = (model_batch(item, tuple(config.data.input_size)) for item in to_model)
     detections = per_image(infer(model, batches, torch_device, score_threshold=score_threshold))
     count = 0
-    for item, (_, det) in zip(to_files, detections, strict=True):
+    for item, (_, det) in progress_over(zip(to_files, detections, strict=True), total, "predict: images"):
         record = detections_json(det, meta, item.name, item.K)
         write_bytes_atomic(out_dir / f"{item.name}.json", (json.dumps(record, indent=1) + "\n").encode())
         overlay = draw_overlay(item.image, item.K, meta, det, item.labels, config.model.keypoints)

@@ -39,6 +39,7 @@ from yolopose.evaluate.bop_scores import BopScoring
 from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, InferenceBatch, infer, per_image
 from yolopose.evaluate.pose_eval import PoseEvalResult, evaluate_poses
 from yolopose.model.detector import YOLOPose
+from yolopose.progress import progress_over
 from yolopose.runtime import amp_dtype, select_device
 
 # bop_toolkit reads METHOD_DATASET-SPLIT.csv (no "_" in METHOD); shards of other origin are named as a test split.
@@ -192,7 +193,8 @@ def evaluate_checkpoint(
         scene_ids=scene_ids,
         verify_checksums=verify_checksums,
     )
-    return evaluate_inference(setup.inference(), setup, out_dir, score_threshold=score_threshold, bop=bop)
+    batches = progress_over(setup.inference(), len(setup.loader), "evaluate: batches")
+    return evaluate_inference(batches, setup, out_dir, score_threshold=score_threshold, bop=bop)
 
 
 def evaluate_inference(

@@ -21,6 +21,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
+from yolopose.progress import LINE_INTERVAL_S
 
 METRICS_NAME = "metrics.jsonl"
 
@@ -66,16 +67,12 @@ class RunLogger:
             self._writer = None
 
 
-# Non-interactive output: besides the line at each epoch's end, one line at a train log record once this long has
-# passed since the last line (long epochs of the paper's setting would otherwise be silent for hours).
-PROGRESS_LINE_INTERVAL_S = 60.0
-
-
 class TrainingProgress:
     """Progress of a training run on `stream` (default stderr): epochs are numbered from 1 of `epochs`.
 
     Interactive (a terminal): a tqdm bar per epoch with the loss and images/s. Otherwise lines: one per epoch end and
-    one at a log record when PROGRESS_LINE_INTERVAL_S passed since the last line. Disabled (other ranks,
+    one at a log record when yolopose.progress.LINE_INTERVAL_S passed since the last line (long epochs of the paper's
+    setting would otherwise be silent for hours). Disabled (other ranks,
     `run.progress: false`): nothing, messages included.
     """
 
@@ -114,7 +111,7 @@ class TrainingProgress:
             if means:
                 self._bar.set_postfix(loss=f"{means['loss']:.4f}", img_s=f"{means['images_per_s']:.1f}")
             self._bar.update(1)
-        elif means and time.monotonic() - self._last_line >= PROGRESS_LINE_INTERVAL_S:
+        elif means and time.monotonic() - self._last_line >= LINE_INTERVAL_S:
             self._line(
                 f"epoch {self._epoch + 1}/{self.epochs}, batch {batch}/{self._batches}, step {step}: "
                 f"loss {means['loss']:.4f}, {means['images_per_s']:.1f} img/s"
