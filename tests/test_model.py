@@ -162,21 +162,39 @@ def test_plain_detr_has_class_and_box_heads_only(meta):
 
 
 def test_resnet50_parameter_counts(meta):
-    """Counts without a forward pass; the variants differ only in RotEst's first layer (1024 outputs)."""
+    """Counts without a forward pass. The variants' pose FFNs: RotEst and a translation network of its shape, both
+    on the variant's inputs (keypoints + embedding / canonical points / class probabilities)."""
     counts = {}
     for variant in ["base", "A", "B", "C"]:
         model = build_model(ModelConfig(variant=variant), meta)
         counts[variant] = sum(p.numel() for p in model.parameters())
     plain = build_model(ModelConfig(with_pose_heads=False), meta)
     counts["detr"] = sum(p.numel() for p in plain.parameters())
-    assert counts["A"] - counts["base"] == 256 * 1024
-    assert counts["B"] - counts["A"] == 32 * 3 * 1024
-    assert counts["C"] - counts["base"] == (meta.num_objects + 1) * 1024
+
+    def ffn(inputs: int, outputs: int) -> int:  # six linear layers, hidden 1024
+        return (inputs * 1024 + 1024) + 4 * (1024 * 1024 + 1024) + 1024 * outputs + outputs
+
     keypoint_head = (256 * 256 + 256) * 2 + 256 * 64 + 64
     translation_head = (256 * 256 + 256) * 2 + 256 * 3 + 3
-    rotest = (64 * 1024 + 1024) + 4 * (1024 * 1024 + 1024) + 1024 * 6 + 6
-    assert counts["base"] - counts["detr"] == keypoint_head + translation_head + rotest
+    assert counts["base"] - counts["detr"] == keypoint_head + translation_head + ffn(64, 6)
+    extra = {"A": 256, "B": 256 + 32 * 3, "C": meta.num_objects + 1}
+    for variant, inputs in extra.items():
+        pose = ffn(64 + inputs, 6) + ffn(64 + inputs, 3)
+        assert counts[variant] - counts["detr"] == keypoint_head + pose, variant
     assert not any(isinstance(m, nn.BatchNorm2d) for m in plain.modules())  # frozen batch norm everywhere
+
+
+def test_variants_have_the_papers_parameter_counts():
+    """Table 4 of the paper (x 10^6) for YCB-V's 21 objects: the variants within 5 %, the differences between the
+    models within 0.1 M (the table's rounding); docs/model.md ("Variants") has the arithmetic and the base's gap."""
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    ycbv = ObjectSet(tuple(make_object_model(i, f"o{i}", box, symmetric=False) for i in range(1, 22))).meta()
+    paper = {"base": 48.6, "A": 53.2, "B": 53.4, "C": 52.8}
+    counts = {v: sum(p.numel() for p in build_model(ModelConfig(variant=v), ycbv).parameters()) / 1e6 for v in paper}
+    for variant in ("A", "B", "C"):
+        assert abs(counts[variant] / paper[variant] - 1) < 0.05, (variant, counts[variant])
+        assert abs((counts[variant] - counts["base"]) - (paper[variant] - paper["base"])) < 0.1, variant
+    assert abs((counts["B"] - counts["A"]) - 0.2) < 0.1 and abs((counts["A"] - counts["C"]) - 0.4) < 0.1
 
 
 def test_plain_detr_r50_has_detrs_parameter_count():

@@ -23,7 +23,7 @@ from yolopose.detections import ImageDetections
 from yolopose.model.backbone import BackboneFeatures, build_backbone, check_backbone_name
 from yolopose.model.geometry import translation_from_centroid
 from yolopose.model.heads import MLP, sigmoid_with_margin
-from yolopose.model.rotest import RotEst
+from yolopose.model.rotest import RotEst, pose_ffn
 from yolopose.model.transformer import Transformer
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -150,14 +150,18 @@ class YOLOPose(nn.Module):
     def _add_pose_heads(self, config: ModelConfig, meta: ObjectSetMeta) -> None:
         d, k = config.hidden_dim, config.num_keypoints
         self.keypoint_embed = MLP(d, d, 2 * k, config.head_layers)
-        # One head for PoseCNN's decoupled translation: projected centroid (2) and depth t_z (1).
-        self.translation_embed = MLP(d, d, 3, config.head_layers)
-        self.rotest = RotEst(
-            rotest_input_dim(config, meta.num_objects),
-            config.rotest_hidden_dim,
-            config.rotest_layers,
-            config.rotest_dropout,
-        )
+        pose_input = rotest_input_dim(config, meta.num_objects)
+        # PoseCNN's decoupled translation: projected centroid (2) and depth t_z (1). The base model's is a prediction
+        # head on the embedding; the variants' "pose estimation FFNs" (the paper's Fig. 5: rotation and translation)
+        # are two networks of RotEst's shape on the variant's inputs, the reading that gives Table 4's parameter
+        # counts (docs/model.md, "Variants").
+        if config.variant == "base":
+            self.translation_embed = MLP(d, d, 3, config.head_layers)
+        else:
+            self.translation_embed = pose_ffn(
+                pose_input, config.rotest_hidden_dim, config.rotest_layers, config.rotest_dropout, 3
+            )
+        self.rotest = RotEst(pose_input, config.rotest_hidden_dim, config.rotest_layers, config.rotest_dropout)
         if config.variant == "B":
             # Derived from meta, so not saved: checkpoints stay DETR-shaped and meta travels with them anyway.
             table = torch.as_tensor(meta.keypoints(config.keypoints), dtype=torch.float32).flatten(1)
@@ -247,14 +251,15 @@ class YOLOPose(nn.Module):
         else:
             keypoints = sigmoid_with_margin(raw_keypoints, margin)
             rotest_keypoints = keypoints.flatten(-2)
-        translation = self.translation_embed(hs)
+        pose_input = self._rotest_input(rotest_keypoints, hs, logits)
+        translation = self.translation_embed(hs if self.config.variant == "base" else pose_input)
         if reference is not None:
             centroid = reference + translation[..., :2]
         else:
             centroid = sigmoid_with_margin(translation[..., :2], margin)
         # softplus: positive depths in metres, linear (not exploding like exp) for large raw outputs.
         depth = F.softplus(translation[..., 2:])
-        rot6d, rotation = self.rotest(self._rotest_input(rotest_keypoints, hs, logits))
+        rot6d, rotation = self.rotest(pose_input)
         image_size = torch.tensor(tuple(image_hw), device=hs.device)
         # float32 even under autocast: K^-1 and its product in bfloat16 would cost ~0.4% of the depth (4 mm at 1 m).
         with torch.autocast(hs.device.type, enabled=False):
