@@ -292,6 +292,8 @@ def test_verify_names_the_missing_shards_of_a_job_array_and_the_command_that_com
     rerun = _rerun_command(partial.stderr)
     assert rerun == ["generate", str(root)]  # the manifest holds the config: no flags to repeat
 
+    info = datagen("info", root)
+    assert info.returncode == 0 and "shards      1 of 2 planned (" in info.stdout, info.stdout + info.stderr
     allowed = datagen("verify", root, "--no-progress", "--allow-partial")
     assert allowed.returncode == 0, allowed.stdout + allowed.stderr
     assert f"{root}: ok as a partial set (1 of 2 planned shards; missing 1)" in allowed.stdout

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.format.shards import DatasetReader, FrameLabels
+from datagen.format.shards import DatasetReader, FrameLabels, planned_shards
 
 VISIBILITY_BINS = 10
 _BAR_WIDTH = 40
@@ -31,6 +31,7 @@ def dataset_summary(root: Path, *, verify_checksums: bool = True) -> dict:
         return {
             "root": str(root),
             "shards": len(reader.shards),
+            "planned_shards": planned_shards(root),  # None: the manifest records no plan
             "bytes": total_bytes,
             "bytes_per_frame": total_bytes / frames if frames else 0.0,
             "frames": frames,
@@ -51,9 +52,11 @@ def dataset_summary(root: Path, *, verify_checksums: bool = True) -> dict:
 def format_summary(summary: dict) -> str:
     """The summary as aligned text lines, with bar charts for objects and visibility."""
     sizes = ", ".join(f"{s['width']} x {s['height']} px ({s['frames']} frames)" for s in summary["image_sizes"])
+    planned = summary["planned_shards"]
+    of_planned = "" if planned is None else f" of {planned} planned"
     lines = [
         f"dataset     {summary['root']}",
-        f"shards      {summary['shards']} ({summary['bytes'] / 1e6:.1f} MB, "
+        f"shards      {summary['shards']}{of_planned} ({summary['bytes'] / 1e6:.1f} MB, "
         f"{summary['bytes_per_frame'] / 1e3:.1f} KB per frame)",
         f"frames      {summary['frames']} in {summary['sequences']} sequences",
         f"instances   {summary['instances']} ({summary['instances_per_frame']:.2f} per frame)",
