@@ -232,6 +232,39 @@ def test_vsd_equals_bop_toolkits_formula_on_a_real_depth_frame(ycbv_dir: Path, m
         np.testing.assert_array_equal(vsd_errors(gts[k], gts[k], depth, K, diameter), 0.0)
 
 
+class _CountingMeshes:
+    """The real meshes, counting the poses rendered."""
+
+    def __init__(self, meshes) -> None:  # noqa: ANN001
+        self.meshes, self.poses = meshes, 0
+
+    def vertices(self, obj_id: int) -> np.ndarray:
+        return self.meshes.vertices(obj_id)
+
+    def render_depths(self, K, width, height, obj_ids, R, t) -> np.ndarray:  # noqa: ANN001, N803
+        self.poses += len(obj_ids)
+        return self.meshes.render_depths(K, width, height, obj_ids, R, t)
+
+
+def test_vsd_renders_only_poses_whose_bounding_spheres_images_overlap(meshes) -> None:  # noqa: ANN001
+    R = Rotation.from_euler("xyz", [2.0, 0.3, 0.1]).as_matrix()  # noqa: N806
+    truth = np.array([[-0.12, 0.0, 0.8], [0.15, 0.05, 0.9]])
+    test = meshes.render_depths(K_YCBV, 640, 480, np.array([2, 5]), np.stack([R, R]), truth)
+    depth = np.where(test > 0, test, np.inf).min(axis=0)
+    image = BopImage(0, 1, K_YCBV, 640, 480, np.array([2, 5]), np.stack([R, R]), truth, np.ones(2),
+                     np.where(np.isfinite(depth), depth, 0).astype(np.float32))  # fmt: skip
+    # Object 2 estimated at its pose, object 5 half a metre aside: its pair is VSD 1 without a render.
+    dets = ImageDetections(0, 1, np.array([2, 5], np.int32), np.ones(2, np.float32), np.zeros((2, 4)),
+                           np.stack([R, R]).astype(np.float32), (truth + [[0, 0, 0], [0.5, 0, 0]]).astype(np.float32),
+                           np.zeros((2, 0, 2)))  # fmt: skip
+    counting = _CountingMeshes(meshes)
+    meta = meshes.meta()
+    scores = evaluate_bop([image], [dets], meta, meshes=counting)
+    assert counting.poses == 2  # object 2's estimate and instance; nothing of object 5
+    c2, c5 = meta.class_index([2, 5])
+    assert scores.per_object["vsd"][c2] == 1.0 and scores.per_object["vsd"][c5] == 0.0
+
+
 # -- matching and recall ---------------------------------------------------------------------------------------------
 
 
