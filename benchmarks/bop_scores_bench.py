@@ -26,7 +26,8 @@ from scipy.spatial.transform import Rotation
 from datagen.format.symmetry import object_symmetry_transforms
 from datagen.pose_render import ObjectMeshes
 from yolopose.detections import ImageDetections
-from yolopose.evaluate.bop_scores import BopImage, evaluate_bop, mspd_error, mssd_error, vsd_errors
+from yolopose.evaluate.bop_errors import mspd_error, mssd_error, vsd_errors
+from yolopose.evaluate.bop_scores import BopImage, evaluate_bop
 
 SHARED_YCBV = Path(__file__).resolve().parents[1].parent / "shared" / "ycbv"
 MODELS_DIR = SHARED_YCBV / "models_bop_textured"

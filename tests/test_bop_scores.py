@@ -1,5 +1,6 @@
-"""BOP's errors and AR (yolopose.evaluate.bop_scores): hand-computable cases, the published formulas on real YCB-V
-frames (the real meshes and renderer, the real depth of a YCB-Video frame) and `yolopose evaluate` on rendered data."""
+"""BOP's errors and AR (yolopose.evaluate.bop_errors, bop_scores): hand-computable cases, the published formulas on
+real YCB-V frames (the real meshes and renderer, the real depth of a YCB-Video frame) and `yolopose evaluate` on a
+BOP test split with depth."""
 
 import json
 import math
@@ -19,20 +20,16 @@ from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.pose_render import ObjectMeshes
 from yolopose.cli import main
 from yolopose.detections import ImageDetections
+from yolopose.evaluate.bop_errors import VSD_TAUS, mspd_error, mssd_error, sphere_projections_overlap, vsd_errors
 from yolopose.evaluate.bop_results import BOP19_HEADER
 from yolopose.evaluate.bop_scores import (
     MSPD_THRESHOLDS_PX,
     MSSD_THRESHOLDS,
-    VSD_TAUS,
     BopImage,
     BopScoreError,
     evaluate_bop,
     greedy_matches,
-    mspd_error,
-    mssd_error,
     read_bop_targets,
-    sphere_projections_overlap,
-    vsd_errors,
 )
 
 FRAME_OBJ_IDS = (1, 6, 14, 19, 20)  # test_sample 48/1

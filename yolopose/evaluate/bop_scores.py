@@ -1,8 +1,8 @@
-"""BOP's own scores (BOP Challenge 2019-2023): VSD, MSSD and MSPD per estimate, their average recalls and AR.
+"""BOP's own scores (BOP Challenge 2019-2023): the average recalls of VSD, MSSD and MSPD (yolopose.evaluate.bop_errors)
+and AR, per object and pooled.
 
-Reimplemented from the definitions of bop_toolkit (`pose_error.py`, `visibility.py`, `misc.py`,
-`eval_calc_errors.py`, `eval_calc_scores.py`, `pose_matching.py`, `score.py`); docs/evaluation.md puts them beside
-the paper's AUCs. Metres inside (MSSD, VSD's delta and depths), pixels for MSPD.
+Reimplemented from the definitions of bop_toolkit (`eval_calc_errors.py`, `eval_calc_scores.py`,
+`pose_matching.py`, `score.py`); docs/evaluation.md puts them beside the paper's AUCs.
 
 - Targets: per image and object, `inst_count` instances: the BOP targets file's, or the instances with
   visib_fract >= 0.1; the valid ground truth is that many of the object's instances, the most visible first.
@@ -21,7 +21,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -31,23 +30,31 @@ from typing import Protocol
 import numpy as np
 
 from datagen.format.atomic import write_bytes_atomic
-from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import DatasetReader
 from datagen.format.symmetry import MAX_SYM_DISC_STEP, object_symmetry_transforms
 from yolopose.detections import ImageDetections
+from yolopose.evaluate.bop_errors import (
+    VSD_DELTA_M,
+    VSD_TAUS,
+    mspd_error,
+    mssd_error,
+    sphere_projections_overlap,
+    vsd_errors,
+)
 
-# BOP 2019-2023 settings (eval_bop19_pose.py): YCB-V's VSD delta, taus and correctness thresholds.
-VSD_DELTA_M = 0.015
-VSD_TAUS = np.round(np.arange(1, 11) * 0.05, 2)  # of the object diameter
+# BOP 2019-2023 correctness thresholds (eval_bop19_pose.py); VSD's delta and taus are in bop_errors.
 VSD_THRESHOLDS = np.round(np.arange(1, 11) * 0.05, 2)  # of the VSD error itself
 MSSD_THRESHOLDS = np.round(np.arange(1, 11) * 0.05, 2)  # of the object diameter
 MSPD_THRESHOLDS_PX = np.arange(1, 11) * 5.0  # pixels at an image width of MSPD_REFERENCE_WIDTH
 MSPD_REFERENCE_WIDTH = 640.0
 MIN_VISIB_FRACT = 0.1  # targets without a targets file: instances at least this visible
 ERRORS = ("vsd", "mssd", "mspd")
-# Points of MSSD / MSPD per estimate and symmetry chunk: bounds the memory of the (symmetries, points, 3) arrays.
-_CHUNK_POINTS = 1 << 21
+FIGURES = ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")  # the metrics.json keys and table columns, in that order
+
+
+def _fmt(value: float, digits: int = 3, missing: str = "-") -> str:
+    return missing if np.isnan(value) else f"{value:.{digits}f}"
 
 
 class BopScoreError(ValueError):
@@ -88,131 +95,6 @@ class BopImage:
     t: np.ndarray  # (n, 3) metres
     visib_fract: np.ndarray  # (n,)
     depth: np.ndarray | None = field(default=None, repr=False)  # (height, width) metres, 0 = no measurement
-
-
-# -- the three errors -------------------------------------------------------------------------------------------------
-
-
-def symmetric_gt_poses(
-    R_gt: np.ndarray,
-    t_gt: np.ndarray,
-    sym_R: np.ndarray,
-    sym_t: np.ndarray,  # noqa: N803
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ground-truth pose composed with each symmetry transform (S, 3, 3), (S, 3): indistinguishable poses."""
-    R_gt, t_gt = np.asarray(R_gt, np.float64), np.asarray(t_gt, np.float64)  # noqa: N806
-    return R_gt @ sym_R, sym_t @ R_gt.T + t_gt
-
-
-def _min_max_distance(squared: Callable[[slice], np.ndarray], n_sym: int, n_points: int) -> float:
-    """min over symmetries of max over points of the distance whose squares squared(symmetry slice) gives (s, P),
-    in chunks of the symmetries (squares compared: one square root per pose pair)."""
-    step = max(1, _CHUNK_POINTS // max(n_points, 1))
-    least = min(squared(slice(s, s + step)).max(axis=1).min() for s in range(0, n_sym, step))
-    return math.sqrt(max(float(least), 0.0))  # the expanded square of MSSD may round below 0
-
-
-def mssd_error(
-    R_est: np.ndarray,  # noqa: N803
-    t_est: np.ndarray,
-    R_gt: np.ndarray,  # noqa: N803
-    t_gt: np.ndarray,
-    points: np.ndarray,
-    sym_R: np.ndarray,  # noqa: N803
-    sym_t: np.ndarray,
-) -> float:
-    """MSSD (metres): min over the symmetries of the max over points of |R_e x + t_e - (R_g S x + R_g t_s + t_g)|.
-
-    Per symmetry the squared distance is a quadratic form of x, |A x + b|^2 with A = R_e - R_g S, so all symmetries'
-    distances of all points are one matrix product of the points' 10 monomials with the forms' coefficients.
-    """
-    R_sym, t_sym = symmetric_gt_poses(R_gt, t_gt, sym_R, sym_t)  # noqa: N806
-    A = np.asarray(R_est, np.float64) - R_sym  # noqa: N806
-    b = np.asarray(t_est, np.float64) - t_sym
-    M = np.einsum("ski,skj->sij", A, A)  # noqa: N806
-    coefficients = np.concatenate(
-        [M[:, [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]], np.einsum("ski,sk->si", A, b), (b * b).sum(1, keepdims=True)],
-        axis=1,
-    )
-    x = np.asarray(points, np.float64)
-    monomials = np.concatenate(
-        [x * x, 2 * x[:, [0, 0, 1]] * x[:, [1, 2, 2]], 2 * x, np.ones((len(x), 1))], axis=1
-    )  # (P, 10), in the order of the coefficients
-
-    def squared(s: slice) -> np.ndarray:
-        return coefficients[s] @ monomials.T
-
-    return _min_max_distance(squared, len(R_sym), len(x))
-
-
-def mspd_error(
-    R_est: np.ndarray,  # noqa: N803
-    t_est: np.ndarray,
-    R_gt: np.ndarray,  # noqa: N803
-    t_gt: np.ndarray,
-    K: np.ndarray,  # noqa: N803
-    points: np.ndarray,
-    sym_R: np.ndarray,  # noqa: N803
-    sym_t: np.ndarray,
-) -> float:
-    """MSPD (pixels): as MSSD, with the distances between the points' projections by K (datagen.format.geometry's
-    pinhole model, as one matrix product of the homogeneous points with every symmetric pose's K [R | t])."""
-    est = project_points(points, R_est, t_est, K)
-    R_sym, t_sym = symmetric_gt_poses(R_gt, t_gt, sym_R, sym_t)  # noqa: N806
-    K = np.asarray(K, np.float64)  # noqa: N806
-    cameras = K @ np.concatenate([R_sym, t_sym[:, :, None]], axis=2)  # (S, 3, 4)
-    homogeneous = np.concatenate([np.asarray(points, np.float64), np.ones((len(points), 1))], axis=1)
-
-    def squared(s: slice) -> np.ndarray:
-        uvw = (cameras[s].reshape(-1, 4) @ homogeneous.T).reshape(-1, 3, len(homogeneous))  # (s, 3, P)
-        return (uvw[:, 0] / uvw[:, 2] - est[:, 0]) ** 2 + (uvw[:, 1] / uvw[:, 2] - est[:, 1]) ** 2
-
-    return _min_max_distance(squared, len(R_sym), len(points))
-
-
-def sphere_projections_overlap(radius: float, t_a: np.ndarray, t_b: np.ndarray) -> bool:
-    """Whether the images of two spheres of `radius` centred at t_a and t_b (camera frame) overlap, approximately
-    (bop_toolkit's test before rendering for VSD: centres' projections closer than the sum of the apparent radii)."""
-    if t_a[2] == 0 or t_b[2] == 0:
-        return False
-    gap = np.linalg.norm(t_a[:2] / t_a[2] - t_b[:2] / t_b[2])
-    return bool(gap < radius * (1.0 / t_a[2] + 1.0 / t_b[2]))
-
-
-def vsd_errors(
-    depth_est: np.ndarray,
-    depth_gt: np.ndarray,
-    depth_test: np.ndarray,
-    K: np.ndarray,  # noqa: N803
-    diameter: float,
-    delta: float = VSD_DELTA_M,
-    taus: np.ndarray = VSD_TAUS,
-) -> np.ndarray:
-    """VSD for each tau (len(taus),), with BOP's 'step' cost and 'bop19' visibility (missing depth counts visible).
-
-    Depths in metres (0: none) are turned into distances from the camera centre; the ground-truth model is visible
-    where it is at most `delta` behind the test surface, the estimated one likewise or where it covers the visible
-    ground truth. VSD = (pixels of the union not in the intersection + intersection pixels whose distances differ by
-    at least tau * diameter) / union pixels; 1 for an empty union.
-    """
-    rows, cols = np.nonzero((depth_est > 0) | (depth_gt > 0))  # both masks lie inside the rendered models
-    if rows.size == 0:
-        return np.ones(len(taus))
-    K = np.asarray(K, np.float64)  # noqa: N806
-    scale = np.sqrt(((cols - K[0, 2]) / K[0, 0]) ** 2 + ((rows - K[1, 2]) / K[1, 1]) ** 2 + 1.0)
-    est = depth_est[rows, cols].astype(np.float64) * scale
-    gt = depth_gt[rows, cols].astype(np.float64) * scale
-    test = depth_test[rows, cols].astype(np.float64) * scale
-    visib_gt = (gt > 0) & ((gt - test <= delta) | (test == 0))
-    visib_est = ((est > 0) & ((est - test <= delta) | (test == 0))) | (visib_gt & (est > 0))
-    inter = visib_gt & visib_est
-    union = int(np.count_nonzero(visib_gt | visib_est))
-    if union == 0:
-        return np.ones(len(taus))
-    dists = np.abs(gt[inter] - est[inter]) / diameter
-    outside = union - int(np.count_nonzero(inter))
-    costs = np.count_nonzero(dists[None, :] >= np.asarray(taus, np.float64)[:, None], axis=1)
-    return (costs + outside) / union
 
 
 # -- matching and recall ---------------------------------------------------------------------------------------------
@@ -294,8 +176,12 @@ class BopScores:
         """AR = mean of AR_VSD, AR_MSSD, AR_MSPD (NaN without VSD)."""
         return float(np.mean([self.ar[x] for x in ERRORS]))
 
-    def per_object_ar(self) -> np.ndarray:
-        return np.mean([self.per_object[x] for x in ERRORS], axis=0)
+    def figures(self, c: int | None = None) -> list[float]:
+        """[AR, AR_VSD, AR_MSSD, AR_MSPD] (FIGURES) of object c, or pooled (BOP's) for None."""
+        if c is None:
+            return [self.ar_total] + [self.ar[x] for x in ERRORS]
+        values = [float(self.per_object[x][c]) for x in ERRORS]
+        return [float(np.mean(values))] + values
 
     def metrics(self) -> dict:
         """The metrics.json entries: AR, AR_VSD, AR_MSSD, AR_MSPD (None where not computed) and `bop` (details)."""
@@ -304,8 +190,7 @@ class BopScores:
             return None if np.isnan(v) else float(v)
 
         return {
-            "AR": num(self.ar_total),
-            **{f"AR_{x.upper()}": num(self.ar[x]) for x in ERRORS},
+            **{key: num(v) for key, v in zip(FIGURES, self.figures(), strict=True)},
             "bop": {
                 "units": "recall as a fraction 0..1 (bop_toolkit's)",
                 "thresholds": {
@@ -327,8 +212,7 @@ class BopScores:
                         "obj_id": int(self.obj_ids[c]),
                         "name": self.names[c],
                         "targets": int(self.n_targets[c]),
-                        "AR": num(self.per_object_ar()[c]),
-                        **{f"AR_{x.upper()}": num(self.per_object[x][c]) for x in ERRORS},
+                        **{key: num(v) for key, v in zip(FIGURES, self.figures(c), strict=True)},
                     }
                     for c in range(len(self.obj_ids))
                 ],
@@ -338,16 +222,11 @@ class BopScores:
     def to_markdown(self) -> str:
         """The BOP table: one row per object with targets, then ALL (pooled, BOP's figures); three decimals."""
 
-        def fmt(v: float) -> str:
-            return "-" if np.isnan(v) else f"{v:.3f}"
-
-        lines = ["| Object | AR | AR_VSD | AR_MSSD | AR_MSPD | targets |", "|---|---:|---:|---:|---:|---:|"]
-        per_object_ar = self.per_object_ar()
+        lines = ["| Object | " + " | ".join(FIGURES) + " | targets |", "|---|" + "---:|" * (len(FIGURES) + 1)]
         for c in np.flatnonzero(self.n_targets > 0):
-            row = [per_object_ar[c]] + [self.per_object[x][c] for x in ERRORS]
-            lines.append(f"| {self.names[c]} | " + " | ".join(map(fmt, row)) + f" | {int(self.n_targets[c])} |")
-        pooled = [self.ar_total] + [self.ar[x] for x in ERRORS]
-        lines.append("| ALL (pooled) | " + " | ".join(map(fmt, pooled)) + f" | {int(self.n_targets.sum())} |")
+            row = " | ".join(map(_fmt, self.figures(c)))
+            lines.append(f"| {self.names[c]} | {row} | {int(self.n_targets[c])} |")
+        lines.append(f"| ALL (pooled) | {' | '.join(map(_fmt, self.figures()))} | {int(self.n_targets.sum())} |")
         lines += [
             "",
             f"BOP 2019-2023 average recall over {self.n_images} images, {int(self.n_targets.sum())} target instances "
@@ -361,27 +240,16 @@ class BopScores:
     def to_csv(self) -> str:
         out = io.StringIO()
         writer = csv.writer(out, lineterminator="\n")
-        writer.writerow(["obj_id", "name", "targets", "AR", *(f"AR_{x.upper()}" for x in ERRORS)])
-        per_object_ar = self.per_object_ar()
-
-        def fmt(v: float) -> str:
-            return "" if np.isnan(v) else f"{v:.4f}"
-
+        writer.writerow(["obj_id", "name", "targets", *FIGURES])
         for c in range(len(self.obj_ids)):
-            values = [per_object_ar[c]] + [self.per_object[x][c] for x in ERRORS]
-            writer.writerow([int(self.obj_ids[c]), self.names[c], int(self.n_targets[c]), *map(fmt, values)])
-        pooled = [self.ar_total] + [self.ar[x] for x in ERRORS]
-        writer.writerow(["", "ALL", int(self.n_targets.sum()), *map(fmt, pooled)])
+            values = [_fmt(v, 4, "") for v in self.figures(c)]
+            writer.writerow([int(self.obj_ids[c]), self.names[c], int(self.n_targets[c]), *values])
+        writer.writerow(["", "ALL", int(self.n_targets.sum()), *(_fmt(v, 4, "") for v in self.figures())])
         return out.getvalue()
 
     def summary_line(self) -> str:
-        def fmt(v: float) -> str:
-            return "-" if np.isnan(v) else f"{v:.3f}"
-
-        line = (
-            f"BOP: AR {fmt(self.ar_total)}  AR_VSD {fmt(self.ar['vsd'])}  AR_MSSD {fmt(self.ar['mssd'])}  "
-            f"AR_MSPD {fmt(self.ar['mspd'])}  ({int(self.n_targets.sum())} targets)"
-        )
+        figures = "  ".join(f"{key} {_fmt(v)}" for key, v in zip(FIGURES, self.figures(), strict=True))
+        line = f"BOP: {figures}  ({int(self.n_targets.sum())} targets)"
         return line + (f"; {self.vsd_note}" if self.vsd_note else "")
 
     def write(self, out_dir: str | Path) -> list[Path]:
