@@ -407,6 +407,19 @@ def test_evaluate_without_meshes_gives_mssd_and_mspd_and_says_vsd_needs_them(
     assert metrics["AR"] is None and metrics["AR_VSD"] is None
     assert metrics["AR_MSSD"] == 1.0 and metrics["AR_MSPD"] == 1.0
     assert "VSD needs the object meshes: --models DIR" in capsys.readouterr().out
+    # A BOP targets file: only the images and objects it names are scored.
+    reader = DatasetReader(rendered)
+    scene_id, im_id, _, labels = reader.labels(0)
+    targets = [{"scene_id": scene_id, "im_id": im_id, "obj_id": int(i), "inst_count": 1} for i in labels.obj_id[:2]]
+    (tmp_path / "targets.json").write_text(json.dumps(targets))
+    flags = ["--bop-targets", str(tmp_path / "targets.json")]
+    assert main(["evaluate", str(csv), str(rendered), "--out", str(out), *flags]) == 0
+    bop = json.loads((out / "metrics.json").read_text())["bop"]
+    assert (bop["n_images"], bop["n_targets"]) == (1, 2)
+    (tmp_path / "targets.json").write_text(json.dumps([{**targets[0], "obj_id": 99}]))
+    assert main(["evaluate", str(csv), str(rendered), "--out", str(tmp_path / "other"), *flags]) == 2
+    assert "targets.json: target 0 is of object 99, which" in capsys.readouterr().err
+    assert not (tmp_path / "other").exists()
 
 
 def test_evaluate_refuses_meshes_of_other_objects(

@@ -123,7 +123,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         "verify_checksums": args.verify_checksums,
     }
     bop_lines: list[str] = []
-    targets = None if args.bop_targets is None else read_bop_targets(args.bop_targets)
+    targets = None
+    if args.bop_targets is not None:  # checked against the data before anything is written
+        targets = read_bop_targets(args.bop_targets, DatasetReader(args.data_dir, verify_checksums=False))
     with _object_meshes(args.models, args.data_dir) as meshes:
         scoring["bop"] = BopScoring(meshes, targets, report=bop_lines.append)
         if args.checkpoint.suffix.lower() == ".csv":  # another method's poses: nothing to run, only to score

@@ -113,9 +113,10 @@ def greedy_matches(errors: np.ndarray, valid: np.ndarray, threshold: float) -> i
     return matched
 
 
-def read_bop_targets(path: str | Path) -> dict[tuple[int, int], dict[int, int]]:
+def read_bop_targets(path: str | Path, reader: DatasetReader | None = None) -> dict[tuple[int, int], dict[int, int]]:
     """A BOP targets file (test_targets_bop19.json: a list of {scene_id, im_id, obj_id, inst_count}) as
-    {(scene_id, im_id): {obj_id: inst_count}}; a malformed entry is an error naming the file and the entry."""
+    {(scene_id, im_id): {obj_id: inst_count}}. A malformed entry is an error naming the file and the entry; with the
+    `reader` of the data, so are targets of objects the data lacks and a file that names none of its images."""
     path = Path(path)
     try:
         entries = json.loads(path.read_text())
@@ -134,6 +135,13 @@ def read_bop_targets(path: str | Path) -> dict[tuple[int, int], dict[int, int]]:
         if entry["obj_id"] in image:
             raise BopScoreError(f"{path}: target {k} repeats object {entry['obj_id']} of its image")
         image[entry["obj_id"]] = entry["inst_count"]
+    if reader is not None:
+        objects = set(reader.objects.obj_ids.tolist())
+        for k, entry in enumerate(entries):
+            if entry["obj_id"] not in objects:
+                raise BopScoreError(f"{path}: target {k} is of object {entry['obj_id']}, which {reader.root} lacks")
+        if not set(zip(reader.scene_ids.tolist(), reader.im_ids.tolist(), strict=True)) & set(targets):
+            raise BopScoreError(f"{path}: no target is of an image of {reader.root}")
     return targets
 
 
