@@ -11,7 +11,7 @@ from pydantic import ValidationError
 
 from datagen.format.objects import IBB_CROSS_RATIO, IBB_EDGE_POINTS
 from yolopose.model.geometry import centroid_from_translation, project_points, rot6d_to_matrix
-from yolopose.model.losses import CROSS_RATIO_CLAMP, LossConfig, PoseCriterion
+from yolopose.model.losses import LossConfig, PoseCriterion
 
 NUM_QUERIES = 6
 SIZE = torch.tensor([480.0, 640.0])
@@ -172,19 +172,37 @@ def test_object_count_is_averaged_over_processes(meta, tmp_path):
         dist.destroy_process_group()
 
 
-def test_cross_ratio_term_stays_bounded_for_collapsed_keypoints(meta):
+@pytest.mark.parametrize("clamp", [4.0, 2.0])
+def test_cross_ratio_term_stays_bounded_for_collapsed_keypoints(meta, clamp):
     targets = make_targets(meta, [2])
     outputs = perfect_outputs(meta, targets)
     with torch.no_grad():  # collapse the 1/3 point of every edge onto the 2/3 point: the raw ratio explodes
         edges = torch.as_tensor(IBB_EDGE_POINTS, dtype=torch.long)
         kp = outputs["pred_keypoints"]
         kp[:, :, edges[:, 1]] = kp[:, :, edges[:, 2]] + 1e-7
-    losses = PoseCriterion(LossConfig(), meta)(outputs, targets)
-    at_clamp = (CROSS_RATIO_CLAMP - 1) * IBB_CROSS_RATIO**2 - 0.5  # smooth-L1 (beta 1) of the clamped ratio
+    losses = PoseCriterion(LossConfig(cross_ratio_clamp=clamp), meta)(outputs, targets)
+    at_clamp = (clamp - 1) * IBB_CROSS_RATIO**2 - 0.5  # smooth-L1 (beta 1) of the clamped ratio
     assert 0 < losses["loss_cr"].item() <= at_clamp + 1e-4
     losses["loss"].backward()
     assert torch.isfinite(outputs["pred_keypoints"].grad).all()
     assert outputs["pred_keypoints"].grad.abs().max() < 1e3
+
+
+def test_pose_terms_in_millimetres_are_a_thousand_times_those_in_metres(meta):
+    """pose_units scales PLoss / SLoss and the translation L1 (BOP's unit), and nothing else."""
+    targets = make_targets(meta, [2, 1])
+    outputs = perfect_outputs(meta, targets)
+    gen = torch.Generator().manual_seed(1)
+    turn = rot6d_to_matrix(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]) + 0.1 * torch.randn(6, generator=gen))
+    outputs["pred_R"] = outputs["pred_R"] @ turn
+    outputs["pred_t"] = outputs["pred_t"] + 0.01 * torch.randn(outputs["pred_t"].shape, generator=gen)
+    metres = PoseCriterion(LossConfig(), meta)(outputs, targets)
+    millimetres = PoseCriterion(LossConfig(pose_units="mm"), meta)(outputs, targets)
+    assert metres["loss_rot"] > 0 and metres["loss_trans"] > 0
+    for name, value in metres.items():
+        scale = 1000.0 if name.startswith(("loss_rot", "loss_trans")) else 1.0
+        if name != "loss":
+            torch.testing.assert_close(millimetres[name], value * scale, rtol=1e-6, atol=0)
 
 
 def test_dense_class_term_targets_the_cell_of_each_box_centre(meta):

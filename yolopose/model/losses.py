@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.distributed as dist
@@ -28,12 +29,11 @@ from datagen.format.objects import (
 from yolopose.model.geometry import squared_cross_ratio, transform_points
 from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
-# Squared cross ratios above this multiple of the ideal (16/9) get no gradient (see PoseCriterion.loss_cr).
-CROSS_RATIO_CLAMP = 4.0
-
 
 class LossConfig(BaseModel):
-    """Loss weights, paper defaults (lambda_kp is not given in the paper: 1)."""
+    """Loss weights, paper defaults (lambda_kp is not given in the paper: 1). The pose units and the cross-ratio
+    clamp, which the paper does not give, default to metres and 4; yolopose/configs/paper.yaml sets mm and 2
+    (docs/model.md, "Loss units")."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -44,7 +44,12 @@ class LossConfig(BaseModel):
     keypoint_weight: float = Field(1.0, ge=0.0)  # lambda_kp
     keypoint_l1_weight: float = Field(1.0, ge=0.0)  # gamma
     cross_ratio_weight: float = Field(10.0, ge=0.0)  # delta; applies to IBB-32 keypoints only
+    # Squared cross ratios above this multiple of the ideal (16/9) get no gradient (see PoseCriterion.loss_cr).
+    cross_ratio_clamp: float = Field(4.0, gt=1.0)
     pose_weight: float = Field(0.05, ge=0.0)  # lambda_pose, on rotation + translation
+    # The length unit of PLoss / SLoss and the translation L1: metres, or millimetres, the unit of BOP's models and
+    # poses, in which lambda_pose's 0.05 leaves the pose terms a share of the gradient (docs/model.md, "Loss units").
+    pose_units: Literal["m", "mm"] = "m"
     dense_class_weight: float = Field(1.0, ge=0.0)  # loss_dense, for models with ModelConfig.dense_class_head
     aux_loss: bool = True
     matcher: MatcherConfig = MatcherConfig()
@@ -142,6 +147,7 @@ class PoseCriterion(nn.Module):
         self.register_buffer("symmetric", torch.as_tensor(meta.symmetric, dtype=torch.bool), persistent=False)
         self.register_buffer("edge_points", torch.as_tensor(IBB_EDGE_POINTS, dtype=torch.int64), persistent=False)
         kp, pose = config.keypoint_weight, config.pose_weight
+        self.pose_scale = {"m": 1.0, "mm": 1000.0}[config.pose_units]  # the poses and model points are in metres
         self.terms: dict[str, LossTerm] = {
             "loss_ce": LossTerm(self.loss_ce, config.class_weight, "pred_logits"),
             "loss_bbox": LossTerm(self.loss_bbox, config.l1_weight, "pred_boxes"),
@@ -222,7 +228,7 @@ class PoseCriterion(nn.Module):
         ratio = squared_cross_ratio(edges[..., 0, :], edges[..., 1, :], edges[..., 2, :], edges[..., 3, :])
         # Near-coincident predicted points make the ratio and its gradient explode (seen as divergence in the
         # overfit benchmark); past the clamp the term only says "degenerate" and leaves the fix to the L1 term.
-        ratio = ratio.clamp(max=CROSS_RATIO_CLAMP * IBB_CROSS_RATIO**2)
+        ratio = ratio.clamp(max=self.config.cross_ratio_clamp * IBB_CROSS_RATIO**2)
         per_object = F.smooth_l1_loss(ratio, torch.full_like(ratio, IBB_CROSS_RATIO**2), reduction="none")
         return per_object.mean(-1).sum() / num_boxes
 
@@ -234,11 +240,11 @@ class PoseCriterion(nn.Module):
             self.model_points[labels],
             self.symmetric[labels],
         )
-        return rot.sum() / num_boxes
+        return rot.sum() * self.pose_scale / num_boxes
 
     def loss_trans(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
         t = out["pred_t"][matches.image, matches.query].float()
-        return F.l1_loss(t, matches.target("t").float(), reduction="sum") / num_boxes
+        return F.l1_loss(t, matches.target("t").float(), reduction="sum") * self.pose_scale / num_boxes
 
     def loss_dense(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
         """Focal loss of the feature-token class head: token (y, x) targets object o iff the box centre of an
