@@ -22,16 +22,20 @@ SAME_MATH = ["model.dropout=0.0", "model.rotest_dropout=0.0", "loss.no_object_we
 
 WORKER = """
 import json, sys
+from contextlib import nullcontext
 import torch
 import torch.distributed as dist
+from datagen.format.locks import run_folder_lock
 from yolopose.config import load_train_config
 from yolopose.runtime import barrier, cleanup_distributed, init_distributed
 from yolopose.train.trainer import Trainer
 
 config = load_train_config(sys.argv[1], sys.argv[3:])
 env = init_distributed("cpu")
-trainer = Trainer(config, env)
-result = trainer.fit()
+# As `yolopose train` does: rank 0 holds the run folder's lock for the job.
+with run_folder_lock(config.run.dir, "training") if env.is_main else nullcontext():
+    trainer = Trainer(config, env)
+    result = trainer.fit()
 flat = torch.cat([p.detach().flatten() for p in trainer.model.module.parameters()])
 gathered = [torch.zeros_like(flat) for _ in range(env.world_size)]
 dist.all_gather(gathered, flat)

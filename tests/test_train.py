@@ -111,7 +111,14 @@ def test_short_training_run_decreases_the_loss(dataset, tmp_path):
 def test_resume_after_sigkill_continues_identically(dataset, tmp_path):
     # 4 steps per epoch, 3 epochs; checkpoints every 5 steps and at epoch ends, so the kill after step 6 resumes
     # from step 5, in the middle of epoch 1, and the learning-rate drop after epoch 1 happens after the resume.
-    extra = [*RANDOM, "schedule.epochs=3", "schedule.lr_drop_epochs=[2]", "schedule.checkpoint_every_steps=5"]
+    # A fixed thread count (run.threads): threads that follow the free cores split the sums differently from run to run.
+    extra = [
+        *RANDOM,
+        "schedule.epochs=3",
+        "schedule.lr_drop_epochs=[2]",
+        "schedule.checkpoint_every_steps=5",
+        "run.threads=1",
+    ]
     # Uninterrupted, in a fresh process like the killed and resumed runs: the test process may hold libraries (e.g.
     # pybullet from earlier tests) that change floating-point state, and with it the last bits of the losses.
     uninterrupted = subprocess.run(cli_args(dataset, tmp_path / "a", *extra), capture_output=True, text=True)
@@ -131,8 +138,7 @@ def test_resume_after_sigkill_continues_identically(dataset, tmp_path):
     # The records the killed run logged after its checkpoint were dropped: one record per step, in order.
     assert [r["step"] for r in read_metrics(tmp_path / "b" / "metrics.jsonl", "train")] == list(range(1, 13))
     got = train_losses(tmp_path / "b")
-    for step in range(1, 13):
-        assert got[step] == pytest.approx(expected[step], abs=1e-6, rel=1e-6), step
+    assert got == expected  # bit for bit
 
 
 def test_sigterm_finishes_the_step_saves_and_exits_cleanly(dataset, tmp_path):
