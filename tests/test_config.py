@@ -21,6 +21,10 @@ def test_paper_config_is_the_papers_setting():
     assert config.schedule.lr_drop_factor == 0.1
     assert config.data.input_size == (480, 640) and config.run.amp
     assert config.loss.pose_weight == 0.05 and config.loss.cross_ratio_weight == 10.0
+    assert config.loss.pose_units == "mm" and config.loss.cross_ratio_clamp == 2.0  # docs/model.md, "Loss units"
+    assert not config.data.augment.enabled and config.val is None and config.run.amp_dtype == "auto"
+    # YCB-V's real training frames and PoseCNN's synthetic ones, drawn in proportion to their frames.
+    assert [s.weight for s in config.data.sources] == [113198, 80000]
 
 
 def test_small_config_loads_and_is_cpu_scale():

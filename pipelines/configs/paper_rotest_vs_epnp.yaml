@@ -6,7 +6,7 @@ out: runs/rotest_vs_epnp_paper
 bin_px: 2
 max_binned_px: 20
 model:
-  checkpoint: runs/paper/best.pt
+  checkpoint: runs/paper/last.pt   # the model after the schedule: nothing is selected on test frames
   data_dir: data/ycbv_test
   score_threshold: 0.5
   batch_size: 16
