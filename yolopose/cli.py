@@ -75,7 +75,11 @@ def _parser() -> argparse.ArgumentParser:
     predict.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     add_no_verify_checksums(predict)
 
-    export = commands.add_parser("export", help="ONNX export, checked against PyTorch with onnxruntime")
+    export = commands.add_parser(
+        "export",
+        help="ONNX export with its metadata (obj ids, names, input size, keypoints), checked against PyTorch with "
+        "onnxruntime (docs/training.md, Export)",
+    )
     export.add_argument("checkpoint", type=Path)
     export.add_argument("output", type=Path, help="OUT.onnx")
     export.add_argument("--opset", type=int, default=17)
