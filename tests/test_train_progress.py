@@ -79,3 +79,15 @@ def test_a_long_loop_in_a_log_file_prints_lines_and_its_end(monkeypatch):
     bar = io.StringIO()
     assert list(progress_over(iter("ab"), 2, "predict: images", stream=bar, interactive=True)) == ["a", "b"]
     assert "predict: images" in bar.getvalue() and "2/2" in bar.getvalue()
+
+
+def test_a_missing_dataset_names_the_override_and_the_command_that_makes_one(dataset, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # the cpu config's data/train and data/test do not exist here
+    assert main(["train", "cpu", f"run.dir={tmp_path / 'run'}"]) == 2
+    err = capsys.readouterr().err
+    assert "data.sources.0.path: data/train does not exist: give data.sources.0.path=DIR" in err
+    assert "`datagen generate DIR --sequences 8`" in err and len(err.strip().splitlines()) == 1
+    bad_val = [f"data.sources.0.path={dataset}", "loader.batch_size=2", f"val.data.sources.0.path={tmp_path}"]
+    assert main(["train", "cpu", *bad_val]) == 2
+    assert f"val.data.sources.0.path: {tmp_path} is not a dataset (no manifest.json)" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()
