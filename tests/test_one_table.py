@@ -33,7 +33,8 @@ def test_evaluating_the_csv_equals_evaluating_the_checkpoint(trained, tmp_path, 
     assert min(float(row.split(",")[3]) for row in rows) < 0.5  # below the threshold too
     assert main(["evaluate", str(csv), str(data), "--out", str(tmp_path / "csv"), "--score-threshold", "0.5"]) == 0
     by_checkpoint, by_csv = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("ckpt", "csv"))
-    assert by_csv["class_mean"] == pytest.approx(by_checkpoint["class_mean"], abs=1e-6)
+    # The CSV holds t as float32 millimetres: the errors agree to float32 rounding, the AUCs (percent) to 1e-4.
+    assert by_csv["class_mean"] == pytest.approx(by_checkpoint["class_mean"], abs=1e-4)
     assert by_csv["cardinality_error"] == by_checkpoint["cardinality_error"]
     printed = capsys.readouterr().out.splitlines()
     summaries = [line for line in printed if line.startswith("AUC ADD-S") and "ms/frame" in line]
