@@ -84,7 +84,7 @@ def sequence_poses(objects, config, scene_id: int, n_frames: int) -> np.ndarray:
     return camera_trajectory(scene, config, n_frames, rng)
 
 
-def run(objects, config, camera, renderer, frames: int, sequence_length: int, out_dir: Path) -> dict:
+def run(objects, config, renderer, frames: int, sequence_length: int, out_dir: Path) -> dict:
     """Labeled frames written to a shard, each followed by a bare color render of the same view.
 
     Interleaving the two measurements exposes them to the same machine load (the CPU is shared).
@@ -96,7 +96,7 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
         while len(labeled) < frames:
             n = min(sequence_length, frames - len(labeled))
             poses = sequence_poses(objects, config, scene_id, n)
-            sequence = render_sequence(objects, config, camera, renderer, 0, scene_id, n)
+            sequence = render_sequence(objects, config, renderer, 0, scene_id, n)
             for i, pose in enumerate(poses):
                 start = time.perf_counter()
                 frame = next(sequence)
@@ -106,10 +106,10 @@ def run(objects, config, camera, renderer, frames: int, sequence_length: int, ou
                 if i == 0:
                     firsts.append(frame.image)
                 start = time.perf_counter()
-                color, _ = renderer.render_color(pose, camera.K)
+                color, _ = renderer.render_color(pose)
                 bare.append((time.perf_counter() - start) * 1000.0)
                 start = time.perf_counter()
-                renderer.render_silhouettes(pose, camera.K)
+                renderer.render_silhouettes(pose)
                 encode_image(color)
                 floor.append(bare[-1] + (time.perf_counter() - start) * 1000.0)
                 instances += len(frame.labels)
@@ -134,7 +134,7 @@ def msaa_renderer(renderer: Renderer) -> Renderer:
     offscreen = renderer._offscreen
     cache = offscreen._renderer._program_cache
     offscreen._platform.make_current()
-    offscreen._renderer = renderer._pyrender.renderer.Renderer(renderer.width, renderer.height)
+    offscreen._renderer = renderer._pyrender.renderer.Renderer(renderer.camera.width, renderer.camera.height)
     offscreen._renderer._program_cache = cache
     offscreen._platform.make_uncurrent()
     return renderer
@@ -147,15 +147,15 @@ def feature_costs(objects, config, camera, backend: str, frames: int) -> dict[st
     poses = camera_trajectory(scene, config, frames + 1, rng)
     renderers = {}
     for name, render_config in FEATURES.items():
-        renderer = Renderer(camera.width, camera.height, backend=backend, config=render_config)
+        renderer = Renderer(camera, backend=backend, config=render_config)
         renderers[name] = msaa_renderer(renderer) if "MSAA" in name else renderer
         renderers[name].set_scene(scene)
-        renderers[name].render_color(poses[0], camera.K)  # shaders compiled, shadow maps drawn: not timed
+        renderers[name].render_color(poses[0])  # shaders compiled, shadow maps drawn: not timed
     times: dict[str, list[float]] = {name: [] for name in renderers}
     for pose in poses[1:]:
         for name, renderer in renderers.items():
             start = time.perf_counter()
-            renderer.render_color(pose, camera.K)
+            renderer.render_color(pose)
             times[name].append((time.perf_counter() - start) * 1000.0)
     for renderer in renderers.values():
         renderer.close()
@@ -265,8 +265,8 @@ def main() -> None:
     camera = Camera()
     prepare_objects(objects, config)  # the per-object cache (stable poses, convex decompositions), once
     build = scene_build_ms(objects, config, args.scenes)
-    with Renderer(camera.width, camera.height, backend=args.backend) as renderer, tempfile.TemporaryDirectory() as tmp:
-        result = run(objects, config, camera, renderer, args.frames, args.sequence_length, Path(tmp))
+    with Renderer(camera, backend=args.backend) as renderer, tempfile.TemporaryDirectory() as tmp:
+        result = run(objects, config, renderer, args.frames, args.sequence_length, Path(tmp))
     bare_ms, labeled_ms = float(np.median(result["bare"][3:])), float(np.median(result["labeled"][3:]))
     floor_ms = float(np.median(result["floor"][3:]))
     n = len(result["labeled"])

@@ -136,7 +136,7 @@ def check_shard_range(config: GeneratorConfig, shard_range: range | None) -> ran
 
 
 def open_renderer(config: GeneratorConfig) -> Renderer:
-    return Renderer(config.camera.width, config.camera.height, backend=config.backend, config=config.render)
+    return Renderer(config.camera, backend=config.backend, config=config.render)
 
 
 def model_checksums(config: GeneratorConfig, objects: ObjectSet) -> dict[str, str]:
@@ -193,7 +193,6 @@ def _sequence_frames(config: GeneratorConfig, objects: ObjectSet, renderer: Rend
     return render_sequence(
         objects,
         config.scene,
-        config.camera,
         renderer,
         config.seed,
         scene_id,

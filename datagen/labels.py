@@ -1,4 +1,4 @@
-"""Per-frame instance labels (BOP definitions) from a scene, a camera pose and the rendered masks.
+"""Per-frame instance labels (BOP definitions) from a scene, the camera (its pose and `Camera`) and the rendered masks.
 
 Definitions (as bop_toolkit's calc_gt_info, with x, y, w, h boxes where w = x_max - x_min):
 - R, t: object-to-camera pose, OpenCV frame, metres.
@@ -17,7 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from datagen.format import label_rules
-from datagen.format.geometry import all_in_front, project_points
+from datagen.format.camera import Camera
+from datagen.format.geometry import all_in_front
 from datagen.format.shards import FrameLabels
 from datagen.render import RenderOutput
 from datagen.scene import Scene
@@ -48,7 +49,7 @@ def bbox_from_points(points_2d: np.ndarray) -> np.ndarray:
 def compute_labels(
     scene: Scene,
     world_from_cam: np.ndarray,
-    K: np.ndarray,  # noqa: N803
+    camera: Camera,
     render_output: RenderOutput,
     min_visib_fract: float = 0.1,
 ) -> tuple[FrameLabels, np.ndarray]:
@@ -75,12 +76,12 @@ def compute_labels(
                 "obj_id": np.int32(placed.obj_id),
                 "R": R,
                 "t": t,
-                "bbox_obj": bbox_from_points(project_points(obj.mesh.convex_hull.vertices, R, t, K)),
+                "bbox_obj": bbox_from_points(camera.project(obj.mesh.convex_hull.vertices, R, t)),
                 "bbox_visib": bbox_from_mask(visible == k),
                 "px_count_all": np.int32(px_count_all[k]),
                 "px_count_visib": np.int32(px_count_visib[k]),
                 "visib_fract": np.float32(visib_fract),
-                "keypoints_2d": project_points(obj.keypoints_ibb, R, t, K),
+                "keypoints_2d": camera.project(obj.keypoints_ibb, R, t),
             }
         )
     mask_visib = label_of[visible + 1]

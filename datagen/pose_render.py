@@ -3,7 +3,7 @@
 `ObjectMeshes` is what `yolopose.evaluate.bop_scores` takes as its `ObjectMeshes` protocol; `yolopose evaluate
 --models DIR` builds it (the one place the yolopose command line reaches the renderer, imported there only when the
 flag is given). Each image's poses render in one call: one scene of all of them, one depth pass per pose
-(datagen.render.Renderer.render_depths), one renderer per image size kept for the whole test set.
+(datagen.render.Renderer.render_depths), one renderer per image size kept for the whole test set (RendererPool).
 """
 
 from __future__ import annotations
@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetMeta, check_object_set
 from datagen.objects import load_object_set
-from datagen.render import Renderer
+from datagen.render import RendererPool
 from datagen.scene import PlacedObject, Scene
 
 
@@ -24,8 +25,7 @@ class ObjectMeshes:
 
     def __init__(self, source: str | Path, obj_ids: Iterable[int], backend: str = "egl") -> None:
         self.objects = load_object_set(source, obj_ids)
-        self.backend = backend
-        self._renderers: dict[tuple[int, int], Renderer] = {}
+        self._renderers = RendererPool(backend)
 
     @classmethod
     def of(cls, source: str | Path, objects: ObjectSetMeta, where: str, backend: str = "egl") -> ObjectMeshes:
@@ -57,16 +57,13 @@ class ObjectMeshes:
             pose = np.eye(4)
             pose[:3, :3], pose[:3, 3] = rotation, translation
             placed.append(PlacedObject(self.objects.by_id(int(obj_id)), pose))
-        renderer = self._renderers.get((width, height))
-        if renderer is None:
-            renderer = self._renderers[(width, height)] = Renderer(width, height, backend=self.backend)
+        camera = Camera.from_K(K, width, height, "the intrinsics of the image whose poses are scored")
+        renderer = self._renderers.for_camera(camera)
         renderer.set_scene(Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3)))
-        return renderer.render_depths(np.eye(4), K)
+        return renderer.render_depths(np.eye(4))
 
     def close(self) -> None:
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
+        self._renderers.close()
 
     def __enter__(self) -> ObjectMeshes:
         return self

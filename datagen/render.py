@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from datagen.format.camera import Camera
 from datagen.objects import ObjectModel
 from datagen.render_backend import (
     RenderBackendError,
@@ -252,12 +253,15 @@ def edge_antialias(color: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
 
 class Renderer:
-    """Renders the frames of one sequence at a time: `set_scene(scene)` once, then `render(pose, K)` per frame."""
+    """Renders through one pinhole camera (its intrinsics and image size) the frames of one sequence at a time:
+    `set_scene(scene)` once, then `render(world_from_cam)` per frame.
 
-    def __init__(self, width: int, height: int, backend: str = "egl", config: RenderConfig | None = None) -> None:
-        if width <= 0 or height <= 0:
-            raise ValueError(f"image size must be positive, got {width}x{height}")
-        self.width, self.height, self.backend = int(width), int(height), backend
+    `camera` may be replaced between frames by a camera of the same image size (the GL buffers are that size), for
+    images whose intrinsics differ (YCB-Video's two cameras, a BOP test set).
+    """
+
+    def __init__(self, camera: Camera, backend: str = "egl", config: RenderConfig | None = None) -> None:
+        self._camera, self.backend = camera, backend
         self.config = RenderConfig() if config is None else config
         if self.config.antialias == "ssaa2" and backend != "egl":
             raise RenderBackendError(
@@ -280,17 +284,32 @@ class Renderer:
         self._mesh_cache: dict[int, tuple[object, object]] = {}
         self._create_context()
 
+    @property
+    def camera(self) -> Camera:
+        """The camera every frame is rendered through."""
+        return self._camera
+
+    @camera.setter
+    def camera(self, camera: Camera) -> None:
+        size, other = (self._camera.width, self._camera.height), (camera.width, camera.height)
+        if other != size:
+            raise ValueError(
+                f"the renderer draws {size[0]}x{size[1]} images, the camera is {other[0]}x{other[1]}: "
+                "a camera of another size needs a renderer of its own"
+            )
+        self._camera = camera
+
     # -- context ------------------------------------------------------------------------------------------------------
 
     def _create_context(self) -> None:
         try:
-            self._offscreen = self._pyrender.OffscreenRenderer(self.width, self.height)
+            self._offscreen = self._pyrender.OffscreenRenderer(self._camera.width, self._camera.height)
         except Exception as err:  # EGL/OSMesa failures surface as many exception types
             raise RenderBackendError(backend_hint(self.backend, err)) from None
         platform = self._offscreen._platform
         # Swap in our renderer before anything is drawn (pyrender allocates GL objects lazily).
         platform.make_current()
-        renderer = _label_renderer_class(self._pyrender)(self.width, self.height)
+        renderer = _label_renderer_class(self._pyrender)(self._camera.width, self._camera.height)
         renderer._program_cache = program_cache_class(self._pyrender)(shader_dir=str(self._shader_dir))
         self._offscreen._renderer = renderer
         platform.make_uncurrent()
@@ -388,20 +407,20 @@ class Renderer:
 
     # -- frames -------------------------------------------------------------------------------------------------------
 
-    def render(self, world_from_cam: np.ndarray, K: np.ndarray) -> RenderOutput:  # noqa: N803
-        """Render the current scene from an OpenCV world-from-camera pose (4x4) with intrinsics K (3x3)."""
-        color, depth = self.render_color(world_from_cam, K)
+    def render(self, world_from_cam: np.ndarray) -> RenderOutput:
+        """Render the current scene through `camera` from an OpenCV world-from-camera pose (4x4)."""
+        color, depth = self.render_color(world_from_cam)
         codes = self._offscreen._renderer.latest_codes  # None under OSMesa and after ssaa2's depth pass: draw them
         if codes is None:
             codes = self._render_codes({node: 0 for node in self._pr_scene.mesh_nodes} | self._visible_codes())
         return RenderOutput(color, depth, _decode_codes(codes) - 1, self._silhouettes())
 
-    def render_color(self, world_from_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+    def render_color(self, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Only the lit color (H, W, 3) uint8 and depth (H, W) float32 of the whole scene."""
-        self._set_camera(world_from_cam, K)
+        self._set_camera(world_from_cam)
         self._offscreen._renderer.object_codes = self._code_uniforms
         if self.config.antialias == "ssaa2":
-            color, depth = self._supersampled(K)
+            color, depth = self._supersampled()
         else:
             color, depth = self._offscreen.render(self._pr_scene, flags=self._color_flags)
             color, depth = np.ascontiguousarray(color[..., :3]), np.asarray(depth, np.float32)
@@ -410,20 +429,20 @@ class Renderer:
         self._frames_since_create += 1
         return color, depth
 
-    def render_silhouettes(self, world_from_cam: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
+    def render_silhouettes(self, world_from_cam: np.ndarray) -> np.ndarray:
         """Only each labeled object's amodal silhouette (n_objects, H, W) bool: no color pass (e.g. for real images)."""
-        self._set_camera(world_from_cam, K)
+        self._set_camera(world_from_cam)
         return self._silhouettes()
 
-    def render_depths(self, world_from_cam: np.ndarray, K: np.ndarray) -> np.ndarray:  # noqa: N803
+    def render_depths(self, world_from_cam: np.ndarray) -> np.ndarray:
         """Each labeled object's depth rendered alone (n_objects, H, W) float32 metres, 0 where it is not: one depth
         pass per object while the others wait behind the camera (the VSD renders of one image in one context)."""
-        self._set_camera(world_from_cam, K)
+        self._set_camera(world_from_cam)
         scene, nodes = self._pr_scene, self._object_nodes
         poses = [scene.get_pose(node) for node in nodes]
         behind = np.asarray(world_from_cam, np.float64).copy()
         behind[:3, 3] -= 2.0 * ZFAR * behind[:3, 2]  # far behind the camera: clipped, never drawn
-        depths = np.zeros((len(nodes), self.height, self.width), np.float32)
+        depths = np.zeros((len(nodes), self._camera.height, self._camera.width), np.float32)
         try:
             for node in nodes:
                 scene.set_pose(node, behind)
@@ -436,29 +455,29 @@ class Renderer:
                 scene.set_pose(node, pose)
         return depths
 
-    def _set_camera(self, world_from_cam: np.ndarray, K: np.ndarray) -> None:  # noqa: N803
+    def _set_camera(self, world_from_cam: np.ndarray) -> None:
         if self._pr_scene is None:
             raise RuntimeError("call set_scene(scene) before render")
         if self.backend == "osmesa" and self._frames_since_create >= OSMESA_RECREATE_EVERY:
             self._delete_context()
             self._create_context()
-        _set_intrinsics(self._camera_node.camera, K)
+        _set_intrinsics(self._camera_node.camera, self._camera.K)
         self._pr_scene.set_pose(self._camera_node, _opengl_camera(world_from_cam))
 
-    def _supersampled(self, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+    def _supersampled(self) -> tuple[np.ndarray, np.ndarray]:
         """Color rendered at 2x and area-averaged; depth from a 1x depth pass (the pixel-centre depth labels need)."""
-        offscreen = self._offscreen
+        offscreen, camera = self._offscreen, self._camera
         # Pixel i (centre i, OpenCV) covers [i - 0.5, i + 0.5]: the 2x pixels 2i and 2i + 1, centred on 2i + 0.5.
-        K2 = np.asarray(K, np.float64) * [[2.0], [2.0], [1.0]]  # noqa: N806
+        K2 = camera.K * [[2.0], [2.0], [1.0]]  # noqa: N806
         K2[:2, 2] += 0.5
         _set_intrinsics(self._camera_node.camera, K2)
-        offscreen.viewport_width, offscreen.viewport_height = 2 * self.width, 2 * self.height
+        offscreen.viewport_width, offscreen.viewport_height = 2 * camera.width, 2 * camera.height
         try:
             color, _ = offscreen.render(self._pr_scene, flags=self._color_flags)
         finally:
-            offscreen.viewport_width, offscreen.viewport_height = self.width, self.height
-        color = cv2.resize(color[..., :3], (self.width, self.height), interpolation=cv2.INTER_AREA)
-        _set_intrinsics(self._camera_node.camera, K)
+            offscreen.viewport_width, offscreen.viewport_height = camera.width, camera.height
+        color = cv2.resize(color[..., :3], (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+        _set_intrinsics(self._camera_node.camera, camera.K)
         depth = offscreen.render(self._pr_scene, flags=self._pyrender.RenderFlags.DEPTH_ONLY)
         return np.ascontiguousarray(color), np.asarray(depth, np.float32)
 
@@ -483,13 +502,35 @@ class Renderer:
     def _silhouettes(self) -> np.ndarray:
         """(n_objects, H, W) bool: each labeled object's whole silhouette, one bit per object, 24 objects per pass."""
         n = len(self._object_nodes)
-        masks = np.zeros((n, self.height, self.width), bool)
+        masks = np.zeros((n, self._camera.height, self._camera.width), bool)
         for first in range(0, n, CODE_BITS):
             chunk = range(first, min(first + CODE_BITS, n))
             image = self._render_codes({self._object_nodes[k]: 1 << (k - first) for k in chunk}, or_codes=True)
             bits = np.unpackbits(image, axis=-1, bitorder="little")  # (H, W, 24): code bit b is bits[..., b]
             masks[chunk.start : chunk.stop] = np.moveaxis(bits[..., : len(chunk)], -1, 0)
         return masks
+
+
+class RendererPool:
+    """One renderer per image size, each pointed at the camera of the frame it renders next: for frames whose
+    cameras differ (YCB-Video's two, a BOP test set's), without a GL context per camera."""
+
+    def __init__(self, backend: str = "egl") -> None:
+        self.backend = backend
+        self._renderers: dict[tuple[int, int], Renderer] = {}
+
+    def for_camera(self, camera: Camera) -> Renderer:
+        """The renderer of the camera's image size, rendering through `camera` from now on."""
+        renderer = self._renderers.get((camera.width, camera.height))
+        if renderer is None:
+            renderer = self._renderers[(camera.width, camera.height)] = Renderer(camera, backend=self.backend)
+        renderer.camera = camera
+        return renderer
+
+    def close(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
 
 
 def _code_color(code: int) -> tuple[int, int, int]:

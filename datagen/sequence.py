@@ -12,7 +12,6 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from datagen.format.camera import Camera
 from datagen.format.shards import Frame
 from datagen.labels import compute_labels
 from datagen.objects import ObjectSet
@@ -29,7 +28,6 @@ def sequence_rng(seed: int, scene_id: int) -> np.random.Generator:
 def render_sequence(
     objects: ObjectSet,
     scene_config: SceneConfig,
-    camera: Camera,
     renderer: Renderer,
     seed: int,
     scene_id: int,
@@ -39,24 +37,21 @@ def render_sequence(
     with_depth: bool = False,
     with_masks: bool = False,
 ) -> Iterator[Frame]:
-    """Sample one scene and camera arc and yield its n_frames labeled frames (im_id 0 .. n_frames - 1)."""
-    if (renderer.width, renderer.height) != (camera.width, camera.height):
-        raise ValueError(
-            f"the renderer is {renderer.width}x{renderer.height} but the camera is {camera.width}x{camera.height}"
-        )
+    """Sample one scene and camera arc and yield its n_frames labeled frames (im_id 0 .. n_frames - 1), all through
+    the renderer's camera."""
     if seed < 0 or scene_id < 0:
         raise ValueError(f"seed and scene_id must be non-negative, got seed={seed}, scene_id={scene_id}")
     rng = sequence_rng(seed, scene_id)
     scene = sample_scene(objects, scene_config, rng, balance=(seed, scene_id))
     trajectory = camera_trajectory(scene, scene_config, n_frames, rng)
-    K = camera.K  # noqa: N806
+    camera = renderer.camera
     renderer.set_scene(scene)
     for im_id, world_from_cam in enumerate(trajectory):
-        output = renderer.render(world_from_cam, K)
-        labels, mask_visib = compute_labels(scene, world_from_cam, K, output, min_visib_fract)
+        output = renderer.render(world_from_cam)
+        labels, mask_visib = compute_labels(scene, world_from_cam, camera, output, min_visib_fract)
         yield Frame(
             image=output.color,
-            K=K.copy(),
+            K=camera.K,
             scene_id=int(scene_id),
             im_id=im_id,
             labels=labels,

@@ -28,12 +28,12 @@ def objects(ycbv_models_dir):
 
 @pytest.fixture(scope="module")
 def renderer():
-    with Renderer(640, 480) as r:
+    with Renderer(Camera()) as r:
         yield r
 
 
 def sequence(objects, renderer, seed, scene_id=0, n_frames=2, **kwargs):
-    return list(render_sequence(objects, CONFIG, Camera(), renderer, seed, scene_id, n_frames, **kwargs))
+    return list(render_sequence(objects, CONFIG, renderer, seed, scene_id, n_frames, **kwargs))
 
 
 def test_project_points_matches_opencv():
@@ -110,11 +110,6 @@ def test_same_seed_same_sequence_other_seed_differs(objects, renderer):
     assert not np.array_equal(a[0].image, c[0].image)
 
 
-def test_renderer_size_must_match_camera(objects):
-    with Renderer(320, 240) as small, pytest.raises(ValueError, match="renderer is 320x240 but the camera is 640x480"):
-        next(render_sequence(objects, CONFIG, Camera(), small, 0, 0, 1))
-
-
 def frame_digest(frame):
     parts = [frame.image.tobytes()] + [np.ascontiguousarray(getattr(frame.labels, n)).tobytes() for n in ("R", "t")]
     return hashlib.sha256(b"".join(parts)).hexdigest()
@@ -130,9 +125,9 @@ def test_sequence_is_identical_in_another_process(objects, renderer, ycbv_models
         from datagen.scene import SceneConfig
         from datagen.sequence import render_sequence
         objects = load_bop_models({str(ycbv_models_dir)!r}, {OBJ_IDS})
-        with Renderer(640, 480) as renderer:
+        with Renderer(Camera()) as renderer:
             config = SceneConfig(objects_per_scene=(4, 6))
-            frame = next(render_sequence(objects, config, Camera(), renderer, 3, 4, 2))
+            frame = next(render_sequence(objects, config, renderer, 3, 4, 2))
         parts = [frame.image.tobytes()] + [np.ascontiguousarray(getattr(frame.labels, n)).tobytes() for n in ("R", "t")]
         print(hashlib.sha256(b"".join(parts)).hexdigest())
         """

@@ -17,7 +17,7 @@ from datagen.format.geometry import project_points
 from datagen.format.objects import box_corners
 from datagen.labels import compute_labels
 from datagen.objects import load_bop_models
-from datagen.render import RenderConfig, Renderer
+from datagen.render import RenderConfig, Renderer, RendererPool
 from datagen.render_backend import RenderBackendError
 from datagen.scene import AppearanceConfig, PlacedObject, Scene, SceneConfig, camera_trajectory
 from datagen.scene_sampling import sample_scene
@@ -33,7 +33,7 @@ def objects(ycbv_models_dir):
 
 @pytest.fixture(scope="module")
 def renderer():
-    with Renderer(640, 480, backend="egl") as r:
+    with Renderer(Camera(), backend="egl") as r:
         yield r
 
 
@@ -47,8 +47,8 @@ def rendered(objects, renderer):
         scene = sample_scene(objects, config, rng)
         renderer.set_scene(scene)
         for pose in camera_trajectory(scene, config, 3, rng)[::2]:
-            output = renderer.render(pose, camera.K)
-            labels, mask = compute_labels(scene, pose, camera.K, output, min_visib_fract=0.0)
+            output = renderer.render(pose)
+            labels, mask = compute_labels(scene, pose, camera, output, min_visib_fract=0.0)
             frames.append((scene, pose, camera.K, output, labels, mask))
     return frames
 
@@ -147,24 +147,59 @@ def test_color_image_shows_the_scene(rendered):
 
 def test_bare_color_render_equals_labeled_render(objects, renderer, rendered):
     scene, pose, K, output, _, _ = rendered[-1]
-    color, depth = renderer.render_color(pose, K)
+    color, depth = renderer.render_color(pose)
     np.testing.assert_array_equal(color, output.color)
     np.testing.assert_array_equal(depth, output.depth)
 
 
+def test_a_camera_set_between_frames_renders_as_a_renderer_built_with_it(renderer, rendered):
+    """One renderer serves the frames of several cameras of its size (YCB-Video's two): after `camera = other` it
+    draws what a renderer built with `other` draws; a camera of another size is refused."""
+    scene, pose, _, output, _, _ = rendered[0]
+    other = Camera(fx=900.0, fy=905.0, cx=330.0, cy=230.0)
+    renderer.set_scene(scene)
+    renderer.camera = other
+    try:
+        switched = renderer.render(pose)
+    finally:
+        renderer.camera = Camera()
+    with Renderer(other) as built:
+        built.set_scene(scene)
+        expected = built.render(pose)
+    for name in ("color", "depth", "visible_mask", "amodal_masks"):
+        np.testing.assert_array_equal(getattr(switched, name), getattr(expected, name))
+    assert not np.array_equal(switched.amodal_masks, output.amodal_masks)
+    np.testing.assert_array_equal(renderer.render(pose).amodal_masks, output.amodal_masks)  # the first camera again
+    with pytest.raises(ValueError, match="draws 640x480 images, the camera is 320x240"):
+        renderer.camera = Camera().scaled(320, 240)
+    assert renderer.camera == Camera()
+
+
+def test_the_pool_keeps_one_renderer_per_image_size():
+    first_camera, other = Camera().scaled(64, 48), Camera(width=64, height=48, fx=70.0, fy=71.0, cx=30.0, cy=25.0)
+    pool = RendererPool()
+    try:
+        first = pool.for_camera(first_camera)
+        assert pool.for_camera(other) is first and first.camera == other
+        larger = pool.for_camera(Camera().scaled(96, 72))
+        assert larger is not first and larger.camera == Camera().scaled(96, 72)
+    finally:
+        pool.close()
+
+
 def test_unknown_backend_is_a_clear_error():
     with pytest.raises(RenderBackendError, match="choose one of"):
-        Renderer(64, 48, backend="vulkan")
+        Renderer(Camera().scaled(64, 48), backend="vulkan")
 
 
 def test_second_backend_in_one_process_is_a_clear_error(renderer):
     with pytest.raises(RenderBackendError, match="needs a fresh process"):
-        Renderer(64, 48, backend="osmesa")
+        Renderer(Camera().scaled(64, 48), backend="osmesa")
 
 
 def test_render_before_set_scene_is_an_error():
-    with Renderer(64, 48) as fresh, pytest.raises(RuntimeError, match="set_scene"):
-        fresh.render(np.eye(4), Camera().K)
+    with Renderer(Camera().scaled(64, 48)) as fresh, pytest.raises(RuntimeError, match="set_scene"):
+        fresh.render(np.eye(4))
 
 
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="libosmesa6 is not installed")
@@ -182,10 +217,10 @@ def test_osmesa_backend_renders(ycbv_models_dir):
         camera, config = Camera(width=160, height=120, fx=266.7, fy=266.9, cx=78.2, cy=60.3), SceneConfig()
         rng = np.random.default_rng(0)
         scene = sample_scene(objects, config, rng)
-        with Renderer(160, 120, backend="osmesa") as renderer:
+        with Renderer(camera, backend="osmesa") as renderer:
             renderer.set_scene(scene)
             poses = camera_trajectory(scene, config, OSMESA_RECREATE_EVERY + 2, rng)
-            outputs = [renderer.render(p, camera.K) for p in poses]
+            outputs = [renderer.render(p) for p in poses]
         assert all(o.color.std() > 5 for o in outputs)
         assert all((o.visible_mask >= 0).any() for o in outputs)
         print("ok")
@@ -210,9 +245,9 @@ def depths_one_by_one(renderer):
 
 def test_code_passes_equal_objects_rendered_one_by_one(renderer, rendered):
     most_visible = 0
-    for scene, pose, K, _, _, _ in rendered:
+    for scene, pose, _, _, _, _ in rendered:
         renderer.set_scene(scene)
-        output = renderer.render(pose, K)
+        output = renderer.render(pose)
         depths = depths_one_by_one(renderer)
         np.testing.assert_array_equal(output.amodal_masks, depths > 0)
         # Visible: the object whose own depth is the nearest and is the scene's depth (no distractor in front).
@@ -230,7 +265,7 @@ def test_read_back_is_pyrenders(renderer, rendered):
 
     scene, pose, K, _, _, _ = rendered[0]
     renderer.set_scene(scene)
-    renderer.render_color(pose, K)  # sets the camera; the buffers then hold the raw lit pass below
+    renderer.render_color(pose)  # sets the camera; the buffers then hold the raw lit pass below
     offscreen, flags = renderer._offscreen, renderer._color_flags | pyrender.RenderFlags.OFFSCREEN
     color, depth = offscreen.render(renderer._pr_scene, flags=renderer._color_flags)
     offscreen._platform.make_current()
@@ -251,9 +286,9 @@ def test_more_objects_than_one_code_pass_holds(objects):
     scene = Scene(tuple(placed), (), (), (), 0.5, np.ones(2), np.zeros(3))
     look_down = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera 2.5 m above the origin, looking down
     look_down[2, 3] = 2.5
-    with Renderer(camera.width, camera.height) as renderer:
+    with Renderer(camera) as renderer:
         renderer.set_scene(scene)
-        output = renderer.render(look_down, camera.K)
+        output = renderer.render(look_down)
     for k in range(26):
         assert output.amodal_masks[k].sum() > 20, f"instance {k}"
         np.testing.assert_array_equal(output.amodal_masks[k], output.visible_mask == k)
@@ -276,9 +311,9 @@ def lit_scene(objects):
 
 
 def render_small(scene, pose, **config):
-    with Renderer(SMALL.width, SMALL.height, config=RenderConfig(**config)) as renderer:
+    with Renderer(SMALL, config=RenderConfig(**config)) as renderer:
         renderer.set_scene(scene)
-        return renderer.render(pose, SMALL.K)
+        return renderer.render(pose)
 
 
 @pytest.fixture(scope="module")
@@ -305,17 +340,17 @@ def test_spot_lights_cast_shadows(lit_scene, plain):
 
 def test_shadow_maps_are_rendered_once_per_scene(lit_scene, monkeypatch):
     scene, pose = lit_scene
-    with Renderer(SMALL.width, SMALL.height) as renderer:
+    with Renderer(SMALL) as renderer:
         passes = []
         original = type(renderer._offscreen._renderer)._shadow_mapping_pass
         monkeypatch.setattr(type(renderer._offscreen._renderer), "_shadow_mapping_pass",
                             lambda self, *args: (passes.append(1), original(self, *args)))  # fmt: skip
         renderer.set_scene(scene)
-        first = renderer.render_color(pose, SMALL.K)[0]
-        renderer.render(pose, SMALL.K)
+        first = renderer.render_color(pose)[0]
+        renderer.render(pose)
         assert len(passes) == 1
         renderer.set_scene(scene)
-        np.testing.assert_array_equal(renderer.render_color(pose, SMALL.K)[0], first)
+        np.testing.assert_array_equal(renderer.render_color(pose)[0], first)
         assert len(passes) == 2
 
 
@@ -327,14 +362,14 @@ def test_front_to_back_drawing_gives_pyrenders_image(objects):
     rng = np.random.default_rng(4)
     scene = sample_scene(objects, config, rng)
     pose = camera_trajectory(scene, config, 2, rng)[1]
-    with Renderer(SMALL.width, SMALL.height) as ours, Renderer(SMALL.width, SMALL.height) as theirs:
+    with Renderer(SMALL) as ours, Renderer(SMALL) as theirs:
         inner = theirs._offscreen._renderer
         inner._sorted_mesh_nodes = pyrender.renderer.Renderer._sorted_mesh_nodes.__get__(inner)
         for renderer in (ours, theirs):
             renderer.set_scene(scene)
         order = [n.name for n in ours._offscreen._renderer._sorted_mesh_nodes(ours._pr_scene)]
         assert order != [n.name for n in inner._sorted_mesh_nodes(theirs._pr_scene)]
-        np.testing.assert_array_equal(ours.render(pose, SMALL.K).color, theirs.render(pose, SMALL.K).color)
+        np.testing.assert_array_equal(ours.render(pose).color, theirs.render(pose).color)
 
 
 def test_compiled_light_counts_give_pyrenders_image(objects):
@@ -350,7 +385,7 @@ def test_compiled_light_counts_give_pyrenders_image(objects):
     }
     assert len(counts) >= 3
     poses = [camera_trajectory(s, config, 1, rng)[0] for s in scenes]
-    with Renderer(SMALL.width, SMALL.height) as ours, Renderer(SMALL.width, SMALL.height) as theirs:
+    with Renderer(SMALL) as ours, Renderer(SMALL) as theirs:
         shader = theirs._shader_dir / "mesh.frag"  # compiled at the first draw: pyrender's loops put back before it
         text = shader.read_text()
         for kind in ("directional", "spot", "point"):
@@ -361,7 +396,7 @@ def test_compiled_light_counts_give_pyrenders_image(objects):
             images = []
             for renderer in (ours, theirs):
                 renderer.set_scene(scene)
-                images.append(renderer.render_color(pose, SMALL.K)[0])
+                images.append(renderer.render_color(pose)[0])
             np.testing.assert_array_equal(images[0], images[1])
 
 

@@ -58,7 +58,7 @@ def native_root(objects, frames_cache, ycbv_dir: Path, tmp_path_factory: pytest.
     scene_dir = ycbv_dir / "test_sample" / "000048"
     gt = load_scene_gt(scene_dir / "scene_gt.json")[1]
     info = load_scene_gt_info(scene_dir / "scene_gt_info.json")[1]
-    K = Camera.from_bop(load_scene_camera(scene_dir / "scene_camera.json")[1], 640, 480).K  # noqa: N806
+    camera = Camera.from_bop(load_scene_camera(scene_dir / "scene_camera.json")[1], 640, 480)
     root = tmp_path_factory.mktemp("ycbv_native")
     placed, rotations, translations = [], [], []
     for inst in gt:
@@ -68,12 +68,12 @@ def native_root(objects, frames_cache, ycbv_dir: Path, tmp_path_factory: pytest.
         R, t = frames[inst["obj_id"]].pose_from_bop(pose[:3, :3], pose[:3, 3])  # noqa: N806
         rotations.append(R)
         translations.append(t)
-    with Renderer(640, 480) as renderer:
+    with Renderer(camera) as renderer:
         renderer.set_scene(Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3)))
-        out = renderer.render(np.eye(4), K)
+        out = renderer.render(np.eye(4))
     ids = np.array([inst["obj_id"] for inst in gt])
     label = np.where(out.visible_mask >= 0, ids[np.maximum(out.visible_mask, 0)], 0)
-    meta = NativeMeta(ids, np.array(rotations), np.array(translations), K, FACTOR_DEPTH)
+    meta = NativeMeta(ids, np.array(rotations), np.array(translations), camera.K, FACTOR_DEPTH)
     boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in (i["bbox_visib"] for i in info)])
     color = (scene_dir / "rgb" / "000001.png").read_bytes()
     write_native_frame(NativePaths(root).frame("data", 48, 1), color, out.depth, label, meta, boxes)

@@ -46,7 +46,7 @@ from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta
 from datagen.format.shards import INSTANCE_FIELDS, DatasetReader, Frame, FrameLabels, init_dataset
 from datagen.labels import bbox_from_mask, bbox_from_points
 from datagen.objects import ObjectSet, load_bop_models
-from datagen.render import Renderer
+from datagen.render import RendererPool
 from datagen.scene import PlacedObject, Scene
 from datagen.ycbv.frames import NativeFrame, load_points_xyz, native_frames
 from datagen.ycbv.native import (
@@ -330,10 +330,10 @@ def _worker_objects(models_dir: str, obj_ids: tuple[int, ...]) -> ObjectSet:
 
 
 @functools.cache
-def _worker_renderer(width: int, height: int, backend: str) -> Renderer:
-    renderer = Renderer(width, height, backend=backend)
-    atexit.register(renderer.close)  # before interpreter shutdown, where PyOpenGL can no longer clean up quietly
-    return renderer
+def _worker_renderers(backend: str) -> RendererPool:
+    renderers = RendererPool(backend)
+    atexit.register(renderers.close)  # before interpreter shutdown, where PyOpenGL can no longer clean up quietly
+    return renderers
 
 
 def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
@@ -344,9 +344,9 @@ def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
         pose[:3, :3], pose[:3, 3] = R, t
         placed.append(PlacedObject(objects.by_id(int(obj_id)), pose))
     scene = Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3))
-    renderer = _worker_renderer(src.camera.width, src.camera.height, src.backend)
+    renderer = _worker_renderers(src.backend).for_camera(src.camera)
     renderer.set_scene(scene)
-    return renderer.render_silhouettes(np.eye(4), src.camera.K)
+    return renderer.render_silhouettes(np.eye(4))
 
 
 def _read_label(src: _NativeFrameSource) -> np.ndarray:
