@@ -26,7 +26,7 @@ from torch.utils.data import DataLoader, Dataset
 from datagen.format.atomic import file_sha256
 from datagen.format.camera import Camera
 from datagen.format.geometry import project_points
-from datagen.format.objects import ObjectSetMeta, ibb_keypoints
+from datagen.format.objects import DEFAULT_KEYPOINTS, ObjectSetMeta, ibb_keypoints
 from datagen.format.shards import Frame, FrameLabels, ShardWriter, init_dataset
 from datagen.format.shards.manifest import manifest_records
 from yolopose.data.augment import AugmentConfig
@@ -164,7 +164,8 @@ class FolderDataset(PoseDataset):
         self.objects = objects
         self.files = sorted((folder / "frames").glob("*.png"))
         self.frames = np.arange(len(self.files))
-        self._keypoints_3d = objects.keypoints(config.keypoints).astype(np.float64)
+        self.keypoints = DEFAULT_KEYPOINTS  # the loaders' default, as PoseDataset(source, config) has it
+        self._keypoints_3d = objects.keypoints(self.keypoints).astype(np.float64)
         self._ibb = np.asarray(json.loads((folder / "objects.json").read_text())["keypoints_ibb"], np.float64)
 
     def read(self, frame: int) -> tuple[int, int, np.ndarray, FrameLabels, np.ndarray]:
@@ -192,7 +193,7 @@ class FolderDataset(PoseDataset):
         return raw["scene_id"], raw["im_id"], K_frame, labels, image
 
 
-def checksum_seconds(shards: Path, repeats: int = 3) -> float:
+def checksum_seconds(shards: Path, repeats: int = 20) -> float:
     """Median seconds of hashing every shard of `shards` as the readers' check does (file_sha256; the files were
     just written, so from the page cache: the hash's own cost, not the disk's)."""
     files = [shards / record.file for record in manifest_records(shards)]
