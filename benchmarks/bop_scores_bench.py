@@ -23,8 +23,9 @@ import numpy as np
 import scipy.io
 from scipy.spatial.transform import Rotation
 
+from datagen.format.camera import Camera
 from datagen.format.symmetry import object_symmetry_transforms
-from datagen.pose_render import ObjectMeshes
+from datagen.rendering.pose_render import ObjectMeshes
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.bop_errors import mspd_error, mssd_error, vsd_errors
 from yolopose.evaluate.bop_scores import BopImage, evaluate_bop
@@ -95,10 +96,11 @@ def main() -> None:
             )
 
         n = len(obj_id)
-        meshes.render_depths(K, 640, 480, obj_id, R, t)  # warm-up: the renderer and the meshes' GL buffers
-        render_s = median_s(lambda: meshes.render_depths(K, 640, 480, obj_id, R_e, t_e), args.repeats)
-        gts = meshes.render_depths(K, 640, 480, obj_id, R, t)
-        ests = meshes.render_depths(K, 640, 480, obj_id, R_e, t_e)
+        camera = Camera.from_K(K, 640, 480)
+        meshes.render_depths(camera, obj_id, R, t)  # warm-up: the renderer and the meshes' GL buffers
+        render_s = median_s(lambda: meshes.render_depths(camera, obj_id, R_e, t_e), args.repeats)
+        gts = meshes.render_depths(camera, obj_id, R, t)
+        ests = meshes.render_depths(camera, obj_id, R_e, t_e)
         diameters = {int(i): float(meta.diameters[meta.class_index([i])[0]]) for i in obj_id}
         error_s = median_s(
             lambda: [vsd_errors(ests[k], gts[k], depth, K, diameters[int(obj_id[k])]) for k in range(n)], args.repeats

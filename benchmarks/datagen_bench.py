@@ -44,9 +44,10 @@ from datagen.format.shards import ShardWriter, init_dataset
 from datagen.format.shards.manifest import completed_shards
 from datagen.objects import load_bop_models
 from datagen.preview import tile
-from datagen.render import RenderConfig, Renderer
-from datagen.scene import SceneConfig, camera_trajectory
-from datagen.scene_sampling import prepare_objects, sample_scene
+from datagen.rendering.renderer import RenderConfig, Renderer
+from datagen.scenes.config import SceneConfig
+from datagen.scenes.sampling import prepare_objects, sample_scene
+from datagen.scenes.trajectory import camera_trajectory
 from datagen.sequence import render_sequence, sequence_rng
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "ycbv"

@@ -26,7 +26,7 @@ from benchmarks.diagnose import evaluate_and_diagnose
 from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
-from datagen.scene import SceneConfig
+from datagen.scenes.config import SceneConfig
 from yolopose.config import builtin_config, load_train_config
 from yolopose.train.logger import plot_learning_curve, read_metrics
 from yolopose.train.trainer import LAST, train

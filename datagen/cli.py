@@ -37,7 +37,7 @@ from datagen.format.summary import dataset_summary, format_summary
 from datagen.format.verify import index_ranges, missing_shards, verify_dataset
 from datagen.generate import GenerationError, GeneratorConfig, generate_dataset
 from datagen.preview import write_contact_sheet
-from datagen.render_backend import RenderBackendError
+from datagen.rendering.backend import RenderBackendError
 from datagen.ycbv import YcbvImportConfig
 
 # Bad input (`INPUT_ERRORS`) and the generator's own failures end as one line; anything else keeps its traceback.

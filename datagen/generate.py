@@ -38,9 +38,9 @@ from datagen.format.shards import (
 )
 from datagen.format.shards.manifest import listed_intact_shards
 from datagen.objects import ObjectSet, load_object_set, model_files
-from datagen.render import RenderConfig, Renderer
-from datagen.scene import SceneConfig
-from datagen.scene_sampling import prepare_objects
+from datagen.rendering.renderer import RenderConfig, Renderer
+from datagen.scenes.config import SceneConfig
+from datagen.scenes.sampling import prepare_objects
 from datagen.sequence import render_sequence
 from datagen.workers import worker_count
 

@@ -20,8 +20,8 @@ from datagen.format import label_rules
 from datagen.format.camera import Camera
 from datagen.format.geometry import all_in_front
 from datagen.format.shards import FrameLabels
-from datagen.render import RenderOutput
-from datagen.scene import Scene
+from datagen.rendering.renderer import RenderOutput
+from datagen.scenes.record import Scene
 
 NO_BOX = np.array(label_rules.NO_BOX, np.float32)
 

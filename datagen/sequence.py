@@ -1,7 +1,7 @@
 """One rendered, labeled sequence: a pure function of (dataset seed, scene_id).
 
 The RNG `default_rng(SeedSequence([seed, scene_id]))` draws the scene first (its objects from the dataset-wide balanced
-rotation of `datagen.scene_sampling.balanced_objects`, also keyed by (seed, scene_id)), then the camera trajectory (a
+rotation of `datagen.scenes.sampling.balanced_objects`, also keyed by (seed, scene_id)), then the camera trajectory (a
 fixed number of draws: n_frames only sets how densely the same arc is sampled), so reruns reproduce every frame.
 Image ids are 0-based frame indices within the sequence (im_id = i for the i-th frame).
 """
@@ -15,9 +15,10 @@ import numpy as np
 from datagen.format.shards import Frame
 from datagen.labels import compute_labels
 from datagen.objects import ObjectSet
-from datagen.render import Renderer
-from datagen.scene import SceneConfig, camera_trajectory
-from datagen.scene_sampling import sample_scene
+from datagen.rendering.renderer import Renderer
+from datagen.scenes.config import SceneConfig
+from datagen.scenes.sampling import sample_scene
+from datagen.scenes.trajectory import camera_trajectory
 
 
 def sequence_rng(seed: int, scene_id: int) -> np.random.Generator:

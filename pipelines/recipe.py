@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
-from datagen.scene import SceneConfig
+from datagen.scenes.config import SceneConfig
 from yolopose.config import builtin_config, load_config_tree
 
 CPU_INPUT_HW = tuple(load_config_tree(builtin_config("cpu"))["data"]["input_size"])

@@ -16,6 +16,7 @@ from datagen.format.codecs import CodecError, decode_image
 from datagen.format.geometry import project_points
 from datagen.format.shards import DatasetError, DatasetReader, completed_shards
 from datagen.generate import GeneratorConfig, generate_dataset
+from datagen.importing import ImportFormatError
 from datagen.objects import load_bop_models
 from yolopose.evaluate.evaluator import bop_results_name
 
@@ -253,7 +254,7 @@ def test_keyframes_and_targets_select_frames(exported: Path, ycbv_models_dir: Pa
 
 
 def _expect_error(root: Path, out: Path, match: str, ycbv_models_dir: Path, **kwargs: object) -> None:
-    with pytest.raises(BopFormatError, match=match):
+    with pytest.raises(ImportFormatError, match=match):
         import_bop(
             ImportConfig(dataset_root=root, split="test", models_dir=ycbv_models_dir, **kwargs), out, progress=False
         )

@@ -13,11 +13,12 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.bop_scores_bench import native_frame, perturbed
 from datagen.bop import ImportConfig, export_bop, import_bop
+from datagen.format.camera import Camera
 from datagen.format.objects import read_models_info
 from datagen.format.shards import DatasetReader
 from datagen.format.symmetry import MAX_SYM_DISC_STEP, symmetry_transforms
 from datagen.generate import GeneratorConfig, generate_dataset
-from datagen.pose_render import ObjectMeshes
+from datagen.rendering.pose_render import ObjectMeshes
 from yolopose.cli import main
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.bop_errors import VSD_TAUS, mspd_error, mssd_error, sphere_projections_overlap, vsd_errors
@@ -165,7 +166,7 @@ def test_mssd_and_mspd_equal_bop_toolkits_formulas_on_the_real_test_frame(ycbv_d
 
 
 def _render(meshes, obj_id: int, R: np.ndarray, t: np.ndarray, size=(640, 480)) -> np.ndarray:  # noqa: ANN001, N803
-    return meshes.render_depths(K_YCBV, *size, np.array([obj_id]), R[None], t[None])[0]
+    return meshes.render_depths(Camera.from_K(K_YCBV, *size), np.array([obj_id]), R[None], t[None])[0]
 
 
 def test_vsd_of_the_true_pose_is_zero_and_of_a_pose_behind_a_perfect_occluder_one(meshes) -> None:  # noqa: ANN001
@@ -216,8 +217,9 @@ def test_vsd_equals_bop_toolkits_formula_on_a_real_depth_frame(ycbv_dir: Path, m
         pytest.skip(f"the real YCB-Video depth frame 0001/000001 is not in {ycbv_dir / 'real_native'}")
     obj_id, R, t, K, depth = native_frame(ycbv_dir, "0001", "000001")  # noqa: N806
     R_e, t_e = perturbed(R, t, seed=5)  # noqa: N806
-    gts = meshes.render_depths(K, 640, 480, obj_id, R, t)
-    ests = meshes.render_depths(K, 640, 480, obj_id, R_e, t_e)
+    camera = Camera.from_K(K, 640, 480)
+    gts = meshes.render_depths(camera, obj_id, R, t)
+    ests = meshes.render_depths(camera, obj_id, R_e, t_e)
     for k, i in enumerate(obj_id):
         diameter = models_info[int(i)]["diameter"] / 1000.0
         ours = vsd_errors(ests[k], gts[k], depth, K, diameter)
@@ -238,15 +240,15 @@ class _CountingMeshes:
     def vertices(self, obj_id: int) -> np.ndarray:
         return self.meshes.vertices(obj_id)
 
-    def render_depths(self, K, width, height, obj_ids, R, t) -> np.ndarray:  # noqa: ANN001, N803
+    def render_depths(self, camera, obj_ids, R, t) -> np.ndarray:  # noqa: ANN001, N803
         self.poses += len(obj_ids)
-        return self.meshes.render_depths(K, width, height, obj_ids, R, t)
+        return self.meshes.render_depths(camera, obj_ids, R, t)
 
 
 def test_vsd_renders_only_poses_whose_bounding_spheres_images_overlap(meshes) -> None:  # noqa: ANN001
     R = Rotation.from_euler("xyz", [2.0, 0.3, 0.1]).as_matrix()  # noqa: N806
     truth = np.array([[-0.12, 0.0, 0.8], [0.15, 0.05, 0.9]])
-    test = meshes.render_depths(K_YCBV, 640, 480, np.array([2, 5]), np.stack([R, R]), truth)
+    test = meshes.render_depths(Camera.from_K(K_YCBV, 640, 480), np.array([2, 5]), np.stack([R, R]), truth)
     depth = np.where(test > 0, test, np.inf).min(axis=0)
     image = BopImage(0, 1, K_YCBV, 640, 480, np.array([2, 5]), np.stack([R, R]), truth, np.ones(2),
                      np.where(np.isfinite(depth), depth, 0).astype(np.float32))  # fmt: skip

@@ -173,7 +173,7 @@ def test_real_ycbv_meshes(ycbv_models_dir: Path, tmp_path: Path):
 def test_scenes_without_objects_give_frames_without_labels(tmp_path: Path):
     """objects_per_scene (0, k): an empty table is a valid negative frame, not a crash that every rerun repeats."""
     from datagen.format.verify import verify_dataset
-    from datagen.scene import SceneConfig
+    from datagen.scenes.config import SceneConfig
 
     generate_dataset(tiny_config(scene=SceneConfig(objects_per_scene=(0, 0))), tmp_path, progress=False)
     reader = DatasetReader(tmp_path)
@@ -215,7 +215,7 @@ def test_resume_refuses_changed_model_files(ycbv_models_dir: Path, tmp_path: Pat
 
 def test_physics_scenes_resume_byte_identical(ycbv_models_dir: Path, tmp_path: Path):
     """Settled (PyBullet) scenes on the real meshes: shard ranges run separately and two workers equal one run."""
-    from datagen.scene import SceneConfig
+    from datagen.scenes.config import SceneConfig
 
     scene = SceneConfig(pose_prior={"upright": 0.4, "stable": 0.0, "drop": 0.6})
     config = tiny_config(objects=str(ycbv_models_dir), obj_ids=[1, 2, 10, 14], sequences_per_shard=1, scene=scene)

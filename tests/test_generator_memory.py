@@ -11,7 +11,8 @@ import pytest
 import trimesh
 
 from datagen import generate
-from datagen.physics import PhysicsConfig, Simulation, _convex_mesh_shape, convex_collision_shape
+from datagen.scenes.config import PhysicsConfig
+from datagen.scenes.physics import Simulation, _convex_mesh_shape, convex_collision_shape
 from tests.test_generate import assert_same_dataset, tiny_config
 
 

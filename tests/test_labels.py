@@ -13,8 +13,8 @@ from datagen.format.camera import Camera
 from datagen.format.geometry import project_points
 from datagen.labels import bbox_from_mask, bbox_from_points, pose_in_camera
 from datagen.objects import load_bop_models
-from datagen.render import Renderer
-from datagen.scene import SceneConfig
+from datagen.rendering.renderer import Renderer
+from datagen.scenes.config import SceneConfig
 from datagen.sequence import render_sequence
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
@@ -120,9 +120,9 @@ def test_sequence_is_identical_in_another_process(objects, renderer, ycbv_models
         f"""
         import hashlib, numpy as np
         from datagen.objects import load_bop_models
-        from datagen.render import Renderer
+        from datagen.rendering.renderer import Renderer
         from datagen.format.camera import Camera
-        from datagen.scene import SceneConfig
+        from datagen.scenes.config import SceneConfig
         from datagen.sequence import render_sequence
         objects = load_bop_models({str(ycbv_models_dir)!r}, {OBJ_IDS})
         with Renderer(Camera()) as renderer:

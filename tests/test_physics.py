@@ -16,10 +16,10 @@ from datagen.cache import CACHE_DIR_ENV
 from datagen.format.realism import realism_summary
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.objects import load_bop_models
-from datagen.physics import PhysicsConfig, Simulation, convex_collision_shape, object_collision_shape
-from datagen.placement import stable_poses
-from datagen.scene import SceneConfig
-from datagen.scene_sampling import balanced_objects, sample_scene
+from datagen.scenes.config import PhysicsConfig, SceneConfig
+from datagen.scenes.physics import Simulation, convex_collision_shape, object_collision_shape
+from datagen.scenes.placement import stable_poses
+from datagen.scenes.sampling import balanced_objects, sample_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 OBJ_IDS = [1, 2, 10, 14]  # can, cracker box, banana, mug: cheap to decompose, two of them tall
@@ -141,7 +141,7 @@ def test_decompositions_and_stable_poses_are_cached_across_processes(tmp_path: P
     monkeypatch.setenv(CACHE_DIR_ENV, str(tmp_path))
     # A tube is concave: V-HACD splits it into several convex parts (its hull would fill the hole).
     code = (
-        "import trimesh; from datagen.physics import object_collision_shape;"
+        "import trimesh; from datagen.scenes.physics import object_collision_shape;"
         "m = trimesh.creation.annulus(r_min=0.03, r_max=0.04, height=0.08);"
         "print(object_collision_shape(m).obj_file)"
     )
@@ -156,7 +156,7 @@ def test_decompositions_and_stable_poses_are_cached_across_processes(tmp_path: P
 
 
 def test_a_corrupt_cache_entry_is_recomputed(objects, tmp_path: Path, monkeypatch):
-    import datagen.placement as placement
+    import datagen.scenes.placement as placement
 
     monkeypatch.setenv(CACHE_DIR_ENV, str(tmp_path))
     monkeypatch.setattr(placement, "_STABLE_POSES", {})

@@ -17,10 +17,12 @@ from datagen.format.geometry import project_points
 from datagen.format.objects import box_corners
 from datagen.labels import compute_labels
 from datagen.objects import load_bop_models
-from datagen.render import RenderConfig, Renderer, RendererPool
-from datagen.render_backend import RenderBackendError
-from datagen.scene import AppearanceConfig, PlacedObject, Scene, SceneConfig, camera_trajectory
-from datagen.scene_sampling import sample_scene
+from datagen.rendering.backend import RenderBackendError
+from datagen.rendering.renderer import RenderConfig, Renderer, RendererPool
+from datagen.scenes.config import AppearanceConfig, SceneConfig
+from datagen.scenes.record import PlacedObject, Scene
+from datagen.scenes.sampling import sample_scene
+from datagen.scenes.trajectory import camera_trajectory
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
 SHARED_FRAME = SHARED_YCBV / "test_sample" / "000048" / "rgb" / "000001.png"
@@ -209,10 +211,11 @@ def test_osmesa_backend_renders(ycbv_models_dir):
         f"""
         import numpy as np
         from datagen.objects import load_bop_models
-        from datagen.render import Renderer, OSMESA_RECREATE_EVERY
+        from datagen.rendering.renderer import Renderer, OSMESA_RECREATE_EVERY
         from datagen.format.camera import Camera
-        from datagen.scene import SceneConfig, camera_trajectory
-        from datagen.scene_sampling import sample_scene
+        from datagen.scenes.config import SceneConfig
+        from datagen.scenes.trajectory import camera_trajectory
+        from datagen.scenes.sampling import sample_scene
         objects = load_bop_models({str(ycbv_models_dir)!r}, [2, 5])
         camera, config = Camera(width=160, height=120, fx=266.7, fy=266.9, cx=78.2, cy=60.3), SceneConfig()
         rng = np.random.default_rng(0)
@@ -451,7 +454,7 @@ def test_clipped_fraction_of_the_real_frame():
 
 def test_backend_hint_names_only_missing_libraries(monkeypatch):
     """Was: 'install libegl1 libegl-mesa0' whatever was installed."""
-    import datagen.render_backend as render_backend
+    import datagen.rendering.backend as render_backend
 
     installed = {"EGL": "libEGL.so.1", "EGL_mesa": "libEGL_mesa.so.0", "OSMesa": "libOSMesa.so.8"}
     monkeypatch.setattr(render_backend.ctypes.util, "find_library", lambda name: installed.get(name))
@@ -464,7 +467,7 @@ def test_backend_hint_names_only_missing_libraries(monkeypatch):
 
 def test_a_crashing_backend_probe_is_one_clear_error(monkeypatch):
     """A broken OSMesa driver segfaulted the generator (exit 139, no message); the probe's child takes the crash."""
-    import datagen.render_backend as render_backend
+    import datagen.rendering.backend as render_backend
 
     monkeypatch.setattr(render_backend, "_PROBE_SCRIPT", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)")
     render_backend.probe_backend.cache_clear()
@@ -478,7 +481,7 @@ def test_a_crashing_backend_probe_is_one_clear_error(monkeypatch):
 
 @pytest.mark.skipif(ctypes.util.find_library("OSMesa") is None, reason="libosmesa6 is not installed")
 def test_the_real_osmesa_probe_passes():
-    import datagen.render_backend as render_backend
+    import datagen.rendering.backend as render_backend
 
     render_backend.probe_backend.cache_clear()
     render_backend.probe_backend("osmesa")  # raises if the installed driver cannot draw a frame

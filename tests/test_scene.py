@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from datagen.appearance import image_texture, random_texture
 from datagen.objects import load_bop_models
-from datagen.placement import convex_hull_2d, polygon_separation, stable_poses
-from datagen.scene import AppearanceConfig, SceneConfig, SceneConfigError, camera_trajectory
-from datagen.scene_sampling import sample_scene
+from datagen.scenes.appearance import image_texture, random_texture
+from datagen.scenes.config import AppearanceConfig, SceneConfig, SceneConfigError
+from datagen.scenes.placement import convex_hull_2d, polygon_separation, stable_poses
+from datagen.scenes.sampling import sample_scene
+from datagen.scenes.trajectory import camera_trajectory
 
 OBJ_IDS = [1, 2, 5, 10, 14, 15]
 CONFIG = SceneConfig(physics={"enabled": False})  # kinematic placement: disjoint footprints

@@ -17,7 +17,7 @@ import torch
 
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
-from datagen.scene import SceneConfig
+from datagen.scenes.config import SceneConfig
 from yolopose.config import OptimConfig, ScheduleConfig, builtin_config, load_train_config
 from yolopose.data.dataset import build_loader
 from yolopose.model.detector import build_model

@@ -17,8 +17,8 @@ from datagen.format.objects import YCBV_NAMES
 from datagen.format.shards import DatasetReader
 from datagen.labels import bbox_from_mask
 from datagen.objects import load_bop_models
-from datagen.render import Renderer
-from datagen.scene import PlacedObject, Scene
+from datagen.rendering.renderer import Renderer
+from datagen.scenes.record import PlacedObject, Scene
 from datagen.ycbv import (
     FRAMES_CACHE,
     NativeFormatError,

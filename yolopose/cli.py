@@ -151,12 +151,12 @@ def _evaluate(args: argparse.Namespace) -> int:
 @contextlib.contextmanager
 def _object_meshes(models: Path | None, data_dir: Path) -> Iterator[ObjectMeshes | None]:
     """--models: the data's meshes for BOP's VSD. The one place the yolopose command reaches the renderer
-    (datagen.pose_render), imported only when the flag is given (docs/architecture.md)."""
+    (datagen.rendering.pose_render), imported only when the flag is given (docs/architecture.md)."""
     if models is None:
         yield None
         return
-    from datagen.pose_render import ObjectMeshes as Meshes
-    from datagen.render_backend import RenderBackendError
+    from datagen.rendering.backend import RenderBackendError
+    from datagen.rendering.pose_render import ObjectMeshes as Meshes
 
     objects = DatasetReader(data_dir, verify_checksums=False).objects
     try:

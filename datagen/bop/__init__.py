@@ -3,19 +3,17 @@
 - `datagen.bop.io`: the BOP layout (every path template once: `ScenePaths`, `DatasetPaths`) and the JSON files
   (scene_gt, scene_gt_info, scene_camera, camera.json, models_info.json), in the spirit of bop_toolkit's inout.py.
 - `datagen.bop.selection`: split names, YCB-V keyframe lists, BOP test targets.
-- `datagen.bop.import_pipeline`: what every importer (this one and datagen.ycbv) shares: header checks,
-  `check_instance_labels` (the label rules of `datagen verify`, applied before writing), `write_import_shards` and
-  `map_in_workers` (the one process pool), `ImportSummary`.
-- `datagen.bop.importer`: `ImportConfig` (the one spelling of the import options) and `import_bop` (BOP -> shards).
+- `datagen.bop.importer`: `ImportConfig` (the shared `datagen.importing.ImportOptions` and BOP's own) and
+  `import_bop` (BOP -> shards), on the import pipeline that datagen.ycbv uses too (`datagen.importing`).
 - `datagen.bop.exporter`: `export_bop` (shards -> a BOP split).
 
-Camera intrinsics are read and written through `datagen.format.camera.Camera` (its BOP forms), which checks them.
+`BopFormatError` is the kind of `datagen.importing.ImportFormatError` that BOP's files raise. Camera intrinsics are
+read and written through `datagen.format.camera.Camera` (its BOP forms), which checks them.
 Millimetres exist only in this package: everything it returns to the rest of the project is in metres
 (docs/architecture.md). docs/bop.md describes the mapping.
 """
 
 from datagen.bop.exporter import EXPORT_DEPTH_SCALE, ExportSummary, export_bop
-from datagen.bop.import_pipeline import ImportSummary
 from datagen.bop.importer import ImportConfig, import_bop
 from datagen.bop.io import (
     BopFormatError,
@@ -41,7 +39,6 @@ __all__ = [
     "DatasetPaths",
     "ExportSummary",
     "ImportConfig",
-    "ImportSummary",
     "ScenePaths",
     "check_split",
     "export_bop",

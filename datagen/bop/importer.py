@@ -5,21 +5,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
+from pydantic import Field, field_serializer, field_validator
 
-from datagen.bop.import_pipeline import (
-    ImportSummary,
-    check_inside,
-    check_instance_labels,
-    decode,
-    image_size,
-    read_bytes,
-    selection_digest,
-    write_import_shards,
-)
 from datagen.bop.io import (
     MODELS_DIRS,
     BopFormatError,
@@ -40,6 +29,18 @@ from datagen.format.codecs import decode_image, decode_single_channel
 from datagen.format.geometry import project_points
 from datagen.format.objects import ObjectSetMeta, read_models_info
 from datagen.format.shards import Frame, FrameLabels
+from datagen.importing import (
+    ImportOptions,
+    ImportSummary,
+    check_inside,
+    check_instance_labels,
+    decode,
+    image_size,
+    read_bytes,
+    selection_digest,
+    sorted_ids,
+    write_import_shards,
+)
 from datagen.objects import load_bop_models
 
 # BOP's dataset names (bop_toolkit's dataset_params): a results file is METHOD_DATASET-SPLIT.csv with one of them.
@@ -49,18 +50,13 @@ BOP_DATASET_NAMES = ("lm", "lmo", "tless", "tudl", "tyol", "ruapc", "icmi", "icb
 BOP_NAME_PATTERN = r"^[a-z0-9]+$"
 
 
-class ImportConfig(BaseModel):
-    """Everything that determines an imported dataset: the one spelling of the import options (the `datagen
+class ImportConfig(ImportOptions):
+    """Everything that determines an imported BOP dataset: the shared import options and BOP's own (the `datagen
     import-bop` flags take their defaults and help from here). Stored in the manifest, so a resume must match it."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     dataset_root: Path = Field(description="BOP dataset root, e.g. .../ycbv")
     split: str = Field(min_length=1, description="split folder under the root: test, train_real, train_pbr, ...")
     models_dir: Path | None = Field(None, description="BOP models dir (default: ROOT/models, models_eval)")
-    obj_ids: list[int] | None = Field(
-        None, description="only these objects; other instances are dropped (default: all)"
-    )
     scene_ids: list[int] | None = Field(None, description="comma-separated scene ids (default: all, or the lists')")
     im_ids: list[int] | None = Field(
         None, description="comma-separated image ids, in every selected scene (default: all)"
@@ -69,10 +65,6 @@ class ImportConfig(BaseModel):
     targets_file: Path | None = Field(
         None, description="BOP targets JSON, e.g. test_targets_bop19.json (default: none)"
     )
-    frames_per_shard: int = Field(500, gt=0, le=10_000, description="frames per shard file")
-    image_encoding: Literal["jpeg", "png"] = Field("jpeg", description="image encoding in the shards")
-    jpeg_quality: int = Field(95, ge=1, le=100, description="JPEG quality 1..100 (JPEG sources are stored unchanged)")
-    jpeg_subsampling: Literal["420", "444"] = Field("444", description="JPEG chroma subsampling (444: full colour)")
     with_depth: bool | None = Field(
         None, description="import depth/ (default: if every selected scene has it, as export-bop writes it)"
     )
@@ -96,14 +88,10 @@ class ImportConfig(BaseModel):
     def _plain_split(cls, value: str) -> str:
         return check_split(value)
 
-    @field_validator("obj_ids", "scene_ids", "im_ids")
+    @field_validator("im_ids")
     @classmethod
-    def _sorted_ids(cls, value: list[int] | None) -> list[int] | None:
-        if value is None:
-            return None
-        if not value or min(value) < 0:
-            raise ValueError(f"an id list must be non-empty and non-negative (or omitted for all), got {value}")
-        return sorted(set(value))
+    def _sorted_im_ids(cls, value: list[int] | None) -> list[int] | None:
+        return sorted_ids(value)
 
     def with_bop_dataset(self) -> ImportConfig:
         """This config with bop_dataset filled in: the root folder's name, lower case, letters and digits only

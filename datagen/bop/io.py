@@ -20,6 +20,7 @@ import numpy as np
 from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.format.label_rules import NO_BOX
+from datagen.importing import ImportFormatError
 
 RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
 GT_KEYS = ("cam_R_m2c", "cam_t_m2c", "obj_id")
@@ -35,7 +36,7 @@ MODELS_DIRS = ("models", "models_eval")
 BOP_PIXEL_OFFSET = 0.5
 
 
-class BopFormatError(ValueError):
+class BopFormatError(ImportFormatError):
     """A BOP dataset, list file or export target that cannot be used; the message names the file and the problem."""
 
 

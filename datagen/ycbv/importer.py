@@ -1,11 +1,11 @@
 """Import: native YCB-Video frames (PoseCNN's layout, datagen.ycbv.native) -> shards, poses in the BOP model frames.
 
 The shard contract is the BOP import's (docs/bop.md): same fields and units, same checks before anything is written,
-resume by manifest, one worker process per shard (the import pipeline both share, datagen.bop.import_pipeline). What
+resume by manifest, one worker process per shard (the import pipeline both share, datagen.importing). What
 differs is where the labels come from: poses from `-meta.mat`, mapped from each object's native frame into its BOP
 frame with the transform derived from `points.xyz` and the BOP mesh (datagen.ycbv.frames); the visible mask from
-`-label.png`; px_count_all from the BOP model's silhouette rendered at the pose (datagen.render), united with the
-labelled pixels so that visib_fract = px_count_visib / px_count_all stays within [0, 1]; bbox_obj and keypoints
+`-label.png`; px_count_all from the BOP model's silhouette rendered at the pose (datagen.rendering.renderer), united
+with the labelled pixels so that visib_fract = px_count_visib / px_count_all stays within [0, 1]; bbox_obj and keypoints
 projected from the model; K is the `-meta.mat` intrinsic_matrix, checked as a Camera of the color image.
 
 Each frame's poses are checked against its own label image before anything is written (`_check_frame`, in worker
@@ -24,10 +24,17 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator
+from pydantic import Field, field_serializer
 from tqdm import tqdm
 
-from datagen.bop.import_pipeline import (
+from datagen.format.atomic import write_text_atomic
+from datagen.format.camera import Camera
+from datagen.format.codecs import decode_image, decode_single_channel
+from datagen.format.geometry import project_points
+from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta, read_models_info
+from datagen.format.shards import INSTANCE_FIELDS, DatasetReader, Frame, FrameLabels, init_dataset
+from datagen.importing import (
+    ImportOptions,
     ImportSummary,
     check_instance_labels,
     decode,
@@ -37,17 +44,10 @@ from datagen.bop.import_pipeline import (
     selection_digest,
     write_import_shards,
 )
-from datagen.bop.importer import ImportConfig
-from datagen.format.atomic import write_text_atomic
-from datagen.format.camera import Camera
-from datagen.format.codecs import decode_image, decode_single_channel
-from datagen.format.geometry import project_points
-from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta, read_models_info
-from datagen.format.shards import INSTANCE_FIELDS, DatasetReader, Frame, FrameLabels, init_dataset
 from datagen.labels import bbox_from_mask, bbox_from_points
 from datagen.objects import ObjectSet, load_bop_models
-from datagen.render import RendererPool
-from datagen.scene import PlacedObject, Scene
+from datagen.rendering.renderer import RendererPool
+from datagen.scenes.record import PlacedObject, Scene
 from datagen.ycbv.frames import NativeFrame, load_points_xyz, native_frames
 from datagen.ycbv.native import (
     NativeFormatError,
@@ -70,15 +70,9 @@ MIN_LABEL_INSIDE_SILHOUETTE = 0.9
 CHECK_CHUNK_FRAMES = 16  # frames per task of the label check's worker processes
 
 
-def _field(name: str) -> object:
-    # The options shared with import-bop keep one spelling: its field (default, bounds, help).
-    return ImportConfig.model_fields[name]
-
-
-class YcbvImportConfig(BaseModel):
-    """Everything that determines a native YCB-Video import (the `datagen import-ycbv` flags); kept in the manifest."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class YcbvImportConfig(ImportOptions):
+    """Everything that determines a native YCB-Video import: the shared import options and its own (the `datagen
+    import-ycbv` flags); kept in the manifest."""
 
     dataset_root: Path = Field(description="YCB-Video root: data/, data_syn/, image_sets/, models/<name>/points.xyz")
     models_dir: Path = Field(description="BOP ycbv models dir (models_info.json, obj_XXXXXX.ply in mm)")
@@ -89,11 +83,6 @@ class YcbvImportConfig(BaseModel):
         "(default: every frame with a -meta.mat)",
     )
     scene_ids: list[int] | None = Field(None, description="comma-separated video ids (default: all, or the set's)")
-    obj_ids: list[int] | None = _field("obj_ids")
-    frames_per_shard: int = _field("frames_per_shard")
-    image_encoding: Literal["jpeg", "png"] = _field("image_encoding")
-    jpeg_quality: int = _field("jpeg_quality")
-    jpeg_subsampling: Literal["420", "444"] = _field("jpeg_subsampling")
     with_depth: bool = Field(False, description="import -depth.png")
     with_masks: bool = Field(False, description="import -label.png as the visible-mask label image")
     model_points: MetricPointsSource = Field(
@@ -104,15 +93,6 @@ class YcbvImportConfig(BaseModel):
     @field_serializer("dataset_root", "models_dir")
     def _absolute(self, value: Path) -> str:
         return str(value.expanduser().absolute())
-
-    @field_validator("obj_ids", "scene_ids")
-    @classmethod
-    def _sorted_ids(cls, value: list[int] | None) -> list[int] | None:
-        if value is None:
-            return None
-        if not value or min(value) < 0:
-            raise ValueError(f"an id list must be non-empty and non-negative (or omitted for all), got {value}")
-        return sorted(set(value))
 
     def image_set_file(self) -> Path | None:
         """The image set file: a bare name (`keyframe`) is ROOT/image_sets/<name>.txt, anything else a path."""

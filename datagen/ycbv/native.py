@@ -20,8 +20,8 @@ import cv2
 import numpy as np
 import scipy.io
 
-from datagen.bop.io import BopFormatError
 from datagen.format.objects import YCBV_NAMES
+from datagen.importing import ImportFormatError
 
 SPLITS = ("data", "data_syn")
 # data_syn has no videos: its frames are one scene with this id (real videos are 0000-0091).
@@ -29,7 +29,7 @@ SYN_SCENE_ID = 10_000
 META_KEYS = ("poses", "cls_indexes", "intrinsic_matrix", "factor_depth")
 
 
-class NativeFormatError(BopFormatError):
+class NativeFormatError(ImportFormatError):
     """A native YCB-Video file or list that cannot be used; the message names the file and the problem."""
 
 

@@ -13,7 +13,7 @@ Reimplemented from the definitions of bop_toolkit (`eval_calc_errors.py`, `eval_
 
 VSD needs the test image's depth and the object's depth rendered at both poses. This module renders nothing: the
 caller hands in an `ObjectMeshes` (the `yolopose evaluate --models DIR` command builds one from datagen's renderer,
-datagen.pose_render), so yolopose.evaluate never loads pyrender or trimesh.
+datagen.rendering.pose_render), so yolopose.evaluate never loads pyrender or trimesh.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from typing import Protocol
 import numpy as np
 
 from datagen.format.atomic import write_bytes_atomic
+from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import DatasetReader
 from datagen.format.symmetry import MAX_SYM_DISC_STEP, object_symmetry_transforms
@@ -68,16 +69,8 @@ class ObjectMeshes(Protocol):
         """(P, 3) metres: the mesh's vertices in the model frame."""
         ...
 
-    def render_depths(
-        self,
-        K: np.ndarray,
-        width: int,
-        height: int,
-        obj_ids: np.ndarray,
-        R: np.ndarray,
-        t: np.ndarray,  # noqa: N803
-    ) -> np.ndarray:
-        """(n, height, width) float32 metres: each posed object's depth rendered alone, 0 where it is not."""
+    def render_depths(self, camera: Camera, obj_ids: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:  # noqa: N803
+        """(n, height, width) float32 metres: each posed object's depth seen by `camera` alone, 0 where it is not."""
         ...
 
 
@@ -95,6 +88,10 @@ class BopImage:
     t: np.ndarray  # (n, 3) metres
     visib_fract: np.ndarray  # (n,)
     depth: np.ndarray | None = field(default=None, repr=False)  # (height, width) metres, 0 = no measurement
+
+    def camera(self) -> Camera:
+        """The image's camera (K and size), which the depth renders of its poses are seen through."""
+        return Camera.from_K(self.K, self.width, self.height, f"the intrinsics of image {self.scene_id}/{self.im_id}")
 
 
 # -- matching and recall ---------------------------------------------------------------------------------------------
@@ -418,7 +415,7 @@ def _render_image(
     R = np.concatenate([np.asarray(dets.R)[est] if est else np.zeros((0, 3, 3)), np.asarray(image.R)[inst]])  # noqa: N806
     t = np.concatenate([np.asarray(dets.t)[est] if est else np.zeros((0, 3)), np.asarray(image.t)[inst]])
     depths = (
-        meshes.render_depths(image.K, image.width, image.height, obj_ids.astype(np.int64), R, t)
+        meshes.render_depths(image.camera(), obj_ids.astype(np.int64), R, t)
         if len(obj_ids)
         else np.zeros((0, image.height, image.width), np.float32)
     )

@@ -1,27 +1,18 @@
-"""A tabletop scene: its settings (`SceneConfig` and its sections), its record (`Scene`) and the camera path through it.
+"""A tabletop scene's settings: `SceneConfig` and its sections (appearance, pose prior, physics), checked on load.
 
-World frame: z up, the table top is the plane z = 0 centred on the origin. A `Scene` is plain data (numpy arrays), so
-that `datagen.render` and `datagen.labels` derive all from it. `datagen.scene_sampling.sample_scene` draws one from a
-seeded RNG in the generator's order: the objects (balanced over the dataset), their placement by the pose prior
-(`datagen.placement`), settling (`datagen.physics`), then lights and textures (`datagen.appearance`);
-`camera_trajectory` then draws one sequence's arc of camera poses aimed at it.
+Every stage of `datagen.scenes` reads its settings here, and this module imports none of them: the record
+(`datagen.scenes.record`), the physics engine (`datagen.scenes.physics`) and the appearance sampler
+(`datagen.scenes.appearance`) all point here. World frame: z up, the table top is the plane z = 0 centred on the
+origin, the floor FLOOR_BELOW_TABLE below it.
 """
 
 from __future__ import annotations
 
 import functools
-import math
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-import trimesh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from datagen.objects import ObjectModel
-from datagen.physics import PhysicsConfig
-
-DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere", "cone")
 FLOOR_BELOW_TABLE = 0.75  # metres from the table top down to the floor
 ROOM_HEIGHT = 2.6  # metres from the floor to the ceiling
 MAX_OBJECT_HEIGHT = 0.35  # metres; bounds the look-at height (YCB objects stand < 0.3 m tall)
@@ -45,7 +36,7 @@ def ordered_range(value: tuple, name: str) -> tuple:
 
 
 class AppearanceConfig(BaseModel):
-    """How a scene looks beyond its geometry (drawn by datagen.appearance): spot lights, exposure, textures."""
+    """How a scene looks beyond its geometry (drawn by datagen.scenes.appearance): spot lights, exposure, textures."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -99,8 +90,8 @@ def texture_files(texture_dir: str) -> tuple[Path, ...]:
 
 
 class PosePrior(BaseModel):
-    """How objects are posed on the table (drawn by datagen.placement): the weights (normalised) of four ways, and how
-    tightly they stand.
+    """How objects are posed on the table (drawn by datagen.scenes.placement): the weights (normalised) of four ways,
+    and how tightly they stand.
 
     - upright: resting on its natural base, the stable pose whose "down" is nearest the model frame's -z (BOP YCB-V
       models are z-up: cans, boxes and bottles stand, flat objects lie flat), within `upright_max_tilt_deg`; an object
@@ -136,6 +127,23 @@ class PosePrior(BaseModel):
         if not 0.0 < self.clutter[0] <= self.clutter[1] <= 1.0:
             raise ValueError(f"pose_prior.clutter must be (low, high) with 0 < low <= high <= 1, got {self.clutter}")
         return self
+
+
+class PhysicsConfig(BaseModel):
+    """How scenes are settled. `enabled=False` keeps the kinematic placement (disjoint footprints, no contact)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = True
+    time_step: float = Field(1.0 / 240.0, gt=0.0, le=0.01)  # seconds per simulation step (fixed)
+    max_steps: int = Field(1200, ge=24)  # per settling round; bodies still moving after it are resampled
+    linear_rest: float = Field(0.005, gt=0.0)  # m/s: slower than this counts as at rest
+    angular_rest: float = Field(0.05, gt=0.0)  # rad/s
+    friction: float = Field(0.6, ge=0.0)  # lateral friction of every body and the table
+    rolling_friction: float = Field(0.002, ge=0.0)  # stops cans rolling for ever
+    max_penetration: float = Field(0.003, gt=0.0)  # metres: bodies sunk deeper into another are resampled
+    drop_height: tuple[float, float] = (0.01, 0.08)  # metres: a dropped body starts this far above everything
+    max_attempts: int = Field(3, ge=1)  # settling rounds; objects still failing after them are left out
 
 
 class SceneConfig(BaseModel):
@@ -210,129 +218,3 @@ class SceneConfig(BaseModel):
         if self.obj_ids is not None and len(self.obj_ids) == 0:
             raise ValueError("obj_ids must name at least one object (or be None for the whole set)")
         return self
-
-
-@dataclass(frozen=True)
-class PlacedObject:
-    """A labeled object instance: its model (mesh, keypoints, id) and 4x4 world-from-object pose."""
-
-    model: ObjectModel
-    world_from_obj: np.ndarray
-
-    @property
-    def obj_id(self) -> int:
-        return self.model.obj_id
-
-
-@dataclass(frozen=True)
-class Distractor:
-    """An unlabeled primitive resting on the table; `mesh()` builds its geometry in its own frame."""
-
-    shape: str  # one of DISTRACTOR_SHAPES
-    extents: np.ndarray  # (3,) metres: box sides, or (diameter, diameter, height) for round shapes
-    world_from_shape: np.ndarray  # (4, 4)
-    color: np.ndarray  # (3,) linear RGB in [0, 1]
-
-    def mesh(self) -> trimesh.Trimesh:
-        return distractor_mesh(self.shape, self.extents)
-
-
-def distractor_mesh(shape: str, extents: np.ndarray) -> trimesh.Trimesh:
-    """A distractor primitive centred on its own origin."""
-    extents = np.asarray(extents, np.float64)
-    if shape == "box":
-        return trimesh.creation.box(extents=extents)
-    radius, height = float(extents[0]) / 2, float(extents[2])
-    if shape == "cylinder":
-        return trimesh.creation.cylinder(radius=radius, height=height, sections=24)
-    if shape == "sphere":
-        return trimesh.creation.icosphere(subdivisions=2, radius=radius)
-    if shape == "cone":
-        cone = trimesh.creation.cone(radius=radius, height=height, sections=24)
-        cone.apply_translation([0.0, 0.0, -height / 2])  # trimesh's cone starts at z = 0
-        return cone
-    raise SceneConfigError(f"unknown distractor shape {shape!r}; choose one of {DISTRACTOR_SHAPES}")
-
-
-@dataclass(frozen=True)
-class Surface:
-    """A textured rectangle (table top or side, floor, wall, ceiling) facing its local +z axis."""
-
-    name: str
-    size: np.ndarray  # (2,) metres along local x and y
-    world_from_surface: np.ndarray  # (4, 4)
-    texture: np.ndarray  # (h, w, 3) uint8, tileable, repeated every texture_tile metres
-    texture_tile: float = 0.5  # metres covered by one copy of the texture
-
-
-@dataclass(frozen=True)
-class Light:
-    """A point light, or a spot light aimed at `target` (cone_deg > 0) whose shadow the renderer can cast."""
-
-    position: np.ndarray  # (3,) world, metres
-    color: np.ndarray  # (3,) in [0, 1]
-    intensity: float  # candela, before the scene's exposure
-    cone_deg: float = 0.0  # outer half-angle of a spot light's cone; 0 for a point light
-    target: np.ndarray | None = None  # (3,) world point a spot light is aimed at
-
-
-@dataclass(frozen=True)
-class Scene:
-    """One sequence's static world: labeled objects, distractors, table + room surfaces, lights."""
-
-    objects: tuple[PlacedObject, ...]
-    distractors: tuple[Distractor, ...]
-    surfaces: tuple[Surface, ...]
-    lights: tuple[Light, ...]
-    ambient: float
-    table_size: np.ndarray  # (2,) metres
-    look_at: np.ndarray  # (3,) world point the camera aims at: the centre of the objects' bounding box
-    exposure: float = 1.0  # multiplies every light's intensity and the ambient term (the camera's exposure)
-
-
-def spherical_direction(azimuth: float, elevation: float) -> np.ndarray:
-    """The unit vector at `azimuth` about +z from +x and `elevation` above the table plane (radians)."""
-    return np.array(
-        [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
-    )
-
-
-def look_at_pose(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
-    """World-from-camera 4x4 in the OpenCV convention (x right, y down, z forward) looking from eye at target."""
-    z = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)  # points down in the image because x is right and z forward
-    c, s = math.cos(roll), math.sin(roll)
-    rotation = np.stack([x, y, z], axis=1) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = eye
-    return pose
-
-
-def camera_trajectory(scene: Scene, config: SceneConfig, n_frames: int, rng: np.random.Generator) -> np.ndarray:
-    """A smooth arc of n_frames world-from-camera poses (n, 4, 4), OpenCV convention, aimed at scene.look_at.
-
-    Azimuth sweeps a random arc; distance, elevation and roll ease (cosine) between two random values each, so they
-    vary slowly and stay inside their configured ranges.
-    """
-    if n_frames < 1:
-        raise SceneConfigError(f"n_frames must be >= 1, got {n_frames}")
-    azimuth_start = rng.uniform(0.0, 2.0 * math.pi)
-    arc = math.radians(rng.uniform(*config.arc_deg)) * (1.0 if rng.random() < 0.5 else -1.0)
-    distance = rng.uniform(*config.camera_distance, size=2)
-    elevation = np.radians(rng.uniform(*config.elevation_deg, size=2))
-    roll = np.radians(rng.uniform(-config.roll_max_deg, config.roll_max_deg, size=2))
-    s = np.linspace(0.0, 1.0, n_frames) if n_frames > 1 else np.zeros(1)
-    ease = 0.5 - 0.5 * np.cos(math.pi * s)
-    poses = np.empty((n_frames, 4, 4))
-    for i in range(n_frames):
-        blend = float(ease[i])
-        d = distance[0] + (distance[1] - distance[0]) * blend
-        el = elevation[0] + (elevation[1] - elevation[0]) * blend
-        rl = roll[0] + (roll[1] - roll[0]) * blend
-        eye = scene.look_at + d * spherical_direction(azimuth_start + arc * float(s[i]), float(el))
-        poses[i] = look_at_pose(eye, scene.look_at, rl)
-    return poses

@@ -1,9 +1,15 @@
-"""The import pipeline that `import-bop` (datagen.bop.importer) and `import-ycbv` (datagen.ycbv.importer) share.
+"""What every import of another dataset into shards shares: `datagen import-bop` (datagen.bop.importer) and
+`datagen import-ycbv` (datagen.ycbv.importer) build on it.
 
-An import checks every selected frame before it writes anything: file headers here (`image_size`, `check_inside`),
-labels against the shard label rules (`check_instance_labels`). It then writes shards of `frames_per_shard` checked
-frames (`write_import_shards`), each shard read and labelled by the importer's own `read_frame`, resuming from the
-manifest. Work spread over processes goes through `map_in_workers`, the one process pool of both importers.
+- `ImportFormatError`: source files that cannot be imported (one line naming the file); `ImportFormatError` and
+  `NativeFormatError` are its kinds.
+- `ImportOptions`: the options every import takes (objects, scenes, shard size and image encoding), one spelling of
+  their defaults, bounds and help; `ImportConfig` and `YcbvImportConfig` add their own.
+- The pipeline: an import checks every selected frame before it writes anything: file headers here (`image_size`,
+  `check_inside`), labels against the shard label rules (`check_instance_labels`). It then writes shards of
+  `frames_per_shard` checked frames (`write_import_shards`), each shard read and labelled by the importer's own
+  `read_frame`, resuming from the manifest. Work spread over processes goes through `map_in_workers`, the one process
+  pool of both importers.
 """
 
 from __future__ import annotations
@@ -15,13 +21,13 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 from PIL import Image
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from tqdm import tqdm
 
-from datagen.bop.io import BopFormatError
 from datagen.format.cli import note
 from datagen.format.codecs import PNG_END, image_encoding_of
 from datagen.format.label_rules import first_failure, geometry_rules, value_rules
@@ -32,6 +38,41 @@ from datagen.workers import worker_count
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
+
+
+class ImportFormatError(ValueError):
+    """A dataset or list file that cannot be imported, or an export target that cannot be written; the message names
+    the file and the problem."""
+
+
+def sorted_ids(value: list[int] | None) -> list[int] | None:
+    """An id list option, sorted and without repeats; an empty or negative one is refused (None: all)."""
+    if value is None:
+        return None
+    if not value or min(value) < 0:
+        raise ValueError(f"an id list must be non-empty and non-negative (or omitted for all), got {value}")
+    return sorted(set(value))
+
+
+class ImportOptions(BaseModel):
+    """The options every import takes (the flags of `datagen import-bop` and `import-ycbv` take their defaults and
+    help from here). Stored in the manifest with the importer's own, so a resume must match them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    obj_ids: list[int] | None = Field(
+        None, description="only these objects; other instances are dropped (default: all)"
+    )
+    scene_ids: list[int] | None = Field(None, description="comma-separated scene ids (default: all)")
+    frames_per_shard: int = Field(500, gt=0, le=10_000, description="frames per shard file")
+    image_encoding: Literal["jpeg", "png"] = Field("jpeg", description="image encoding in the shards")
+    jpeg_quality: int = Field(95, ge=1, le=100, description="JPEG quality 1..100 (JPEG sources are stored unchanged)")
+    jpeg_subsampling: Literal["420", "444"] = Field("444", description="JPEG chroma subsampling (444: full colour)")
+
+    @field_validator("obj_ids", "scene_ids")
+    @classmethod
+    def _sorted_ids(cls, value: list[int] | None) -> list[int] | None:
+        return sorted_ids(value)
 
 
 # An importer's checked frames are its own type (they need `scene_id` and `im_id` here); its ReadFrame reads one and
@@ -72,7 +113,7 @@ class ImportSummary:
 def check_inside(path: Path, folder: Path) -> Path:
     """A scene folder may itself be a symlink (e.g. onto shared storage), but its files must not lead out of it."""
     if path.is_symlink() and not path.resolve().is_relative_to(folder.resolve()):
-        raise BopFormatError(f"{path} is a symlink to {path.resolve()}, outside its scene folder")
+        raise ImportFormatError(f"{path} is a symlink to {path.resolve()}, outside its scene folder")
     return path
 
 
@@ -80,7 +121,7 @@ def image_size(path: Path, folder: Path) -> tuple[int, int]:
     """(height, width) of an image file of `folder` from its header only; a PNG cut short (no IEND chunk at the end)
     is an error too."""
     if not path.is_file():
-        raise BopFormatError(f"{path} is missing")
+        raise ImportFormatError(f"{path} is missing")
     check_inside(path, folder)
     try:
         with Image.open(path) as image:
@@ -89,9 +130,9 @@ def image_size(path: Path, folder: Path) -> tuple[int, int]:
             file.seek(max(path.stat().st_size - len(PNG_END), 0))
             ending = file.read()
     except (OSError, ValueError) as err:
-        raise BopFormatError(f"{path} is not a readable image: {err}") from None
+        raise ImportFormatError(f"{path} is not a readable image: {err}") from None
     if is_png and ending != PNG_END:
-        raise BopFormatError(f"{path} is a truncated PNG (no IEND chunk at the end)")
+        raise ImportFormatError(f"{path} is a truncated PNG (no IEND chunk at the end)")
     return size
 
 
@@ -102,7 +143,7 @@ def check_instance_labels(
     K: np.ndarray | None = None,
     object_keypoints: np.ndarray | None = None,
 ) -> None:
-    """Raise BopFormatError for the first instance that breaks a shard label rule (the rules `datagen verify`
+    """Raise ImportFormatError for the first instance that breaks a shard label rule (the rules `datagen verify`
     applies, datagen.format.label_rules): one line, `where[k]` (the instance's name) and the rule.
 
     `labels`: FrameLabels fields in shard units (t in metres), any subset. With K (n, 3, 3) and object_keypoints
@@ -125,9 +166,9 @@ def check_instance_labels(
                 labels["bbox_obj"][k : k + 1],
             )
             if first_failure(in_mm) is None:
-                raise BopFormatError(f"{where[k]}: {failure[1]}; t looks like metres, BOP uses mm")
+                raise ImportFormatError(f"{where[k]}: {failure[1]}; t looks like metres, BOP uses mm")
     if failure is not None:
-        raise BopFormatError(f"{where[failure[0]]}: {failure[1]}")
+        raise ImportFormatError(f"{where[failure[0]]}: {failure[1]}")
 
 
 def selection_digest(frames: Sequence[Any]) -> str:
@@ -141,11 +182,11 @@ def selection_digest(frames: Sequence[Any]) -> str:
 
 
 def read_bytes(path: Path) -> bytes:
-    """The bytes of a source file; one that cannot be read is a BopFormatError naming it."""
+    """The bytes of a source file; one that cannot be read is a ImportFormatError naming it."""
     try:
         return path.read_bytes()
     except OSError as err:
-        raise BopFormatError(f"{path} cannot be read: {err.strerror}") from None
+        raise ImportFormatError(f"{path} cannot be read: {err.strerror}") from None
 
 
 def decode(path: Path, decoder: Callable[[bytes], np.ndarray], data: bytes | None = None) -> np.ndarray:
@@ -153,7 +194,7 @@ def decode(path: Path, decoder: Callable[[bytes], np.ndarray], data: bytes | Non
     try:
         return decoder(read_bytes(path) if data is None else data)
     except ValueError as err:  # CodecError
-        raise BopFormatError(f"{path} cannot be decoded: {err}") from None
+        raise ImportFormatError(f"{path} cannot be decoded: {err}") from None
 
 
 def write_import_shards(

@@ -1,11 +1,11 @@
 """Placement: where and how each chosen object stands on the table, from the pose prior to the settled poses.
 
-Each object's orientation comes from the pose prior (`datagen.scene.PosePrior`: upright on its natural base, a stable
-pose by probability, stacked on a standing object, or a random orientation dropped from above); standing objects get
-a random yaw and a spot where their 2D footprints (convex hulls projected onto the table) keep a small gap
-(separating-axis test), optionally slid into contact with the nearest one; stacked ones are centred on a support's
-flat top; distractors are placed like standing objects; the rest are dropped onto them, and PyBullet
-(datagen.physics) lets everything settle into contact: leaning, stacked. Without physics the footprints stay
+Each object's orientation comes from the pose prior (`datagen.scenes.config.PosePrior`: upright on its natural
+base, a stable pose by probability, stacked on a standing object, or a random orientation dropped from above);
+standing objects get a random yaw and a spot where their 2D footprints (convex hulls projected onto the table) keep
+a small gap (separating-axis test), optionally slid into contact with the nearest one; stacked ones are centred on a
+support's flat top; distractors are placed like standing objects; the rest are dropped onto them, and PyBullet
+(datagen.scenes.physics) lets everything settle into contact: leaning, stacked. Without physics the footprints stay
 disjoint and nothing touches. Labels come from the settled poses.
 """
 
@@ -22,8 +22,9 @@ from scipy.spatial import ConvexHull, QhullError
 from datagen.cache import cached_arrays, mesh_digest
 from datagen.format.geometry import transform_points
 from datagen.objects import ObjectModel
-from datagen.physics import CollisionShape, PhysicsConfig, Simulation, convex_collision_shape, object_collision_shape
-from datagen.scene import DISTRACTOR_SHAPES, Distractor, PlacedObject, SceneConfig, distractor_mesh
+from datagen.scenes.config import PhysicsConfig, SceneConfig
+from datagen.scenes.physics import CollisionShape, Simulation, convex_collision_shape, object_collision_shape
+from datagen.scenes.record import DISTRACTOR_SHAPES, Distractor, PlacedObject, distractor_mesh
 
 _MAX_PLACEMENT_TRIES = 100
 _CONTACT_TOLERANCE = 2e-4  # metres: how close to the contact position the bisection of a slide ends
@@ -329,7 +330,8 @@ def _settle(
     config: SceneConfig,
     rng: np.random.Generator,
 ) -> tuple[list[PlacedObject], list[Distractor]]:
-    """Drop `dropped` from random orientations above the placed bodies and let everything settle (datagen.physics).
+    """Drop `dropped` from random orientations above the placed bodies and let everything settle
+    (datagen.scenes.physics).
 
     Objects that fall off the table, keep moving or sink into another body are removed and dropped again (up to
     max_attempts rounds); distractors that do are left out. Returns the objects and distractors at their final poses.

@@ -26,11 +26,11 @@ from types import ModuleType
 
 import numpy as np
 import trimesh
-from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.transform import Rotation
 
 from datagen.cache import cached_file, mesh_digest
+from datagen.scenes.config import PhysicsConfig
 
 # V-HACD settings: resolution (voxels) trades accuracy for time (seconds to tens of seconds per YCB-V mesh, once).
 VHACD_PARAMS = {"resolution": 50_000, "maxNumVerticesPerCH": 32, "concavity": 0.0025}
@@ -50,23 +50,6 @@ DENSITY = 500.0  # kg/m^3, the same for all bodies: settling depends on mass rat
 _CONVEX_VOLUME_RATIO = 0.97  # a watertight mesh filling this much of its hull is treated as convex
 _TABLE_THICKNESS = 0.05  # metres: the table top is a static box whose top face is z = 0
 _FALLEN_BELOW = -0.02  # metres: a centre of mass this far below the table top has left it
-
-
-class PhysicsConfig(BaseModel):
-    """How scenes are settled. `enabled=False` keeps the kinematic placement (disjoint footprints, no contact)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    enabled: bool = True
-    time_step: float = Field(1.0 / 240.0, gt=0.0, le=0.01)  # seconds per simulation step (fixed)
-    max_steps: int = Field(1200, ge=24)  # per settling round; bodies still moving after it are resampled
-    linear_rest: float = Field(0.005, gt=0.0)  # m/s: slower than this counts as at rest
-    angular_rest: float = Field(0.05, gt=0.0)  # rad/s
-    friction: float = Field(0.6, ge=0.0)  # lateral friction of every body and the table
-    rolling_friction: float = Field(0.002, ge=0.0)  # stops cans rolling for ever
-    max_penetration: float = Field(0.003, gt=0.0)  # metres: bodies sunk deeper into another are resampled
-    drop_height: tuple[float, float] = (0.01, 0.08)  # metres: a dropped body starts this far above everything
-    max_attempts: int = Field(3, ge=1)  # settling rounds; objects still failing after them are left out
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,8 @@
 `ObjectMeshes` is what `yolopose.evaluate.bop_scores` takes as its `ObjectMeshes` protocol; `yolopose evaluate
 --models DIR` builds it (the one place the yolopose command line reaches the renderer, imported there only when the
 flag is given). Each image's poses render in one call: one scene of all of them, one depth pass per pose
-(datagen.render.Renderer.render_depths), one renderer per image size kept for the whole test set (RendererPool).
+(datagen.rendering.renderer.Renderer.render_depths), one renderer per image size kept for the whole test set
+(RendererPool).
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ import numpy as np
 from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetMeta, check_object_set
 from datagen.objects import load_object_set
-from datagen.render import RendererPool
-from datagen.scene import PlacedObject, Scene
+from datagen.rendering.renderer import RendererPool
+from datagen.scenes.record import PlacedObject, Scene
 
 
 class ObjectMeshes:
@@ -42,22 +43,13 @@ class ObjectMeshes:
         """(P, 3) metres: the mesh's vertices (what bop_toolkit's MSSD / MSPD maximise over)."""
         return np.asarray(self.objects.by_id(int(obj_id)).mesh.vertices, np.float64)
 
-    def render_depths(
-        self,
-        K: np.ndarray,
-        width: int,
-        height: int,
-        obj_ids: np.ndarray,
-        R: np.ndarray,
-        t: np.ndarray,  # noqa: N803
-    ) -> np.ndarray:
+    def render_depths(self, camera: Camera, obj_ids: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:  # noqa: N803
         """(n, height, width) float32 metres: each posed object's depth alone (camera = world frame), 0 elsewhere."""
         placed = []
         for obj_id, rotation, translation in zip(obj_ids, R, t, strict=True):
             pose = np.eye(4)
             pose[:3, :3], pose[:3, 3] = rotation, translation
             placed.append(PlacedObject(self.objects.by_id(int(obj_id)), pose))
-        camera = Camera.from_K(K, width, height, "the intrinsics of the image whose poses are scored")
         renderer = self._renderers.for_camera(camera)
         renderer.set_scene(Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3)))
         return renderer.render_depths(np.eye(4))

@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 from types import ModuleType
 
-from datagen.render_backend import RenderBackendError
+from datagen.rendering.backend import RenderBackendError
 
 # Narkowicz's fit of the ACES filmic curve on linear radiance: a toe, a linear middle and a soft shoulder that reaches
 # white at about 7x the radiance that plain clipping maps to white. pyrender's own gamma (1/2.2) follows it.
@@ -35,8 +35,9 @@ _CHEAP_SHADOW_LOOKUP = (
 _LIGHT_LOOPS = tuple(
     (f"i < n_{kind}_lights", f"i < N_{kind.upper()}_LIGHTS") for kind in ("directional", "spot", "point")
 )
-# The lit pass also writes each pixel's object code (`object_codes` of datagen.render's label renderer) into a second
-# color attachment, so the visible mask comes with the color image instead of from another pass over every mesh.
+# The lit pass also writes each pixel's object code (`object_codes` of datagen.rendering.renderer's label renderer)
+# into a second color attachment, so the visible mask comes with the color image instead of from another pass over
+# every mesh.
 _PYRENDER_OUTPUT_DECLARATION = "out vec4 frag_color;"
 _CODE_OUTPUT_DECLARATION = (
     "layout(location = 0) out vec4 frag_color;\nlayout(location = 1) out vec4 frag_code;\nuniform vec3 object_code;"

@@ -15,11 +15,11 @@ radiance with a filmic curve instead of clipping it at 1, and silhouette edges a
 (or by 2x supersampling).
 
 Longer than ~500 lines because the passes share one GL context and its framebuffers; pyrender's shader text is
-patched in datagen.render_shaders, the backend chosen in datagen.render_backend.
+patched in datagen.rendering.shaders, the backend chosen in datagen.rendering.backend.
 
 The OpenCV -> OpenGL camera conversion lives only in `_opengl_camera` (pose) and `_set_intrinsics` (intrinsics).
-The headless OpenGL platform (EGL | OSMesa) is chosen and probed in `datagen.render_backend`; pyrender's shader text
-is patched in `datagen.render_shaders`.
+The headless OpenGL platform (EGL | OSMesa) is chosen and probed in `datagen.rendering.backend`; pyrender's shader text
+is patched in `datagen.rendering.shaders`.
 """
 
 from __future__ import annotations
@@ -37,15 +37,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from datagen.format.camera import Camera
 from datagen.objects import ObjectModel
-from datagen.render_backend import (
+from datagen.rendering.backend import (
     RenderBackendError,
     backend_hint,
     destroy_egl_context,
     import_pyrender,
     probe_backend,
 )
-from datagen.render_shaders import patched_shader_dir, program_cache_class
-from datagen.scene import Light, Scene, Surface
+from datagen.rendering.shaders import patched_shader_dir, program_cache_class
+from datagen.scenes.record import Light, Scene, Surface
 
 ZNEAR, ZFAR = 0.05, 20.0  # metres; the room is at most a few metres across
 CODE_BITS = 24  # an RGB8 pixel holds a 24-bit code

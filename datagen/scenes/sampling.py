@@ -1,18 +1,20 @@
-"""Sampling one tabletop `Scene` from a seeded RNG, in the generator's order: which objects (balanced over the
-dataset), where they stand (`datagen.placement`, settled by `datagen.physics`), then the table, room and lights around
-them (`datagen.appearance`). The draws' order is part of the seeding contract: reordering them changes every dataset.
+"""Sampling one tabletop `Scene` (datagen.scenes.record) from a seeded RNG, in the generator's order: which objects
+(balanced over the dataset), where they stand (`datagen.scenes.placement`, settled by `datagen.scenes.physics`), then
+the table, room and lights around them (`datagen.scenes.appearance`). The draws' order is part of the seeding
+contract: reordering them changes every dataset.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from datagen.appearance import room_surfaces, sample_exposure, sample_lights, table_surfaces
 from datagen.format.geometry import transform_points
 from datagen.objects import ObjectModel, ObjectSet
-from datagen.physics import object_collision_shape
-from datagen.placement import arrange_objects, stable_poses
-from datagen.scene import PlacedObject, Scene, SceneConfig, SceneConfigError
+from datagen.scenes.appearance import room_surfaces, sample_exposure, sample_lights, table_surfaces
+from datagen.scenes.config import SceneConfig, SceneConfigError
+from datagen.scenes.physics import object_collision_shape
+from datagen.scenes.placement import arrange_objects, stable_poses
+from datagen.scenes.record import PlacedObject, Scene
 
 _BALANCE_STREAM = 0x0B1EC7  # separates the dataset-level object rotation's RNG stream from the scenes' streams
 

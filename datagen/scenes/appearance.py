@@ -14,18 +14,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.scene import (
+from datagen.scenes.config import (
     FLOOR_BELOW_TABLE,
     ROOM_HEIGHT,
     AppearanceConfig,
-    Light,
     Range,
     SceneConfig,
     SceneConfigError,
-    Surface,
-    spherical_direction,
     texture_files,
 )
+from datagen.scenes.record import Light, Surface
+from datagen.scenes.trajectory import spherical_direction
 
 TEXTURE_SIZE = 128
 MAX_IMAGE_TEXTURE_SIDE = 512  # pixels; a user's image is shrunk to this before mirror-tiling (GPU memory, upload time)
