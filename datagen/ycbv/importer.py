@@ -132,7 +132,8 @@ class _NativeFrameSource:
 
 @dataclass(frozen=True)
 class YcbvImportSummary(ImportSummary):
-    """import-bop's summary, plus the frames the default selection skipped (files, but no -meta.mat)."""
+    """The summary of every import (datagen.importing), plus the frames the default selection skipped (files, but
+    no -meta.mat)."""
 
     skipped_without_meta: tuple[Path, ...] = ()  # the missing -meta.mat files
 
