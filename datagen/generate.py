@@ -20,11 +20,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 from tqdm import tqdm
 
 from datagen.format.atomic import file_sha256
 from datagen.format.camera import Camera
+from datagen.format.config import StrictConfig
 from datagen.format.objects import ObjectSetError
 from datagen.format.shards import (
     MANIFEST_NAME,
@@ -56,10 +57,8 @@ class GenerationError(RuntimeError):
     """A worker failed in a way that carries no project error (e.g. it was killed); the message says which."""
 
 
-class GeneratorConfig(BaseModel):
+class GeneratorConfig(StrictConfig):
     """Everything that determines the dataset. Execution details (workers, shard range) are deliberately absent."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     objects: str = Field("builtin", description="'builtin' for the stand-ins, else a BOP models directory")
     obj_ids: list[int] | None = Field(None, description="BOP object ids to use; None for all of the source")
@@ -206,7 +205,7 @@ def _sequence_frames(config: GeneratorConfig, objects: ObjectSet, renderer: Rend
 def release_freed_memory() -> None:
     """Return the C heap's free pages to the OS after a sequence; a no-op where the C library is not glibc."""
     # glibc keeps freed pages for reuse: what each scene freed (meshes, textures, its PyBullet world) stayed resident
-    # and fragmented the heap, a little more after every sequence (issue 18; docs/datagen-scenes.md, "Memory").
+    # and fragmented the heap, a little more after every sequence (docs/datagen-scenes.md, "Memory").
     libc = ctypes.CDLL(None)
     if hasattr(libc, "malloc_trim"):
         libc.malloc_trim(0)

@@ -25,11 +25,12 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 from PIL import Image
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 from tqdm import tqdm
 
 from datagen.format.cli import note
 from datagen.format.codecs import PNG_END, image_encoding_of
+from datagen.format.config import StrictConfig
 from datagen.format.label_rules import first_failure, geometry_rules, value_rules
 from datagen.format.objects import ObjectSetMeta
 from datagen.format.shards import Frame, ShardRecord, ShardWriter, init_dataset
@@ -54,11 +55,9 @@ def sorted_ids(value: list[int] | None) -> list[int] | None:
     return sorted(set(value))
 
 
-class ImportOptions(BaseModel):
+class ImportOptions(StrictConfig):
     """The options every import takes (the flags of `datagen import-bop` and `import-ycbv` take their defaults and
     help from here). Stored in the manifest with the importer's own, so a resume must match them."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     obj_ids: list[int] | None = Field(
         None, description="only these objects; other instances are dropped (default: all)"

@@ -25,9 +25,10 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from datagen.format.atomic import write_text_atomic
+from datagen.format.config import StrictConfig
 from datagen.format.objects import KeypointRepresentation
 from pipelines.study import (
     Study,
@@ -49,10 +50,8 @@ PART = "queries"
 SOURCE_RECORD = "source.json"
 
 
-class AblationSource(BaseModel):
+class AblationSource(StrictConfig):
     """The model of another study: the keypoint ablation's training of `representation` and its test shards."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     config: str = Field("smoke", description="a keypoint_ablation config: a built-in name or a YAML path")
     out: Path | None = Field(None, description="its out folder; default: that config's `out`")

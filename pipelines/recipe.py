@@ -12,10 +12,11 @@ import json
 import time
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
+from datagen.format.config import StrictConfig
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.scenes.config import SceneConfig
 from yolopose.config import builtin_config, load_config_tree
@@ -29,10 +30,8 @@ HELD_OUT_FRAMES = 4
 GENERATION_RECORD = "generation.json"
 
 
-class RecipeData(BaseModel):
+class RecipeData(StrictConfig):
     """How the recipe's sequences are generated (defaults: the committed recipe)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     objects: str = Field("builtin", description="'builtin' for the stand-ins, else a BOP models directory")
     obj_ids: list[int] | None = None
@@ -40,7 +39,8 @@ class RecipeData(BaseModel):
     # Rendered at the CPU recipe's model input size (cpu.yaml data.input_size): no pixel is rendered to be resized away.
     width: int = Field(CPU_INPUT_HW[1], gt=0)
     height: int = Field(CPU_INPUT_HW[0], gt=0)
-    # Fewer, closer objects: larger in the image, so keypoints carry more pixels (docs/training.md, run rA).
+    # Fewer, closer objects: larger in the image, so keypoints carry more pixels
+    # (docs/experiments/2026-12-24-cpu-recipe-from-scratch.md, run rA).
     objects_per_scene: tuple[int, int] = (2, 4)
     distractors_per_scene: tuple[int, int] = (0, 2)
     camera_distance: tuple[float, float] = (0.45, 0.9)

@@ -36,6 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 from datagen.format.camera import Camera
+from datagen.format.config import StrictConfig
 from datagen.format.geometry import project_points
 from datagen.format.objects import POSECNN_SYMMETRIC_IDS, ObjectSetMeta
 from pipelines.study import (
@@ -50,7 +51,6 @@ from pipelines.study import (
     write_npz,
     write_table,
 )
-from yolopose.config import StrictConfig
 from yolopose.evaluate.evaluator import GroundTruth, model_on_data
 from yolopose.evaluate.inference import infer, per_image, target_keypoints_px
 from yolopose.evaluate.metrics import add_errors, adds_errors, auc

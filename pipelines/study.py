@@ -33,10 +33,11 @@ from pathlib import Path
 from typing import Any, Generic, NoReturn, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import ValidationError
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 from datagen.format.cli import INPUT_ERRORS
+from datagen.format.config import StrictConfig
 from datagen.format.locks import held_lock
 from yolopose.cli import EXIT_BAD_INPUT, EXIT_TRAINING_FAILED
 from yolopose.config import ConfigError, apply_override, format_validation_error, parse_override
@@ -57,10 +58,8 @@ class PartSkipped(Exception):  # noqa: N818 (a signal, not an error)
     """A part that cannot run here (e.g. its data is absent): logged with the reason, no record written."""
 
 
-class StudyConfig(BaseModel):
+class StudyConfig(StrictConfig):
     """Fields common to every study config; each study adds its own."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     out: str = "runs/study"
 

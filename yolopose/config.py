@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from datagen.format.cli import ConfigError, format_validation_error, load_yaml_mapping, one_line, yaml_problem
+from datagen.format.config import StrictConfig
 from datagen.format.objects import POSECNN_SYMMETRIC_IDS
 from yolopose.data.dataset import DataConfig
 from yolopose.model.detector import ModelConfig
@@ -24,12 +25,6 @@ from yolopose.model.losses import LossConfig
 
 # Configs shipped inside the package, so a wheel install has them: `yolopose train small`.
 BUILTIN_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
-
-class StrictConfig(BaseModel):
-    """The base of every typed config section: unknown keys are errors, values are immutable once validated."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class OptimConfig(StrictConfig):

@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 from pydantic import Field
 
+from datagen.format.config import StrictConfig
 from datagen.format.objects import KeypointRepresentation, ObjectSetMeta
-from yolopose.config import StrictConfig
 from yolopose.detections import ImageDetections
 
 Poses = tuple[np.ndarray, np.ndarray]  # R (n, 3, 3), t (n, 3) metres, NaN where a method found no pose

@@ -16,8 +16,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
+from datagen.format.config import StrictConfig
 from datagen.format.geometry import project_points
 
 # The keys of BOP's dataset-level camera.json besides depth_scale (scene_camera.json holds cam_K per image instead).
@@ -28,10 +29,8 @@ class CameraError(ValueError):
     """Intrinsics that cannot describe a pinhole camera; the message names where they came from."""
 
 
-class Camera(BaseModel):
+class Camera(StrictConfig):
     """Pinhole intrinsics (pixels) and image size; the defaults are YCB-V's UW camera at 640 x 480."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     width: int = Field(640, gt=0, le=8192)
     height: int = Field(480, gt=0, le=8192)

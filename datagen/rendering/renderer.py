@@ -33,9 +33,10 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from datagen.format.camera import Camera
+from datagen.format.config import StrictConfig
 from datagen.objects import ObjectModel
 from datagen.rendering.backend import (
     RenderBackendError,
@@ -57,10 +58,8 @@ SHADOW_MAP_SIZE = 1024  # texels per side (pyrender's 2048 costs 4x the pass for
 EDGE_DEPTH_STEP = 0.02  # relative depth jump between neighbouring pixels that marks a silhouette edge
 
 
-class RenderConfig(BaseModel):
+class RenderConfig(StrictConfig):
     """How the color image is formed (labels never depend on it)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     shadows: bool = Field(True, description="spot lights cast shadows (shadow maps, rendered once per scene)")
     tone_mapping: Literal["filmic", "clip"] = Field(

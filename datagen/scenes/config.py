@@ -11,7 +11,9 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
+
+from datagen.format.config import StrictConfig
 
 FLOOR_BELOW_TABLE = 0.75  # metres from the table top down to the floor
 ROOM_HEIGHT = 2.6  # metres from the floor to the ceiling
@@ -35,10 +37,8 @@ def ordered_range(value: tuple, name: str) -> tuple:
     return value
 
 
-class AppearanceConfig(BaseModel):
+class AppearanceConfig(StrictConfig):
     """How a scene looks beyond its geometry (drawn by datagen.scenes.appearance): spot lights, exposure, textures."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     spot_lights: IntRange = Field((1, 2), description="how many of the scene's lights are shadow-casting spot lights")
     spot_cone_deg: Range = Field((45.0, 65.0), description="outer half-angle of a spot light's cone (degrees)")
@@ -89,7 +89,7 @@ def texture_files(texture_dir: str) -> tuple[Path, ...]:
     return files
 
 
-class PosePrior(BaseModel):
+class PosePrior(StrictConfig):
     """How objects are posed on the table (drawn by datagen.scenes.placement): the weights (normalised) of four ways,
     and how tightly they stand.
 
@@ -110,8 +110,6 @@ class PosePrior(BaseModel):
     too (with physics), so large objects are not left out.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
     upright: float = Field(0.5, ge=0.0)
     stable: float = Field(0.1, ge=0.0)
     drop: float = Field(0.15, ge=0.0)
@@ -129,10 +127,8 @@ class PosePrior(BaseModel):
         return self
 
 
-class PhysicsConfig(BaseModel):
+class PhysicsConfig(StrictConfig):
     """How scenes are settled. `enabled=False` keeps the kinematic placement (disjoint footprints, no contact)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     enabled: bool = True
     time_step: float = Field(1.0 / 240.0, gt=0.0, le=0.01)  # seconds per simulation step (fixed)
@@ -146,10 +142,8 @@ class PhysicsConfig(BaseModel):
     max_attempts: int = Field(3, ge=1)  # settling rounds; objects still failing after them are left out
 
 
-class SceneConfig(BaseModel):
+class SceneConfig(StrictConfig):
     """How tabletop scenes and their camera trajectories are sampled. Ranges are (low, high), inclusive."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     objects_per_scene: IntRange = (3, 9)  # clipped to the number of objects in the set
     obj_ids: tuple[int, ...] | None = None  # subset of the object set to draw from (None: all)

@@ -21,9 +21,10 @@ from typing import Annotated
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from datagen.format.codecs import LUMA_WEIGHTS
+from datagen.format.config import StrictConfig
 
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 
@@ -33,10 +34,8 @@ def _check_range(name: str, low_high: tuple[float, float]) -> None:
         raise ValueError(f"{name}: the lower bound {low_high[0]} exceeds the upper bound {low_high[1]}")
 
 
-class PhotometricConfig(BaseModel):
+class PhotometricConfig(StrictConfig):
     """Colour jitter, blur, noise and JPEG re-compression; each applied with its own probability."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     p_color: Probability = 0.8
     brightness: float = Field(0.3, ge=0.0, lt=1.0)  # multiplicative factor drawn from [1 - b, 1 + b]
@@ -61,10 +60,8 @@ class PhotometricConfig(BaseModel):
         return self
 
 
-class GeometricConfig(BaseModel):
+class GeometricConfig(StrictConfig):
     """Random zoom about the image centre plus translation, applied with probability p."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     p: Probability = 0.5
     scale: tuple[float, float] = (0.8, 1.25)  # zoom factor, drawn log-uniformly
@@ -78,10 +75,8 @@ class GeometricConfig(BaseModel):
         return self
 
 
-class AugmentConfig(BaseModel):
+class AugmentConfig(StrictConfig):
     """Training augmentation; evaluation loaders never augment, whatever this says."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     enabled: bool = True
     photometric: PhotometricConfig = PhotometricConfig()

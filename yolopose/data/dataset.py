@@ -15,10 +15,11 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from datagen.format.codecs import decode_image
+from datagen.format.config import StrictConfig
 from datagen.format.geometry import project_points
 from datagen.format.objects import (
     DEFAULT_KEYPOINTS,
@@ -43,10 +44,8 @@ class DataError(ValueError):
     """A data configuration that cannot be served; the message names the source and the reason."""
 
 
-class SourceConfig(BaseModel):
+class SourceConfig(StrictConfig):
     """One dataset directory of shards, its mixing weight and the frames taken from it."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     path: Path
     weight: float = Field(1.0, gt=0.0)
@@ -65,11 +64,9 @@ class SourceConfig(BaseModel):
         return self
 
 
-class DataConfig(BaseModel):
+class DataConfig(StrictConfig):
     """What the loader serves, except execution (batch size, workers, rank, seed) and the keypoint representation,
     which is the model's (`model.keypoints` of the TrainConfig, passed to build_loader)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     sources: list[SourceConfig] = Field(min_length=1)
     input_size: tuple[int, int] = (480, 640)  # model input (H, W)

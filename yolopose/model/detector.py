@@ -14,10 +14,11 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 from torch import Tensor, nn
 from torchvision.ops import box_convert
 
+from datagen.format.config import StrictConfig
 from datagen.format.objects import DEFAULT_KEYPOINTS, KeypointRepresentation, ObjectSetMeta, keypoint_layout
 from yolopose.detections import ImageDetections
 from yolopose.model.backbone import BackboneFeatures, build_backbone, check_backbone_name
@@ -30,10 +31,8 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-class ModelConfig(BaseModel):
+class ModelConfig(StrictConfig):
     """Architecture hyperparameters; defaults are the paper's (ResNet50, 6 + 6 layers, d = 256, N = 20, IBB-32)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     # resnet18 / 34 / 50 / 101 (torchvision), efficientnet_lite0 (timm, ImageNet weights packaged), or timm:NAME.
     backbone: str = "resnet50"

@@ -14,10 +14,11 @@ from typing import Literal
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from torch import Tensor, nn
 from torchvision.ops import box_convert, generalized_box_iou_loss, sigmoid_focal_loss
 
+from datagen.format.config import StrictConfig
 from datagen.format.objects import (
     DEFAULT_KEYPOINTS,
     IBB_CROSS_RATIO,
@@ -30,12 +31,10 @@ from yolopose.model.geometry import squared_cross_ratio, transform_points
 from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
 
-class LossConfig(BaseModel):
+class LossConfig(StrictConfig):
     """Loss weights, paper defaults (lambda_kp is not given in the paper: 1). The pose units and the cross-ratio
     clamp, which the paper does not give, default to metres and 4; yolopose/configs/paper.yaml sets mm and 2
     (docs/model.md, "Loss units")."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     class_weight: float = Field(1.0, ge=0.0)
     no_object_weight: float = Field(0.1, ge=0.0)  # class-loss weight of the no-object class

@@ -6,16 +6,16 @@ The paper matches on the box and class only: the pose components do not enter th
 from __future__ import annotations
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor, nn
 from torchvision.ops import box_convert, generalized_box_iou
 
+from datagen.format.config import StrictConfig
 
-class MatcherConfig(BaseModel):
+
+class MatcherConfig(StrictConfig):
     """Matching cost weights; defaults are DETR's (class 1, L1 5, GIoU 2)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     cost_class: float = Field(1.0, ge=0.0)
     cost_bbox: float = Field(5.0, ge=0.0)
