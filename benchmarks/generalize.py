@@ -7,7 +7,7 @@ uses `yolopose/configs/cpu.yaml` in stages of --eval-every epochs (`schedule.sto
 under one schedule over all the epochs, so the run is one run).
 After each stage it evaluates, on held-out frames and on as many evenly spaced training frames, the class-mean
 AUC ADD-S, AUC ADD(-S), ADD(-S)@0.1d and cardinality error (yolopose.evaluate) and the median keypoint, translation
-and rotation errors, RotEst and EPnP (benchmarks.diagnose), and prints them with the wall minutes since the start
+and rotation errors, RotEst and EPnP (yolopose.evaluate.diagnose), and prints them with the wall minutes since the start
 (data generation and these evaluations included), the steps so far and the training rate (median img/s of the
 run's log windows). A budget "in 30 minutes" is at the reference rate of REFERENCE_IMAGES_PER_S (3500 steps of 8
 with generation and evaluations); the last line says the rate this run saw. curve.json and curve.png hold the
@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.diagnose import evaluate_and_diagnose
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
 from datagen.ycbv import YcbvImportConfig, import_ycbv
 from pipelines.recipe import (
@@ -43,6 +42,7 @@ from pipelines.recipe import (
     generate_recipe_data,
 )
 from yolopose.config import builtin_config, load_train_config
+from yolopose.evaluate.diagnose import evaluate_and_diagnose
 from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
 from yolopose.evaluate.intervals import intervals_text
 from yolopose.evaluate.pose_eval import PoseEvalResult

@@ -10,7 +10,7 @@ paper's drop is at 3/4 of a fixed schedule, which an overfit run has not). Train
 --eval-every epochs (each chunk resumes last.pt). After each chunk it prints, on the training images, the class-mean
 AUC ADD-S,
 AUC ADD(-S) and ADD(-S)@0.1d, and the median keypoint error and rotation error of RotEst and of EPnP on the predicted
-keypoints (benchmarks.diagnose). It stops when the goal holds (AUC ADD(-S) >= --goal-auc and both median rotation
+keypoints (yolopose.evaluate.diagnose). It stops when the goal holds (AUC ADD(-S) >= --goal-auc and both median rotation
 errors <= --goal-deg) or after --max-minutes.
 
     python -m benchmarks.overfit --out runs/overfit
@@ -22,12 +22,12 @@ import json
 import time
 from pathlib import Path
 
-from benchmarks.diagnose import evaluate_and_diagnose
 from datagen.format.atomic import write_text_atomic
 from datagen.format.camera import Camera
 from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.scenes.config import SceneConfig
 from yolopose.config import builtin_config, load_train_config
+from yolopose.evaluate.diagnose import evaluate_and_diagnose
 from yolopose.train.logger import plot_learning_curve, read_metrics
 from yolopose.train.trainer import LAST, train
 

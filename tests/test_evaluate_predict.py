@@ -52,9 +52,9 @@ def test_evaluate_writes_tables_metrics_curve_and_bop_csv(trained, tmp_path, cap
 
 
 def test_one_inference_pass_gives_the_evaluation_and_the_diagnosis(trained, tmp_path):
-    """benchmarks.diagnose.evaluate_and_diagnose: the figures of evaluate_checkpoint and of a diagnose pass, from one
-    pass over the same batches."""
-    from benchmarks.diagnose import diagnose_summary, evaluate_and_diagnose
+    """yolopose.evaluate.diagnose.evaluate_and_diagnose: the figures of evaluate_checkpoint and of a diagnose pass,
+    from one pass over the same batches."""
+    from yolopose.evaluate.diagnose import diagnose_summary, evaluate_and_diagnose
 
     checkpoint, data = trained
     alone = evaluate_checkpoint(checkpoint, data, tmp_path / "alone", batch_size=8, score_threshold=0.0, device="cpu")

@@ -5,7 +5,7 @@
 - `epnp_r_head_t`: EPnP's R with the translation head's t (isolates the rotation).
 
 EPnP runs inside RANSAC (`RansacConfig`, OpenCV's default parameters: the studies) or, without a RansacConfig, on
-all keypoints at once (benchmarks.diagnose). The studies and the benchmarks take their poses from here.
+all keypoints at once (yolopose.evaluate.diagnose). The studies and the benchmarks take their poses from here.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 the one inference loop, yolopose.evaluate.inference): the training loop's periodic validation calls it;
 `evaluate_checkpoint` is the `yolopose evaluate CKPT DATA_DIR --out DIR` command. Both score the batches of that loop
 (`evaluate_batches`; `evaluate_inference` for a checkpoint, with its files), which a caller that reads more of the
-same pass hands in itself (benchmarks.diagnose). Evaluation is the lower layer: it never imports yolopose.train.
+same pass hands in itself (yolopose.evaluate.diagnose). Evaluation is the lower layer: it never imports yolopose.train.
 Outputs (docs/training.md): table.md, table.csv, metrics.json, accuracy_curve.png (yolopose.evaluate.pose_eval) and
 the BOP19 CSV `yolopose_DATASET-SPLIT.csv`, the name bop_toolkit's parser reads (yolopose.evaluate.bop_results).
 `evaluate_results_csv` scores any method's BOP19 CSV against shards the same way.
@@ -206,7 +206,7 @@ def evaluate_inference(
     bop: BopScoring | None = None,
 ) -> PoseEvalResult:
     """Score the batches of `setup.inference()` and write evaluate_checkpoint's tables, curves and BOP CSV into
-    out_dir (None: score only). A caller that needs more of the same pass (benchmarks.diagnose) hands its batches."""
+    out_dir (None: score only). A caller that needs more of the same pass (yolopose.evaluate.diagnose) hands its batches."""
     objects = setup.loader.dataset.objects
     # ADD / ADD-S use the data's points (the toolbox's points.xyz where the data carries them), same ids and order.
     scoring = dataclasses.replace(setup.model.meta, metric_points=objects.metric_points)
