@@ -1,4 +1,4 @@
-"""Training and evaluation beside one CPU-bound neighbour: how much slower than alone (issue 18's bound: ~2.5x).
+"""Training and evaluation beside one CPU-bound neighbour: how much slower than alone (bound: ~2.5x).
 
     python -m benchmarks.busy_bench --out runs/busy_bench
 

@@ -296,7 +296,7 @@ def comparison(metrics: dict[str, dict]) -> str:
 
 
 def cross_ratio_weight(config: KeypointAblationConfig) -> float:
-    """The IBB-32 runs' cross-ratio weight (the CPU recipe sets 0: docs/training.md, "Fifth round")."""
+    """The IBB-32 runs' cross-ratio weight (the CPU recipe sets 0: docs/training.md, "Overfit benchmark")."""
     return load_train_config(config.base_config, config.train_overrides).loss.cross_ratio_weight
 
 

@@ -1,4 +1,4 @@
-"""Memory over long generator runs (issue 18): no Python objects kept per scene, the heap trimmed after each sequence
+"""Memory over long generator runs: no Python objects kept per scene, the heap trimmed after each sequence
 without changing a byte of the output. The RSS itself is measured by `benchmarks/datagen_bench.py --rss-sequences`."""
 
 from __future__ import annotations

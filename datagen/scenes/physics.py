@@ -185,7 +185,7 @@ def convex_collision_shape(mesh: trimesh.Trimesh) -> CollisionShape:
 def _convex_mesh_shape(pb: ModuleType, vertices: list[list[float]], **kwargs: object) -> int:
     """pb.createCollisionShape(GEOM_MESH, vertices=...) without its reference leak: pybullet increments the counts of
     the vertex list and of every vertex in it and never decrements them, so each scene's distractor hulls stayed
-    alive for ever (about 11 KB a scene, issue 18). Whatever references the call added are released again."""
+    alive for ever (about 11 KB a scene). Whatever references the call added are released again."""
     held = [vertices, *vertices]
     before = [sys.getrefcount(item) for item in held]
     collision = pb.createCollisionShape(pb.GEOM_MESH, vertices=vertices, **kwargs)

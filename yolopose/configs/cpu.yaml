@@ -1,4 +1,4 @@
-# The CPU recipe (docs/training.md, "Fifth round: rotation that is learnt"): what it changes from the paper and why.
+# The CPU recipe (docs/training.md, "A CPU recipe that generalizes"): what it changes from the paper and why.
 model:
   # ImageNet EfficientNet-Lite0, its weights shipped inside a pinned PyPI package (no download): DETR's pretrained
   # start (frozen batch norm, stem and first stage frozen) at 4.7 M parameters, 19.6 img/s training at 120 x 160.
@@ -11,8 +11,9 @@ model:
   dec_layers: 2
   dim_feedforward: 128
   dropout: 0.0
-  # Two-stage queries (docs/model.md, docs/training.md "Third round"): the dense class head on the encoder tokens
-  # selects the 9 tokens that start the decoder, so every query starts on the image's content. Scenes hold at most
+  # Two-stage queries (docs/model.md; docs/experiments/2026-12-24-cpu-recipe-from-scratch.md): the dense class head
+  # on the encoder tokens selects the 9 tokens that start the decoder, so every query starts on the image's content
+  # (with learned queries every image got the same boxes at this budget). Scenes hold at most
   # 4 objects. Local peaks of the dense scores are selected first (one proposal per object, not its neighbours).
   input_norm: true
   dense_class_head: true
@@ -22,7 +23,7 @@ model:
   head_layers: 3
   # Localisation from the selected token (Deformable DETR's reference points) and keypoints as box offsets, RotEst
   # reading offsets + box: after 1000 steps held-out AUC ADD-S / ADD(-S) 43.8 / 18.5, translation 7.0 cm, against
-  # 36.1 / 11.3, 10.2 cm for absolute image coordinates (docs/training.md, "Fifth round").
+  # 36.1 / 11.3, 10.2 cm for absolute image coordinates (docs/experiments/2026-12-24-rotation.md).
   reference_points: true
   keypoint_frame: box
   variant: base
@@ -50,7 +51,7 @@ loss:
   dense_class_weight: 5.0
   # No cross-ratio term: its gradient grows as 1 / (object size) and was 250 of the global gradient norm of 251 on
   # the overfit benchmark, so clipping at 0.1 left every other term 1/2500 of its gradient; without it keypoints
-  # reached 10.9 px after 100 steps instead of 36 px, and RotEst its goal (docs/training.md, "Fifth round").
+  # reached 10.9 px after 100 steps instead of 36 px, and RotEst its goal (docs/experiments/2026-12-24-rotation.md).
   cross_ratio_weight: 0.0
 optim:
   lr: 1.0e-3

@@ -1,8 +1,9 @@
 """A frozen backbone's features, computed once per training frame (`loader.cache_backbone_features`).
 
 With the backbone frozen (optim.backbone_lr = 0, frozen batch norm) and no augmentation, a frame's features are the
-same at every draw. On the CPU recipe the backbone's forward is ~85% of a frozen-backbone step (docs/training.md,
-"Sixth round"), so computing it once per frame makes every later epoch several times cheaper. The cache holds every
+same at every draw. On the CPU recipe the backbone's forward is ~85% of a frozen-backbone step
+(docs/experiments/2026-12-24-cpu-step-and-frozen-backbone.md), so computing it once per frame makes every later epoch
+several times cheaper. The cache holds every
 selected frame's features (float16) and target in memory: frames x C x H/s x W/s x 2 bytes per process (4000
 frames of the CPU recipe: 205 MB). It is saved in the run directory with a fingerprint of the backbone's weights and
 of the data, so a resumed run (a preempted job, a chunked benchmark) reads it instead of recomputing it; the
