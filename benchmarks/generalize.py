@@ -57,7 +57,7 @@ REAL_FRAMES = SHARED / "ycbv" / "real_native"
 # The rate a budget in minutes refers to: 3500 steps of 8 in 30 minutes, generation and evaluations included.
 REFERENCE_IMAGES_PER_S = 19.0
 # (training sequences, epochs, lr drop epoch): the 30-minute default and --long (<= 90 minutes at 17-19 img/s;
-# 91.7 minutes measured at 9.5 img/s, docs/training.md "Ninth round").
+# 91.7 minutes measured at 9.5 img/s, docs/training.md "A CPU recipe that generalizes").
 SETTINGS = {"default": (200, 7, 6), "long": (500, 5, 4)}
 SPLITS = ("train", "held_out")
 COLUMNS = (
