@@ -65,8 +65,8 @@ def test_one_inference_pass_gives_the_evaluation_and_the_diagnosis(trained, tmp_
     assert result.class_mean == pytest.approx(alone.class_mean, rel=1e-6, nan_ok=True)
     assert result.cardinality_error == alone.cardinality_error and result.n_images == alone.n_images == 6
     assert np.allclose(result.add_s, alone.add_s, rtol=1e-6, atol=0.0, equal_nan=True)
-    # The diagnosis medians are float32 pixel figures: a few float32 ulps apart (CI saw 2.4e-6 relative on a 0.22 px
-    # spread).
+    # The diagnosis medians are float32 pixel figures, whose sums follow the thread count too: a few float32 ulps
+    # apart (up to a few 1e-6 relative on a 0.22 px spread).
     assert poses == pytest.approx(diagnose_summary(checkpoint, data, None, 0.0), rel=1e-5, nan_ok=True)
 
 
