@@ -265,7 +265,7 @@ def main() -> None:
         "torch": torch.__version__,
         "config": name,
         "smoke": args.smoke,
-        "input_size": list(config.data.input_size),
+        "input_size": list(config.model.input_size),
         "amp_dtype": None if amp_dtype is None else str(amp_dtype).removeprefix("torch."),
         "train": [
             train_rate(config, objects, batch, device, train_steps)

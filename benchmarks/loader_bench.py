@@ -165,6 +165,7 @@ class FolderDataset(PoseDataset):
         self.files = sorted((folder / "frames").glob("*.png"))
         self.frames = np.arange(len(self.files))
         self.keypoints = DEFAULT_KEYPOINTS  # the loaders' default, as PoseDataset(source, config) has it
+        self.input_size = HW
         self._keypoints_3d = objects.keypoints(self.keypoints).astype(np.float64)
         self._ibb = np.asarray(json.loads((folder / "objects.json").read_text())["keypoints_ibb"], np.float64)
 
@@ -294,7 +295,7 @@ def main() -> None:
         hash_s = checksum_seconds(shards)
         print(f"checksum: SHA-256 of {shard_mb:.1f} MB of shards in {hash_s:.3f} s = {shard_mb / hash_s:.0f} MB/s")
         config = DataConfig(sources=[SourceConfig(path=shards)])
-        shard_data = PoseDataset(config.sources[0], config)
+        shard_data = PoseDataset(config.sources[0], config, input_size=HW)
         folder_data = FolderDataset(folder, config, shard_data.objects)
         print(f"{'step':<16} {'shards ms/frame':>16} {'folder ms/frame':>16} {'ratio':>6}   (one process, medians)")
         totals = {step: frame_times(shard_data, folder_data, step) for step in ("read", "load", "augment")}
@@ -316,10 +317,12 @@ def main() -> None:
         for augment in (True, False):
             config = DataConfig(sources=[SourceConfig(path=shards)], augment=AugmentConfig(enabled=augment))
             for workers in args.workers:
-                shard_loader = build_loader(config, batch_size=args.batch_size, workers=workers)
+                shard_loader = build_loader(config, input_size=HW, batch_size=args.batch_size, workers=workers)
                 objects = shard_loader.dataset.objects
                 folder_data = MixedDataset([FolderDataset(folder, config, objects)])
-                folder_loader = build_loader(config, batch_size=args.batch_size, workers=workers, dataset=folder_data)
+                folder_loader = build_loader(
+                    config, input_size=HW, batch_size=args.batch_size, workers=workers, dataset=folder_data
+                )
                 shard_rate, folder_rate, ratio = compare(shard_loader, folder_loader, args.epochs)
                 shard_rates[augment, workers] = shard_rate
                 print(

@@ -41,7 +41,7 @@ WIDTH, HEIGHT = 160, 120
 # cores, most of it RotEst on six decoder layers), a CPU and no loader workers beside the training process.
 PAPER_ON_CPU = [
     "model.backbone=efficientnet_lite0",
-    f"data.input_size=[{HEIGHT},{WIDTH}]",
+    f"model.input_size=[{HEIGHT},{WIDTH}]",
     "loader.batch_size=8",
     "run.device=cpu",
     "loader.workers=0",
@@ -79,7 +79,7 @@ def overrides(data: Path, run_dir: Path, args: argparse.Namespace) -> list[str]:
     return [
         *setting_overrides(args.config),
         f"data.sources=[{{path: {data}}}]",  # the one source (the paper's config mixes two)
-        f"data.input_size=[{HEIGHT},{WIDTH}]",
+        f"model.input_size=[{HEIGHT},{WIDTH}]",
         "val=null",  # this script evaluates the training images after each chunk, in the pass that diagnoses them
         *own,
         f"schedule.lr_drop_epochs=[{args.drop_at or 100000}]",

@@ -177,7 +177,7 @@ def evaluate_methods(config: KeypointAblationConfig, checkpoint: Path, test_dir:
         "keypoints": int(meta.keypoints(representation).shape[1]),
         "test_images": len(ground_truth),
         "test_instances": sum(len(gt.obj_id) for _, _, gt in ground_truth),
-        "input_size_hw": list(setup.config.data.input_size),
+        "input_size_hw": list(setup.config.model.input_size),
         "median_keypoint_error_px": float(np.median(kp_errors)) if kp_errors else None,
         "epnp_failures": failures,
         "epnp_candidates": candidates,

@@ -30,6 +30,7 @@ from pydantic import Field, model_validator
 from datagen.format.atomic import write_text_atomic
 from datagen.format.config import StrictConfig
 from datagen.format.objects import KeypointRepresentation
+from pipelines import keypoint_ablation
 from pipelines.study import (
     Study,
     StudyConfig,
@@ -90,7 +91,7 @@ def prepare(config: QueryAnalysisConfig, out: Path) -> None:
         if config.keypoint_ablation is None:
             return {"checkpoint": str(config.checkpoint), "data_dir": str(config.data_dir)}
         source = config.keypoint_ablation
-        part = part_record("keypoint_ablation", source.config, source.out, source.representation)
+        part = part_record(keypoint_ablation.STUDY, source.config, source.out, source.representation)
         return {"checkpoint": part["checkpoint"], "data_dir": part["test_data"]}
 
     record = out / SOURCE_RECORD
@@ -334,7 +335,9 @@ def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
-STUDY = Study(NAME, DESCRIPTION, QueryAnalysisConfig, parts, prepare, run_part, aggregate)
+STUDY = Study(
+    NAME, DESCRIPTION, QueryAnalysisConfig, parts, prepare, run_part, aggregate, consumes=(keypoint_ablation.STUDY,)
+)
 main = STUDY.main
 
 

@@ -21,7 +21,7 @@ from datagen.generate import GeneratorConfig, generate_dataset
 from datagen.scenes.config import SceneConfig
 from yolopose.config import builtin_config, load_config_tree
 
-CPU_INPUT_HW = tuple(load_config_tree(builtin_config("cpu"))["data"]["input_size"])
+CPU_INPUT_HW = tuple(load_config_tree(builtin_config("cpu"))["model"]["input_size"])
 TRAIN_SEED = 0
 HELD_OUT_SEED = 1
 # Many arrangements, few frames each: the interval resamples whole sequences, and a sequence's frames are alike.
@@ -36,7 +36,7 @@ class RecipeData(StrictConfig):
     objects: str = Field("builtin", description="'builtin' for the stand-ins, else a BOP models directory")
     obj_ids: list[int] | None = None
     frames_per_sequence: int = Field(20, gt=0)
-    # Rendered at the CPU recipe's model input size (cpu.yaml data.input_size): no pixel is rendered to be resized away.
+    # Rendered at the CPU recipe's input size (cpu.yaml model.input_size): no pixel is rendered to be resized away.
     width: int = Field(CPU_INPUT_HW[1], gt=0)
     height: int = Field(CPU_INPUT_HW[0], gt=0)
     # Fewer, closer objects: larger in the image, so keypoints carry more pixels

@@ -400,7 +400,7 @@ def run_model(config: RotEstVsEpnpConfig, out: Path) -> dict:
         "part": "model",
         "checkpoint": str(source.checkpoint),
         "data_dir": str(source.data_dir),
-        "input_size_hw": list(train_config.data.input_size),
+        "input_size_hw": list(train_config.model.input_size),
         "instances": len(classes),
         "epnp_failures": int(np.isnan(epnp[0][:, 0, 0]).sum()),
         "translation": "RotEst: the translation head; EPnP: its own t; EPnP R + head t: the head's",

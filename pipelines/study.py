@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib
 import io
 import json
 import sys
@@ -30,13 +29,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any, Generic, NoReturn, TypeVar
+from typing import Any, Generic, TypeVar
 
 import yaml
 from pydantic import ValidationError
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
-from datagen.format.cli import INPUT_ERRORS
+from datagen.format.cli import INPUT_ERRORS, OneLineParser, one_line
 from datagen.format.config import StrictConfig
 from datagen.format.locks import held_lock
 from yolopose.cli import EXIT_BAD_INPUT, EXIT_TRAINING_FAILED
@@ -217,7 +216,11 @@ def new_figure(width: float = 7.0, height: float = 4.5) -> Any:
 
 @dataclass(frozen=True)
 class Study(Generic[C]):
-    """What a study provides; `run_part` returns the part's metrics (JSON-ready), `aggregate` writes the report."""
+    """What a study provides; `run_part` returns the part's metrics (JSON-ready), `aggregate` writes the report.
+
+    `consumes`: the studies whose parts this one takes as its input (through `part_record`), declared here so that
+    the table of studies (pipelines/studies.py) shows every dependency between them.
+    """
 
     name: str
     description: str
@@ -226,6 +229,7 @@ class Study(Generic[C]):
     prepare: Callable[[C, Path], None]
     run_part: Callable[[C, Path, str], dict]
     aggregate: Callable[[C, Path, dict[str, dict], list[str]], list[Path]]
+    consumes: tuple[Study, ...] = ()
 
     def main(self, argv: Sequence[str] | None = None) -> int:
         """The study's console entry: each study module's `main` (pyproject.toml's scripts)."""
@@ -293,19 +297,18 @@ def run_study(study: Study, config: C, out: Path, part: int | None = None) -> li
     return [path for path in [part_dir(out, chosen[0]) / METRICS_NAME] if path.is_file()]
 
 
-def part_record(study_name: str, config: str | Path, out: Path | None, part: str) -> dict:
-    """The metrics record of part `part` of the study pipelines/STUDY_NAME.py, run first unless it has finished.
+def part_record(study: Study, config: str | Path, out: Path | None, part: str) -> dict:
+    """The metrics record of part `part` of `study` (one its caller declares in `consumes`), run first unless it has
+    finished.
 
     `config` is that study's config (a YAML path or a built-in name), `out` its out folder (None: the config's).
-    A study that takes its model from another study's part reaches it by name through here: no study imports another.
     """
-    study: Study = importlib.import_module(f"pipelines.{study_name}").STUDY
     study_config = load_study_config(study.config_cls, config, study.name)
     study_out = Path(study_config.out) if out is None else out
     names = study.parts(study_config)
     if part not in names:
         raise StudyError(f"{config} has no part {part} (its parts: {', '.join(names)})")
-    log(f"part {part} of the {study_name} study in {study_out}")
+    log(f"part {part} of the {study.name} study in {study_out}")
     run_study(study, study_config, study_out, names.index(part))
     return read_json(part_dir(study_out, part) / METRICS_NAME)
 
@@ -334,12 +337,6 @@ def aggregate_study(study: Study, config: C, out: Path, skipped: dict[str, str] 
     return [out / "parts_metrics.json", *study.aggregate(config, out, metrics, missing)]
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
-        sys.exit(EXIT_BAD_INPUT)
-
-
 COMMANDS = {
     "run": "prepare, run the parts (or only part I with --part I) and aggregate",
     "aggregate": "collect the finished parts' metrics into the figure, tables and report.md",
@@ -348,7 +345,7 @@ COMMANDS = {
 
 
 def _parser(study: Study) -> argparse.ArgumentParser:
-    parser = _OneLineParser(
+    parser = OneLineParser(
         prog=f"yolopose-study-{study.name.replace('_', '-')}",
         description=f"{study.description}. Commands: " + "; ".join(f"{k}: {v}" for k, v in COMMANDS.items()),
     )
@@ -380,13 +377,8 @@ def study_main(study: Study, argv: Sequence[str] | None = None) -> int:
         log("wrote " + ", ".join(str(p) for p in written))
         return 0
     except (TrainingError, StudyError) as err:
-        print(f"{parser.prog}: error: {_one_line(err)}", file=sys.stderr)
+        print(f"{parser.prog}: error: {one_line(err)}", file=sys.stderr)
         return EXIT_TRAINING_FAILED
     except INPUT_ERRORS as err:
-        print(f"{parser.prog}: error: {_one_line(err)}", file=sys.stderr)
+        print(f"{parser.prog}: error: {one_line(err)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-
-
-def _one_line(err: Exception) -> str:
-    text = str(err).strip()
-    return text.splitlines()[0] if text else type(err).__name__

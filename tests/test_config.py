@@ -19,7 +19,7 @@ def test_paper_config_is_the_papers_setting():
     assert config.optim.grad_clip == 0.1 and config.loader.batch_size == 32
     assert config.schedule.epochs == 200 and config.schedule.lr_drop_epochs == [150]
     assert config.schedule.lr_drop_factor == 0.1
-    assert config.data.input_size == (480, 640) and config.run.amp
+    assert config.model.input_size == (480, 640) and config.run.amp
     assert config.loss.pose_weight == 0.05 and config.loss.cross_ratio_weight == 10.0
     assert config.loss.pose_units == "mm" and config.loss.cross_ratio_clamp == 2.0  # docs/model.md, "Loss units"
     assert not config.data.augment.enabled and config.val is None and config.run.amp_dtype == "auto"
@@ -30,7 +30,7 @@ def test_paper_config_is_the_papers_setting():
 def test_small_config_loads_and_is_cpu_scale():
     config = load_train_config(SMALL)
     assert config.model.backbone == "resnet18" and config.run.device == "cpu"
-    assert max(config.data.input_size) <= 160
+    assert max(config.model.input_size) <= 160
 
 
 def test_overrides_parse_yaml_values_and_reach_nested_fields():
@@ -41,14 +41,13 @@ def test_overrides_parse_yaml_values_and_reach_nested_fields():
             "schedule.lr_drop_epochs=[3, 5]",
             "schedule.epochs=8",
             "data.sources.0.path=/somewhere/else",
-            "data.input_size=[48,64]",
+            "model.input_size=[48,64]",
             "run.amp=false",
             "val.data.sources=[{path: /val}]",
         ],
     )
-    assert config.val.data.input_size == (48, 64)  # validation runs at the model's input size, data.input_size
     assert config.optim.lr == 2e-4 and config.schedule.lr_drop_epochs == [3, 5]
-    assert str(config.data.sources[0].path) == "/somewhere/else" and config.data.input_size == (48, 64)
+    assert str(config.data.sources[0].path) == "/somewhere/else" and config.model.input_size == (48, 64)
     assert config.run.amp is False and str(config.val.data.sources[0].path) == "/val"
 
 
@@ -148,12 +147,15 @@ def test_checkpoint_configs_of_the_former_layout_still_load():
         config_from_json(json.dumps(old))
 
 
-def test_validation_input_size_is_the_models():
-    with pytest.raises(ConfigError, match=r"val.data.input_size \[96, 128\] is not data.input_size \[48, 64\]"):
-        load_train_config(
-            SMALL, ["data.input_size=[48,64]", "val.data.sources=[{path: /val}]", "val.data.input_size=[96,128]"]
-        )
-    config = load_train_config(SMALL, ["data.input_size=[48,64]", "val.data.sources=[{path: /val}]"])
+def test_the_input_size_is_the_models():
+    """model.input_size is the one input size: a data section that sets one is refused with where it lives, and a
+    checkpoint config of the layout where data.input_size held it (and val.data.input_size a copy) loads into it."""
+    for key in ("data.input_size=[48,64]", "val.data.input_size=[48,64]"):
+        with pytest.raises(ConfigError, match=r"input_size is no longer a data setting: set model.input_size"):
+            load_train_config(SMALL, ["val.data.sources=[{path: /val}]", key])
+    config = load_train_config(SMALL, ["model.input_size=[48,64]", "val.data.sources=[{path: /val}]"])
     stored = json.loads(config.model_dump_json())
-    stored["val"]["data"]["input_size"] = [96, 128]  # a checkpoint of the time when validation had its own size
-    assert config_from_json(json.dumps(stored)) == config
+    del stored["model"]["input_size"]
+    stored["data"]["input_size"] = [48, 64]
+    stored["val"]["data"]["input_size"] = [96, 128]  # validation's own size, which inference never read
+    assert config_from_json(json.dumps(stored)) == config and config.model.input_size == (48, 64)

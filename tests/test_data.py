@@ -34,7 +34,8 @@ from yolopose.data.dataset import (
     collate,
 )
 
-SRC_HW = (250, 400)  # resized to the default 480 x 640: x scales by 1.6, y by 1.92
+SRC_HW = (250, 400)  # resized to HW: x scales by 1.6, y by 1.92
+HW = (480, 640)  # the model input size the loaders resize to
 K_SRC = np.array([[420.0, 0.0, 201.3], [0.0, 430.0, 122.8], [0.0, 0.0, 1.0]])
 NO_AUGMENT = AugmentConfig(enabled=False)
 GEOMETRIC_ONLY = AugmentConfig(
@@ -127,7 +128,7 @@ def all_instances(dataset: PoseDataset, rng_seed: int | None = None):
 
 
 def test_targets_follow_the_contract(datasets):
-    dataset = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]))
+    dataset = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]), input_size=HW)
     assert len(dataset) == 12
     image, target = dataset[1]
     assert image.shape == (3, 480, 640) and image.dtype == torch.uint8
@@ -156,10 +157,10 @@ def test_targets_follow_the_contract(datasets):
     assert len(empty["labels"]) == 0 and empty["keypoints"].shape == (0, 32, 2) and empty["boxes"].shape == (0, 4)
 
 
-def drawn_zoom(config: DataConfig, rng_seed: int, index: int) -> float:
+def drawn_zoom(config: DataConfig, rng_seed: int, index: int, hw: tuple[int, int] = HW) -> float:
     """The zoom that `all_instances(dataset, rng_seed)` draws for frame `index` (load's first draw)."""
     rng = np.random.default_rng([rng_seed, index])
-    return sample_geometric(rng, config.augment.geometric, config.input_size).sx
+    return sample_geometric(rng, config.augment.geometric, hw).sx
 
 
 def image_camera(target, zoom: float) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +189,7 @@ def _check_projection(target, objects, representation="ibb32", atol_px=1e-3, zoo
 
 
 def test_resize_updates_K_consistently(datasets):
-    dataset = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]))
+    dataset = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]), input_size=HW)
     reader = dataset.reader
     count = 0
     for i, (_, target) in enumerate(all_instances(dataset)):
@@ -207,19 +208,19 @@ def test_resize_updates_K_consistently(datasets):
 @pytest.mark.parametrize("representation", ["bb8", "fps8"])
 def test_other_keypoint_representations_are_projected(datasets, representation):
     config = config_for(datasets["a"], augment=GEOMETRIC_ONLY)
-    dataset = PoseDataset(config.sources[0], config, representation)
+    dataset = PoseDataset(config.sources[0], config, representation, input_size=HW)
     for i, (_, target) in enumerate(all_instances(dataset, rng_seed=3)):
         assert target["keypoints"].shape[1] == 8
         _check_projection(target, dataset.objects, representation, zoom=drawn_zoom(config, 3, i))
     if representation == "bb8":
-        ibb = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]))
+        ibb = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]), input_size=HW)
         np.testing.assert_allclose(dataset[2][1]["keypoints"], ibb[2][1]["keypoints"][:, :8], atol=1e-5)
 
 
 def test_geometric_augmentation_keeps_labels_consistent(datasets):
     config = config_for(datasets["a"], augment=GEOMETRIC_ONLY)
-    dataset = PoseDataset(config.sources[0], config)
-    plain = PoseDataset(config.sources[0], config_for(datasets["a"]))
+    dataset = PoseDataset(config.sources[0], config, input_size=HW)
+    plain = PoseDataset(config.sources[0], config_for(datasets["a"]), input_size=HW)
     dropped = kept = 0
     for i, (_, target) in enumerate(all_instances(dataset, rng_seed=5)):
         zoom = drawn_zoom(config, 5, i)
@@ -247,8 +248,8 @@ def test_a_zoom_labels_the_depth_of_a_nearer_camera(datasets):
     """Zoomed by s, an object looks s times nearer to the model (which never sees K): t_z / s, t_x and t_y as they
     were, and the focal lengths of the unzoomed image, the principal point where the zoom moved it."""
     config = config_for(datasets["a"], augment=GEOMETRIC_ONLY)
-    dataset = PoseDataset(config.sources[0], config)
-    plain = PoseDataset(config.sources[0], config_for(datasets["a"]))
+    dataset = PoseDataset(config.sources[0], config, input_size=HW)
+    plain = PoseDataset(config.sources[0], config_for(datasets["a"]), input_size=HW)
     compared = 0
     for i, (_, target) in enumerate(all_instances(dataset, rng_seed=5)):
         zoom, before = drawn_zoom(config, 5, i), plain[i][1]
@@ -279,7 +280,7 @@ def test_augmented_image_follows_the_labels(tmp_path):
         w.add(Frame(image=image, K=K_SRC, scene_id=0, im_id=0, labels=labels))
         w.commit()
     config = config_for(tmp_path, augment=GEOMETRIC_ONLY.model_copy(update={"geometric": GeometricConfig(p=1.0)}))
-    dataset = PoseDataset(config.sources[0], config)
+    dataset = PoseDataset(config.sources[0], config, input_size=HW)
     for seed in range(3):
         out, target = dataset.load(0, np.random.default_rng(seed))
         weight = out[0].double().numpy()
@@ -290,7 +291,7 @@ def test_augmented_image_follows_the_labels(tmp_path):
 
 def test_photometric_augmentation_leaves_labels_identical(datasets):
     config = config_for(datasets["a"], augment=PHOTOMETRIC_ONLY)
-    dataset = PoseDataset(config.sources[0], config)
+    dataset = PoseDataset(config.sources[0], config, input_size=HW)
     for i in range(1, 4):
         image, target = dataset.load(i, np.random.default_rng(i))
         plain_image, plain_target = dataset[i]
@@ -301,9 +302,11 @@ def test_photometric_augmentation_leaves_labels_identical(datasets):
 
 
 def test_visibility_and_box_size_filters(datasets):
-    everything = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]))
-    visible = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"], min_visib_fract=0.5))
-    large = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"], min_box_size=120.0))
+    everything = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"]), input_size=HW)
+    visible = PoseDataset(
+        SourceConfig(path=datasets["a"]), config_for(datasets["a"], min_visib_fract=0.5), input_size=HW
+    )
+    large = PoseDataset(SourceConfig(path=datasets["a"]), config_for(datasets["a"], min_box_size=120.0), input_size=HW)
     reader = everything.reader
     totals = {"all": 0, "visible": 0, "large": 0}
     for i in range(len(everything)):
@@ -321,27 +324,27 @@ def test_visibility_and_box_size_filters(datasets):
 
 def test_scene_selection_and_max_frames(datasets):
     config = config_for(datasets["a"])
-    selected = PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[2, 0]), config)
+    selected = PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[2, 0]), config, input_size=HW)
     assert len(selected) == 8
     assert sorted({int(selected[i][1]["scene_id"]) for i in range(len(selected))}) == [0, 2]
-    subset = PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[1, 2], max_frames=3), config)
+    subset = PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[1, 2], max_frames=3), config, input_size=HW)
     assert [(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(subset)] == [(1, 0), (2, 0), (2, 3)]
     with pytest.raises(DataError, match=r"scene ids \[7\]"):
-        PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[0, 7]), config)
+        PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[0, 7]), config, input_size=HW)
 
 
 def test_held_out_scenes_are_whole_sequences_apart(datasets):
     """exclude_scene_ids leaves whole sequences out of a source; a val source with those scene_ids serves them."""
     config = config_for(datasets["a"])
-    train = PoseDataset(SourceConfig(path=datasets["a"], exclude_scene_ids=[1]), config)
-    val = PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[1]), config)
-    everything = PoseDataset(SourceConfig(path=datasets["a"]), config)
+    train = PoseDataset(SourceConfig(path=datasets["a"], exclude_scene_ids=[1]), config, input_size=HW)
+    val = PoseDataset(SourceConfig(path=datasets["a"], scene_ids=[1]), config, input_size=HW)
+    everything = PoseDataset(SourceConfig(path=datasets["a"]), config, input_size=HW)
     train_frames = {(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(train)}
     val_frames = {(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(val)}
     assert {scene for scene, _ in train_frames} == {0, 2} and {scene for scene, _ in val_frames} == {1}
     assert train_frames | val_frames == {(int(t["scene_id"]), int(t["im_id"])) for _, t in all_instances(everything)}
     with pytest.raises(DataError, match=r"excluded scene ids \[7\]"):
-        PoseDataset(SourceConfig(path=datasets["a"], exclude_scene_ids=[7]), config)
+        PoseDataset(SourceConfig(path=datasets["a"], exclude_scene_ids=[7]), config, input_size=HW)
     with pytest.raises(ValidationError, match=r"scene ids \[1\] are both selected"):
         SourceConfig(path=datasets["a"], scene_ids=[0, 1], exclude_scene_ids=[1])
 
@@ -349,7 +352,7 @@ def test_held_out_scenes_are_whole_sequences_apart(datasets):
 def test_sources_must_share_the_object_set(datasets):
     config = config_for(datasets["a"], datasets["other_objects"])
     with pytest.raises(ObjectSetMismatchError, match="obj_ids"):
-        MixedDataset([PoseDataset(s, config) for s in config.sources])
+        MixedDataset([PoseDataset(s, config, input_size=HW) for s in config.sources])
 
 
 def grown(objects: ObjectSetMeta, by_m: float) -> ObjectSetMeta:
@@ -377,7 +380,7 @@ def test_one_object_set_rule_for_mixing_training_and_evaluation(datasets, tmp_pa
     near_dir = write_dataset(tmp_path / "near", near, [[0]], frames_per_scene=2)
     far_dir = write_dataset(tmp_path / "far", far, [[0]], frames_per_scene=2)
     config = config_for(datasets["a"], near_dir, far_dir)
-    a, near_data, far_data = (PoseDataset(s, config) for s in config.sources)
+    a, near_data, far_data = (PoseDataset(s, config, input_size=HW) for s in config.sources)
     assert MixedDataset([a, near_data]).objects is a.objects
     with pytest.raises(ObjectSetMismatchError, match=f"^{far_dir}: object 1 .* than the first source {datasets['a']} "):
         MixedDataset([a, far_data])
@@ -420,7 +423,7 @@ def test_sequential_sampler_covers_each_frame_once():
 
 def test_collate_stacks_images_and_cameras(datasets):
     config = config_for(datasets["a"], datasets["b"])
-    mixed = MixedDataset([PoseDataset(s, config) for s in config.sources], augment=False)
+    mixed = MixedDataset([PoseDataset(s, config, input_size=HW) for s in config.sources], augment=False)
     batch = [mixed[SampleKey(0, 0, 0, 0)], mixed[SampleKey(1, 2, 0, 1)]]
     images, K, targets = collate(batch)
     assert images.shape == (2, 3, 480, 640) and K.shape == (2, 3, 3) and K.dtype == torch.float32
@@ -429,7 +432,7 @@ def test_collate_stacks_images_and_cameras(datasets):
 
 def test_batch_targets_cross_processes_by_value(datasets):
     config = config_for(datasets["a"])
-    dataset = PoseDataset(config.sources[0], config)
+    dataset = PoseDataset(config.sources[0], config, input_size=HW)
     _, _, targets = collate([dataset[i] for i in range(3)])
     # ForkingPickler is what a loader worker's queue uses: tensors would go through shared memory, one fd each.
     received = ForkingPickler.loads(ForkingPickler.dumps(targets))
@@ -460,17 +463,18 @@ def test_loader_is_deterministic_and_worker_count_independent(datasets):
     config = DataConfig(
         sources=[SourceConfig(path=datasets["a"], weight=1.0), SourceConfig(path=datasets["b"], weight=3.0)],
         epoch_length=8,
-        input_size=(120, 160),
         augment=AugmentConfig(geometric=GeometricConfig(p=1.0)),
     )
-    serial = build_loader(config, batch_size=4, workers=0, seed=9)
+    serial = build_loader(config, input_size=(120, 160), batch_size=4, workers=0, seed=9)
     first = _epoch(serial, 0)
     assert len(first) == 2 and first[0][0].shape == (4, 3, 120, 160)
-    assert _same_batches(first, _epoch(build_loader(config, batch_size=4, workers=0, seed=9), 0))
+    assert _same_batches(first, _epoch(build_loader(config, input_size=(120, 160), batch_size=4, workers=0, seed=9), 0))
     assert not _same_batches(first, _epoch(serial, 1))
-    assert not _same_batches(first, _epoch(build_loader(config, batch_size=4, workers=0, seed=10), 0))
+    assert not _same_batches(
+        first, _epoch(build_loader(config, input_size=(120, 160), batch_size=4, workers=0, seed=10), 0)
+    )
     # Two workers (each opening its own HDF5 handles) give exactly the same batches, epoch after epoch.
-    parallel = build_loader(config, batch_size=4, workers=2, seed=9)
+    parallel = build_loader(config, input_size=(120, 160), batch_size=4, workers=2, seed=9)
     assert parallel.persistent_workers
     assert _same_batches(first, _epoch(parallel, 0))
     assert _same_batches(_epoch(serial, 1), _epoch(parallel, 1))
@@ -478,10 +482,10 @@ def test_loader_is_deterministic_and_worker_count_independent(datasets):
 
 def test_evaluation_loader_serves_every_frame_unaugmented(datasets):
     config = config_for(datasets["a"], datasets["b"], augment=AugmentConfig())
-    loader = build_loader(config, batch_size=5, train=False)
+    loader = build_loader(config, input_size=HW, batch_size=5, train=False)
     ids = [(int(t["scene_id"]), int(t["im_id"])) for _, _, targets in loader for t in targets]
     assert len(ids) == 18 and len(set(ids)) == 18
-    plain = PoseDataset(config.sources[0], config)
+    plain = PoseDataset(config.sources[0], config, input_size=HW)
     first_images = next(iter(loader))[0]
     assert torch.equal(first_images[1], plain[1][0])
 
@@ -495,8 +499,8 @@ def test_config_validation():
         DataConfig(sources=[SourceConfig(path="x")], keypoints="bb32")
     with pytest.raises(ValidationError, match="set model.keypoints"):
         DataConfig(sources=[SourceConfig(path="x")], keypoints="ibb32")
-    with pytest.raises(ValidationError):
-        DataConfig(sources=[SourceConfig(path="x")], input_size=(0, 640))
+    with pytest.raises(ValidationError, match="set model.input_size"):
+        DataConfig(sources=[SourceConfig(path="x")], input_size=(480, 640))
 
 
 def test_generated_shards_project_consistently(tmp_path):
@@ -507,12 +511,12 @@ def test_generated_shards_project_consistently(tmp_path):
     camera = Camera().scaled(160, 120)
     generator = GeneratorConfig(obj_ids=[1, 2, 5], num_sequences=1, frames_per_sequence=2, seed=3, camera=camera)
     generate_dataset(generator, tmp_path / "gen", progress=False)
-    config = config_for(tmp_path / "gen", input_size=(240, 320), augment=GEOMETRIC_ONLY)
-    dataset = PoseDataset(config.sources[0], config)
+    config = config_for(tmp_path / "gen", augment=GEOMETRIC_ONLY)
+    dataset = PoseDataset(config.sources[0], config, input_size=(240, 320))
     instances = 0
     for _, target in all_instances(dataset):
         _check_projection(target, dataset.objects)
         instances += len(target["labels"])
     for i, (_, target) in enumerate(all_instances(dataset, rng_seed=1)):
-        _check_projection(target, dataset.objects, zoom=drawn_zoom(config, 1, i))
+        _check_projection(target, dataset.objects, zoom=drawn_zoom(config, 1, i, (240, 320)))
     assert instances > 0

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from datagen.cli import build_parser as datagen_parser
-from pipelines import datasize, keypoint_ablation, query_analysis, rotest_vs_epnp
+from pipelines.studies import STUDIES
 from pipelines.study import _parser as study_parser
 from yolopose.cli import _parser as yolopose_parser
 
@@ -27,8 +27,7 @@ PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "datagen": datagen_parser,
     "yolopose": yolopose_parser,
     **{
-        f"yolopose-study-{module.STUDY.name.replace('_', '-')}": (lambda m=module: study_parser(m.STUDY))
-        for module in (datasize, keypoint_ablation, query_analysis, rotest_vs_epnp)
+        f"yolopose-study-{name.replace('_', '-')}": (lambda s=study: study_parser(s)) for name, study in STUDIES.items()
     },
 }
 MODULES = {"yolopose.cli": "yolopose", "datagen.cli": "datagen"}  # python -m / torchrun -m

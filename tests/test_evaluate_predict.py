@@ -15,7 +15,7 @@ from tests.test_train import SMALL, TINY, make_dataset
 from yolopose.checkpoint import load_trained_model
 from yolopose.cli import main
 from yolopose.config import load_train_config
-from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluation_loader
+from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluation_data_config, evaluation_loader
 from yolopose.evaluate.inference import infer, per_image
 from yolopose.predict import model_batch, shard_inputs
 from yolopose.train.trainer import LAST, train
@@ -141,9 +141,9 @@ def test_usage_errors_are_one_line_exit_2(capsys):
 def test_predict_feeds_the_model_what_the_evaluation_loader_serves(trained):
     checkpoint, data = trained
     model, config, _ = load_trained_model(checkpoint)
-    loader = evaluation_loader(config, data, batch_size=1, workers=0)
+    loader = evaluation_loader(config, evaluation_data_config(data), batch_size=1, workers=0)
     item = next(shard_inputs(loader.dataset.datasets[0]))
-    images, K, targets = model_batch(item, tuple(config.data.input_size))
+    images, K, targets = model_batch(item, tuple(config.model.input_size))
     served_images, served_K, served_targets = next(iter(loader))
     assert (int(served_targets[0]["scene_id"]), int(served_targets[0]["im_id"])) == (item.scene_id, item.im_id)
     assert torch.equal(images, served_images) and torch.equal(K, served_K)

@@ -46,7 +46,7 @@ def test_export_cli_writes_a_graph_with_parity(checkpoint, tmp_path, capsys):
     assert main(["export", str(checkpoint), str(out)]) == 0
     assert "max abs diff" in capsys.readouterr().out
     model, config, _ = load_trained_model(checkpoint)
-    hw = tuple(config.data.input_size)
+    hw = tuple(config.model.input_size)
     diffs = check_parity(model, out, hw, batch=3)
     assert set(diffs) == set(OUTPUT_NAMES)
     assert max(diffs.values()) <= 1e-4, diffs
@@ -80,7 +80,7 @@ def test_the_file_carries_the_object_set_input_size_and_keypoints(checkpoint, ex
     _, config, meta = load_trained_model(checkpoint)
     stored = read_onnx_metadata(exported)
     assert stored["obj_ids"] == meta.obj_ids.tolist() == [1, 2, 3] and stored["names"] == list(meta.names)
-    assert stored["input_size"] == list(config.data.input_size) and stored["keypoints"] == "ibb32"
+    assert stored["input_size"] == list(config.model.input_size) and stored["keypoints"] == "ibb32"
     np.testing.assert_allclose(stored["keypoints_3d_m"], meta.keypoints("ibb32"), atol=1e-6)
     session = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
     assert read_onnx_metadata(session) == stored
@@ -88,9 +88,11 @@ def test_the_file_carries_the_object_set_input_size_and_keypoints(checkpoint, ex
 
 def test_postprocessing_onnxruntime_outputs_gives_the_pytorch_detections(checkpoint, exported):
     model, config, meta = load_trained_model(checkpoint)
-    dataset = PoseDataset(SourceConfig(path=checkpoint.parents[1] / "shards"), config.data, "ibb32")
+    dataset = PoseDataset(
+        SourceConfig(path=checkpoint.parents[1] / "shards"), config.data, "ibb32", input_size=config.model.input_size
+    )
     item = next(shard_inputs(dataset))
-    images, K_input, targets = model_batch(item, tuple(config.data.input_size))
+    images, K_input, targets = model_batch(item, tuple(config.model.input_size))
     (expected,) = next(infer(model, [(images, K_input, targets)], torch.device("cpu"))).detections
     session = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
     outputs = session.run(None, {"images": images.float().numpy() / 255.0, "K": K_input.numpy()})
@@ -105,7 +107,9 @@ def test_the_onnxruntime_example_of_the_docs_runs(checkpoint, exported, tmp_path
     text = DOCS_TRAINING.read_text(encoding="utf-8")
     example = text[text.index("## Export") :].split("```python\n", 1)[1].split("```", 1)[0]
     model, config, _ = load_trained_model(checkpoint)
-    dataset = PoseDataset(SourceConfig(path=checkpoint.parents[1] / "shards"), config.data, "ibb32")
+    dataset = PoseDataset(
+        SourceConfig(path=checkpoint.parents[1] / "shards"), config.data, "ibb32", input_size=config.model.input_size
+    )
     frame = next(shard_inputs(dataset)).image
     cv2.imwrite(str(tmp_path / "image.png"), cv2.cvtColor(cv2.resize(frame, (640, 480)), cv2.COLOR_RGB2BGR))
     shutil.copy(exported, tmp_path / "yolopose.onnx")
@@ -117,7 +121,7 @@ def test_the_onnxruntime_example_of_the_docs_runs(checkpoint, exported, tmp_path
     # The example prepared the input as `yolopose predict` does: the same detections as PyTorch on that image.
     image, K = namespace["image"], namespace["K"]
     item = InputImage("image", image, K, 0, 0, None)
-    batch = model_batch(item, tuple(config.data.input_size))
+    batch = model_batch(item, tuple(config.model.input_size))
     for threshold, got in ((0.5, namespace["detections"]), (0.0, None)):
         (expected,) = next(infer(model, [batch], torch.device("cpu"), score_threshold=threshold)).detections
         if got is None:

@@ -61,7 +61,9 @@ def test_cache_is_reused_and_keyed_by_the_backbone_weights(dataset, tmp_path):
     resumed = Trainer(run_config, env)  # resumes last.pt
     assert resumed.progress.step == 2
     assert cache.stat().st_mtime_ns == written  # read, not recomputed
-    frames = build_dataset(run_config.data, keypoints=run_config.model.keypoints)
+    frames = build_dataset(
+        run_config.data, input_size=run_config.model.input_size, keypoints=run_config.model.keypoints
+    )
     key = fingerprint(resumed.model, frames)
     with torch.no_grad():
         next(resumed.model.backbone.parameters()).add_(1.0)
@@ -75,7 +77,10 @@ def test_a_stale_cache_is_rebuilt_without_being_loaded(dataset, tmp_path, monkey
     cache, stored = run_dir / CACHE_NAME, run_dir / FINGERPRINT_NAME
     written = json.loads(stored.read_text())["fingerprint"]
     loader = build_loader(
-        run_config.data, batch_size=run_config.loader.batch_size, keypoints=run_config.model.keypoints
+        run_config.data,
+        input_size=run_config.model.input_size,
+        batch_size=run_config.loader.batch_size,
+        keypoints=run_config.model.keypoints,
     )
     loaded = []
     load = torch.load

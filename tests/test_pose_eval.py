@@ -189,10 +189,11 @@ def test_invisible_ground_truth_is_evaluated(tmp_path):
     with ShardWriter(tmp_path, 0, objects=meta, source="generated", seed=0, config={}) as writer:
         writer.add(Frame(np.zeros((48, 64, 3), np.uint8), K, 0, 0, frame_labels))
         writer.commit()
-    train_data = DataConfig(sources=[SourceConfig(path=tmp_path)], input_size=(48, 64), augment={"enabled": False})
-    assert PoseDataset(train_data.sources[0], train_data)[0][1]["obj_id"].tolist() == [1]  # training drops it
-    eval_data = evaluation_data_config(train_data, tmp_path)
-    target = PoseDataset(eval_data.sources[0], eval_data)[0][1]
+    train_data = DataConfig(sources=[SourceConfig(path=tmp_path)], augment={"enabled": False})
+    training = PoseDataset(train_data.sources[0], train_data, input_size=(48, 64))
+    assert training[0][1]["obj_id"].tolist() == [1]  # training drops it
+    eval_data = evaluation_data_config(tmp_path)
+    target = PoseDataset(eval_data.sources[0], eval_data, input_size=(48, 64))[0][1]
     assert target["obj_id"].tolist() == [1, 5]
     gt = [(0, 0, GroundTruth.of_target(target))]
     res = evaluate_poses(gt, [dets(0, 0, [1], [T])], meta)

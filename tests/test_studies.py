@@ -13,13 +13,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tomllib
 import yaml
 from scipy.spatial.transform import Rotation
 
 from pipelines import datasize, keypoint_ablation, query_analysis, rotest_vs_epnp
+from pipelines.studies import STUDIES
 from pipelines.study import PARTS_DIR
 from tests.test_train import TINY
 from yolopose.pose_recovery import RansacConfig, epnp_poses, method_poses
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def write_config(path: Path, tree: dict) -> Path:
@@ -137,17 +141,22 @@ def test_epnp_recovers_the_pose_of_exact_keypoints(ransac):
     assert list(poses) == ["heads", "epnp", "epnp_r_head_t"] and poses["epnp_r_head_t"] == (R_hat, t)
 
 
-def test_no_study_imports_another():
-    studies = {f"pipelines.{name}" for name in ("datasize", "rotest_vs_epnp", "keypoint_ablation", "query_analysis")}
-    for study in studies:
-        tree = ast.parse(Path(importlib.util.find_spec(study).origin).read_text(encoding="utf-8"))
+def test_a_study_imports_another_only_to_consume_its_declared_parts():
+    """The table holds every study of the console scripts, and a study imports exactly the studies it declares in
+    `consumes` (query_analysis: keypoint_ablation), so the table shows every dependency between studies."""
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]["scripts"]
+    study_modules = {target.split(":")[0] for name, target in scripts.items() if name.startswith("yolopose-study-")}
+    assert study_modules == {f"pipelines.{name}" for name in STUDIES}
+    for name, study in STUDIES.items():
+        tree = ast.parse(Path(importlib.util.find_spec(f"pipelines.{name}").origin).read_text(encoding="utf-8"))
         imported = set()
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
                 imported |= {alias.name for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.module:
                 imported |= {node.module, *(f"{node.module}.{alias.name}" for alias in node.names)}
-        assert not imported & (studies - {study}), study
+        assert imported & (study_modules - {f"pipelines.{name}"}) == {f"pipelines.{s.name}" for s in study.consumes}
+    assert [s.name for s in STUDIES["query_analysis"].consumes] == ["keypoint_ablation"]
 
 
 def test_rotest_vs_epnp_both_parts(datasize_run, ycbv_models_dir, tmp_path, capsys):

@@ -28,7 +28,7 @@ from yolopose.train.trainer import LAST, learning_rates, train
 
 SMALL = builtin_config("small")
 TINY = [
-    "data.input_size=[48,64]",
+    "model.input_size=[48,64]",
     "model.hidden_dim=32",
     "model.nheads=2",
     "model.enc_layers=1",
@@ -200,7 +200,7 @@ def test_a_cosine_run_trained_in_stages_logs_the_rates_of_one_uninterrupted_run(
 
 def test_train_one_epoch_runs_every_batch_or_stops_when_the_hook_says(dataset):
     config = load_train_config(SMALL, [*TINY, f"data.sources.0.path={dataset}"])
-    loader = build_loader(config.data, batch_size=2, seed=0, train=True)
+    loader = build_loader(config.data, input_size=config.model.input_size, batch_size=2, seed=0, train=True)
     meta = loader.dataset.objects
     torch.manual_seed(0)
     model = build_model(config.model, meta)

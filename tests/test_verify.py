@@ -271,11 +271,11 @@ def test_the_reader_verifies_checksums_on_open_unless_told_not_to(dataset: Path,
         DatasetReader(dataset)
     assert len(DatasetReader(dataset, verify_checksums=False)) == 7  # sizes only: the edit kept the size
     # The loaders (training, evaluation, predict) open their sources through data.verify_checksums.
-    config = DataConfig(sources=[SourceConfig(path=dataset)], input_size=(48, 64))
+    config = DataConfig(sources=[SourceConfig(path=dataset)])
     with pytest.raises(DatasetError, match=message):
-        PoseDataset(config.sources[0], config)
+        PoseDataset(config.sources[0], config, input_size=(48, 64))
     unchecked = config.model_copy(update={"verify_checksums": False})
-    assert len(PoseDataset(unchecked.sources[0], unchecked)) == 7
+    assert len(PoseDataset(unchecked.sources[0], unchecked, input_size=(48, 64))) == 7
 
 
 def test_an_invisible_instance_with_the_no_box_passes(tmp_path: Path, objects):

@@ -94,7 +94,7 @@ def builtin_configs_text() -> str:
         config = validate_train_config(load_config_tree(path), str(path))
         first = path.read_text(encoding="utf-8").splitlines()[0].lstrip("# ")
         purpose = first.split(" (")[0].split(":")[0]  # the first comment line's opening words
-        model, (h, w) = config.model, config.data.input_size
+        model, (h, w) = config.model, config.model.input_size
         lines.append(
             f"  {path.stem:6} {purpose}: {model.backbone}, {h} x {w} input, {model.enc_layers} + {model.dec_layers} "
             f"layers, d {model.hidden_dim}, batch {config.loader.batch_size}, {config.schedule.epochs} epochs, "

@@ -1,6 +1,6 @@
 """The training config: one typed tree (model, loss, data, val, optim, schedule, run) from YAML plus overrides.
 
-`yolopose train CONFIG.yaml optim.lr=2e-4 data.input_size=[96,128]` loads the file, applies each `dotted.key=value`
+`yolopose train CONFIG.yaml optim.lr=2e-4 model.input_size=[96,128]` loads the file, applies each `dotted.key=value`
 (the value is parsed as YAML, so numbers, booleans, null and lists work), then validates the whole tree once. Every
 error is a single line that names the file and the field.
 """
@@ -131,23 +131,6 @@ class TrainConfig(StrictConfig):
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     run: RunConfig = Field(default_factory=RunConfig)
 
-    @model_validator(mode="before")
-    @classmethod
-    def _one_input_size(cls, tree: object) -> object:
-        """data.input_size is the model's input size, its one source: validation runs at it (evaluate, predict and
-        export read it from the checkpoint), so val.data takes it, and another val.data.input_size is an error."""
-        val = tree.get("val") if isinstance(tree, dict) else None
-        if not isinstance(val, dict) or not isinstance(val.get("data"), dict):
-            return tree
-        data = tree.get("data") if isinstance(tree.get("data"), dict) else {}
-        size = list(data.get("input_size", DataConfig.model_fields["input_size"].default))
-        if "input_size" in val["data"] and list(val["data"]["input_size"]) != size:
-            raise ValueError(
-                f"val.data.input_size {list(val['data']['input_size'])} is not data.input_size {size}: validation "
-                "runs at the model's input size, data.input_size (drop val.data.input_size)"
-            )
-        return {**tree, "val": {**val, "data": {**val["data"], "input_size": size}}}
-
     @model_validator(mode="after")
     def _cacheable(self) -> TrainConfig:
         if self.loader.cache_backbone_features:
@@ -275,7 +258,7 @@ def upgrade_stored_config(tree: dict) -> dict:
     """A checkpoint's config without the settings that moved, where dropping them changes nothing.
 
     `data.keypoints` / `val.data.keypoints` always equalled `model.keypoints` (a validator kept them equal),
-    `val.data.input_size` is data.input_size now (inference read the latter only), and a
+    `data.input_size` is `model.input_size` (`val.data.input_size`, which inference never read, is dropped), and a
     `loss.symmetric_obj_ids` of PoseCNN's set is what object sets decide by default. Another symmetric set stays, so
     the one-line error says where symmetry is decided now.
     """
@@ -283,9 +266,13 @@ def upgrade_stored_config(tree: dict) -> dict:
     for section in (tree.get("data"), (tree.get("val") or {}).get("data")):
         if isinstance(section, dict):
             section.pop("keypoints", None)
-    val_data = (tree.get("val") or {}).get("data")
-    if isinstance(val_data, dict):  # validation's own size, which inference never read: it is data.input_size now
+    data, val_data = tree.get("data"), (tree.get("val") or {}).get("data")
+    if isinstance(val_data, dict):  # validation's own size, which inference never read
         val_data.pop("input_size", None)
+    if isinstance(data, dict) and "input_size" in data:
+        model = tree.setdefault("model", {})
+        if isinstance(model, dict):
+            model.setdefault("input_size", data.pop("input_size"))
     loss = tree.get("loss")
     if isinstance(loss, dict) and tuple(loss.get("symmetric_obj_ids", ())) == POSECNN_SYMMETRIC_IDS:
         del loss["symmetric_obj_ids"]

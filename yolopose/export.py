@@ -164,7 +164,7 @@ def check_parity(model: nn.Module, path: str | Path, input_hw: tuple[int, int], 
 def export_checkpoint(checkpoint: str | Path, output: str | Path, opset: int = 17, check: bool = True) -> str:
     """Export a training checkpoint; with `check`, fail (and remove the file) unless parity is within tolerance."""
     model, config, meta = load_trained_model(checkpoint, "cpu")
-    input_hw = tuple(config.data.input_size)
+    input_hw = tuple(config.model.input_size)
     metadata = onnx_metadata(meta, input_hw, config.model.keypoints)
     path = export_onnx(model, output, input_hw, opset, metadata)
     size = f"input {input_hw[0]}x{input_hw[1]}, {meta.num_objects} objects, {config.model.keypoints} keypoints"

@@ -208,8 +208,8 @@ def predict_path(
     torch_device = select_device(device, 0)
     model, config, meta = load_trained_model(checkpoint, torch_device)
     if (input_path / MANIFEST_NAME).is_file():
-        data = evaluation_data_config(config.data, input_path, max_frames, verify_checksums=verify_checksums)
-        dataset = PoseDataset(data.sources[0], data, config.model.keypoints)
+        data = evaluation_data_config(input_path, max_frames, verify_checksums=verify_checksums)
+        dataset = PoseDataset(data.sources[0], data, config.model.keypoints, input_size=config.model.input_size)
         check_object_set(dataset.objects, meta, str(input_path))
         inputs, total = shard_inputs(dataset), len(dataset.frames)
     else:
@@ -223,7 +223,7 @@ def predict_path(
     out_dir.mkdir(parents=True, exist_ok=True)
     # Two passes over the inputs, one for the model and one for the files: tee holds the item between them.
     to_model, to_files = itertools.tee(inputs)
-    batches = (model_batch(item, tuple(config.data.input_size)) for item in to_model)
+    batches = (model_batch(item, tuple(config.model.input_size)) for item in to_model)
     detections = per_image(infer(model, batches, torch_device, score_threshold=score_threshold))
     count = 0
     for item, (_, det) in progress_over(zip(to_files, detections, strict=True), total, "predict: images"):

@@ -1,5 +1,6 @@
 # The CPU recipe (docs/training.md, "A CPU recipe that generalizes"): what it changes from the paper and why.
 model:
+  input_size: [120, 160]   # H, W: the image size the model sees (the loaders resize to it)
   # ImageNet EfficientNet-Lite0, its weights shipped inside a pinned PyPI package (no download): DETR's pretrained
   # start (frozen batch norm, stem and first stage frozen) at 4.7 M parameters, 19.6 img/s training at 120 x 160.
   backbone: efficientnet_lite0
@@ -33,7 +34,6 @@ model:
 data:
   sources:
     - path: data/train
-  input_size: [120, 160]
   augment:
     enabled: false
 val:

@@ -5,6 +5,7 @@
 #   torchrun --nproc_per_node 8 -m yolopose.cli train paper pretrained=weights/detr-r50-e632da11.pth
 # Without `pretrained` the run is refused: the backbone has DETR's frozen batch norm, stem and layer1.
 model:
+  input_size: [480, 640]   # H, W: the image size the model sees (the loaders resize to it)
   backbone: resnet50
   hidden_dim: 256
   nheads: 8
@@ -34,7 +35,6 @@ data:
       weight: 113198
     - path: data/ycbv_synt   # PoseCNN's synthetic set, 80,000 frames (datagen import-bop ... train_synt)
       weight: 80000
-  input_size: [480, 640]
   min_visib_fract: 0.1
   augment:
     enabled: false   # the paper mentions none

@@ -2,6 +2,7 @@
 # Used by the tests and the GPU benchmark's CPU smoke mode (benchmarks/gpu.py --smoke); the optimizer and losses are
 # the paper's. The demo, the overfit benchmark and the studies' smoke runs train the CPU recipe, cpu.yaml.
 model:
+  input_size: [96, 128]   # H, W: the image size the model sees (the loaders resize to it)
   backbone: resnet18
   # No pretrained weights offline: train the whole backbone with ordinary batch norm (frozen batch norm over random
   # statistics and a frozen random stem halved the overfit benchmark's AUC at equal epochs).
@@ -22,7 +23,6 @@ model:
 data:
   sources:
     - path: data/small
-  input_size: [96, 128]
   augment:
     enabled: false
 loader:

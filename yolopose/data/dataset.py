@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 from torch.utils.data import DataLoader, Dataset, Sampler, default_collate
 
 from datagen.format.codecs import decode_image
@@ -65,11 +65,11 @@ class SourceConfig(StrictConfig):
 
 
 class DataConfig(StrictConfig):
-    """What the loader serves, except execution (batch size, workers, rank, seed) and the keypoint representation,
-    which is the model's (`model.keypoints` of the TrainConfig, passed to build_loader)."""
+    """What the loader serves, except execution (batch size, workers, rank, seed) and the input size and keypoint
+    representation, which are the model's (`model.input_size`, `model.keypoints` of the TrainConfig, passed to
+    build_loader)."""
 
     sources: list[SourceConfig] = Field(min_length=1)
-    input_size: tuple[int, int] = (480, 640)  # model input (H, W)
     min_visib_fract: float = Field(0.0, ge=0.0, le=1.0)
     min_box_size: float = Field(0.0, ge=0.0, description="minimum visible box width and height, model input px")
     keep_all_instances: bool = Field(
@@ -83,17 +83,14 @@ class DataConfig(StrictConfig):
 
     @model_validator(mode="before")
     @classmethod
-    def _keypoints_are_the_models(cls, values: object) -> object:
+    def _model_settings(cls, values: object) -> object:
         if isinstance(values, dict) and "keypoints" in values:
             raise ValueError("keypoints is no longer a data setting: set model.keypoints (the loader uses the model's)")
+        if isinstance(values, dict) and "input_size" in values:
+            raise ValueError(
+                "input_size is no longer a data setting: set model.input_size (the loader uses the model's)"
+            )
         return values
-
-    @field_validator("input_size")
-    @classmethod
-    def _positive_size(cls, value: tuple[int, int]) -> tuple[int, int]:
-        if min(value) < 1:
-            raise ValueError(f"input_size must be a positive (H, W), got {value}")
-        return value
 
 
 class SampleKey(NamedTuple):
@@ -146,10 +143,13 @@ class PoseDataset(Dataset):
         source: SourceConfig,
         config: DataConfig,
         keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
+        *,
+        input_size: tuple[int, int],
     ) -> None:
         self.source = source
         self.config = config
         self.keypoints = keypoints
+        self.input_size = tuple(input_size)  # the model's input (H, W)
         self.reader = DatasetReader(source.path, verify_checksums=config.verify_checksums)
         self.objects: ObjectSetMeta = self.reader.objects
         self.frames = select_frames(np.asarray(self.reader.scene_ids), source)
@@ -164,7 +164,7 @@ class PoseDataset(Dataset):
     def load(self, index: int, rng: np.random.Generator | None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Frame `index` of the selection, augmented with `rng` if given and augmentation is enabled."""
         scene_id, im_id, K, labels, image = self.read(int(self.frames[index]))
-        out_hw = self.config.input_size
+        out_hw = self.input_size
         augment = self.config.augment if rng is not None and self.config.augment.enabled else None
         geometric = sample_geometric(rng, augment.geometric, out_hw) if augment is not None else None
         image, K, affine = to_model_input(image, K, out_hw, geometric)
@@ -183,7 +183,7 @@ class PoseDataset(Dataset):
 
     def _target(self, labels: FrameLabels, affine: ImageAffine, K: np.ndarray, zoom: float) -> dict[str, torch.Tensor]:
         """The labels of the model-input image (camera K) that `affine` made, of which `zoom` is augmentation's."""
-        h, w = self.config.input_size
+        h, w = self.input_size
         boxes, kept_area = clip_boxes(affine.boxes(np.asarray(labels.bbox_visib, np.float64)), (h, w))
         # Cropping removes visible pixels; the kept share of the visible box approximates the kept share of them.
         visib = np.asarray(labels.visib_fract, np.float64) * kept_area
@@ -372,18 +372,21 @@ def collate(
 def build_dataset(
     config: DataConfig,
     *,
+    input_size: tuple[int, int],
     keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
     seed: int = 0,
     train: bool = True,
 ) -> MixedDataset:
-    """All sources of `config` as one MixedDataset with `keypoints` targets (augmenting only for training)."""
-    sources = [PoseDataset(s, config, keypoints) for s in config.sources]
+    """All sources of `config` as one MixedDataset at the model's `input_size` with `keypoints` targets (augmenting
+    only for training)."""
+    sources = [PoseDataset(s, config, keypoints, input_size=input_size) for s in config.sources]
     return MixedDataset(sources, seed=seed, augment=train)
 
 
 def build_loader(
     config: DataConfig,
     *,
+    input_size: tuple[int, int],
     batch_size: int,
     keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS,
     workers: int = 0,
@@ -397,11 +400,12 @@ def build_loader(
 
     Training: weighted mixing with augmentation, `config.epoch_length` draws per epoch over all ranks, last partial
     batch dropped. Evaluation (`train=False`): every selected frame once, in order, unaugmented.
-    `keypoints` is the model's representation (TrainConfig.model.keypoints). `dataset` replaces
-    `build_dataset(config, keypoints=keypoints, seed=seed, train=train)` (e.g. sources read by another reader).
+    `input_size` and `keypoints` are the model's (TrainConfig.model.input_size and .keypoints). `dataset` replaces
+    `build_dataset(config, input_size=input_size, keypoints=keypoints, seed=seed, train=train)` (e.g. sources read
+    by another reader).
     """
     if dataset is None:
-        dataset = build_dataset(config, keypoints=keypoints, seed=seed, train=train)
+        dataset = build_dataset(config, input_size=input_size, keypoints=keypoints, seed=seed, train=train)
     if train:
         length = config.epoch_length or len(dataset)
         weights = [s.weight for s in config.sources]

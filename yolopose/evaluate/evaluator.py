@@ -112,17 +112,15 @@ def evaluate_batches(
 
 
 def evaluation_data_config(
-    train_data: DataConfig,
     data_dir: str | Path,
     max_frames: int | None = None,
     scene_ids: list[int] | None = None,
     verify_checksums: bool = True,
 ) -> DataConfig:
-    """One dataset directory (its `scene_ids` only, when given) at the training input size, every instance kept, no
-    augmentation; its shards' checksums verified unless `verify_checksums` is False (not the training's setting)."""
+    """One dataset directory (its `scene_ids` only, when given), every instance kept, no augmentation; its shards'
+    checksums verified unless `verify_checksums` is False (not the training's setting)."""
     return DataConfig(
         sources=[SourceConfig(path=Path(data_dir), max_frames=max_frames, scene_ids=scene_ids)],
-        input_size=train_data.input_size,
         keep_all_instances=True,
         augment={"enabled": False},
         verify_checksums=verify_checksums,
@@ -159,7 +157,8 @@ def model_on_data(
 ) -> ModelOnData:
     """The checkpoint's model on `device` and an evaluation loader over data_dir; data of other objects is refused."""
     model, config, meta = load_trained_model(checkpoint, device)
-    loader = evaluation_loader(config, data_dir, batch_size, workers, max_frames, scene_ids, verify_checksums)
+    data = evaluation_data_config(data_dir, max_frames, scene_ids, verify_checksums)
+    loader = evaluation_loader(config, data, batch_size=batch_size, workers=workers)
     check_object_set(loader.dataset.objects, meta, str(data_dir))
     return ModelOnData(model, config, loader, device)
 
@@ -206,7 +205,8 @@ def evaluate_inference(
     bop: BopScoring | None = None,
 ) -> PoseEvalResult:
     """Score the batches of `setup.inference()` and write evaluate_checkpoint's tables, curves and BOP CSV into
-    out_dir (None: score only). A caller that needs more of the same pass (yolopose.evaluate.diagnose) hands its batches."""
+    out_dir (None: score only). A caller that needs more of the same pass (yolopose.evaluate.diagnose) hands its
+    batches."""
     objects = setup.loader.dataset.objects
     # ADD / ADD-S use the data's points (the toolbox's points.xyz where the data carries them), same ids and order.
     scoring = dataclasses.replace(setup.model.meta, metric_points=objects.metric_points)
@@ -277,15 +277,26 @@ def evaluate_results_csv(
 
 def evaluation_loader(
     config: TrainConfig,
-    data_dir: str | Path,
+    data: DataConfig,
+    *,
     batch_size: int,
     workers: int,
-    max_frames: int | None = None,
-    scene_ids: list[int] | None = None,
-    verify_checksums: bool = True,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> DataLoader:
-    data = evaluation_data_config(config.data, data_dir, max_frames, scene_ids, verify_checksums)
-    return build_loader(data, keypoints=config.model.keypoints, batch_size=batch_size, workers=workers, train=False)
+    """The evaluation data of a run (the trainer's val.data, evaluate's evaluation_data_config): every selected frame
+    once, unaugmented, at the model's input size and keypoints, with every instance in the ground truth, invisible
+    ones included (docs/evaluation.md)."""
+    return build_loader(
+        data.model_copy(update={"keep_all_instances": True}),
+        input_size=config.model.input_size,
+        keypoints=config.model.keypoints,
+        batch_size=batch_size,
+        workers=workers,
+        rank=rank,
+        world_size=world_size,
+        train=False,
+    )
 
 
 def summary_line(result: PoseEvalResult) -> str:

@@ -59,6 +59,9 @@ class ModelConfig(StrictConfig):
     with_pose_heads: bool = True  # False: plain DETR (class + box), for comparisons
     # The one keypoint setting of a run: the loader, the loss and predict take it from here.
     keypoints: KeypointRepresentation = DEFAULT_KEYPOINTS
+    # The image size (H, W) the model sees: the loaders resize to it, and validation, evaluate, predict and export
+    # read it from the checkpoint's config.
+    input_size: tuple[int, int] = (480, 640)
     variant: Literal["base", "A", "B", "C"] = "base"
     rotest_hidden_dim: int = Field(1024, gt=0)
     rotest_layers: int = Field(6, ge=1)
@@ -93,6 +96,13 @@ class ModelConfig(StrictConfig):
     @classmethod
     def _known_backbone(cls, value: str) -> str:
         return check_backbone_name(value)
+
+    @field_validator("input_size")
+    @classmethod
+    def _positive_size(cls, value: tuple[int, int]) -> tuple[int, int]:
+        if min(value) < 1:
+            raise ValueError(f"input_size must be a positive (H, W), got {value}")
+        return value
 
     @model_validator(mode="after")
     def _check_dims(self) -> ModelConfig:

@@ -63,7 +63,7 @@ def fingerprint(model: YOLOPose, dataset: MixedDataset) -> str:
         manifest = Path(source.source.path) / "manifest.json"
         digest.update(manifest.read_bytes() if manifest.is_file() else str(source.source.path).encode())
         digest.update(source.frames.tobytes())
-        digest.update(repr((source.config.input_size, source.keypoints)).encode())
+        digest.update(repr((source.input_size, source.keypoints)).encode())
     return digest.hexdigest()
 
 
@@ -104,7 +104,7 @@ def cached_feature_loader(
     dataset: MixedDataset = loader.dataset
     key = fingerprint(model, dataset)
     path, fingerprint_path = Path(run_dir) / CACHE_NAME, Path(run_dir) / FINGERPRINT_NAME
-    image_hw = tuple(dataset.datasets[0].config.input_size)
+    image_hw = tuple(dataset.datasets[0].input_size)
     cached = _load_cache(path, fingerprint_path, key)
     if cached is not None:
         features, targets = cached["features"], cached["targets"]

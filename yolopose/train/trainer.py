@@ -48,7 +48,7 @@ from yolopose.checkpoint import (
 )
 from yolopose.config import OptimConfig, ScheduleConfig, TrainConfig
 from yolopose.data.dataset import DataConfig, build_loader
-from yolopose.evaluate.evaluator import evaluate_model, summary_line
+from yolopose.evaluate.evaluator import evaluate_model, evaluation_loader, summary_line
 from yolopose.model.detector import build_model
 from yolopose.model.losses import build_criterion
 from yolopose.model.pretrained import check_pretrained_start, load_backbone_weights, load_pretrained
@@ -254,6 +254,7 @@ class Trainer:
         check_sources(config.data, "data")
         loader = build_loader(
             config.data,
+            input_size=config.model.input_size,
             keypoints=config.model.keypoints,
             batch_size=config.loader.batch_size // self.env.world_size,
             workers=config.loader.workers,
@@ -274,15 +275,13 @@ class Trainer:
         if self.config.val is None or self.config.schedule.eval_every == 0:
             return None
         check_sources(self.config.val.data, "val.data")
-        # Evaluation ground truth holds every instance, invisible ones included (docs/evaluation.md).
-        loader = build_loader(
-            self.config.val.data.model_copy(update={"keep_all_instances": True}),
-            keypoints=self.config.model.keypoints,
+        loader = evaluation_loader(
+            self.config,
+            self.config.val.data,
             batch_size=self.config.loader.batch_size // self.env.world_size,
             workers=self.config.loader.workers,
             rank=self.env.rank,
             world_size=self.env.world_size,
-            train=False,
         )
         check_object_set(loader.dataset.objects, self.meta, "val.data")
         return loader
