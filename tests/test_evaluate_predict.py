@@ -44,6 +44,7 @@ def test_evaluate_writes_tables_metrics_curve_and_bop_csv(trained, tmp_path, cap
     assert metrics["n_images"] == 6 and metrics["score_threshold"] == 0.0
     assert metrics["AR_MSSD"] is not None and metrics["AR_VSD"] is None  # BOP's AR; VSD needs --models
     assert metrics["cardinality_error"] is not None
+    assert metrics["intervals"]["scenes"] == 2 and metrics["intervals"]["auc_adds"]["low"] is not None
     assert metrics["inference_time_ms"]["images"] == 4  # the first 2 batches (of 1) are timing warm-up
     rows = (out / "yolopose_synth-test.csv").read_text().splitlines()
     assert rows[0] == "scene_id,im_id,obj_id,score,R,t,time"
