@@ -1,6 +1,6 @@
 """The main job: generate sequences -> train the CPU recipe -> evaluate on held-out sequences -> curve and overlays.
 
-    python -m pipelines.demo --out runs/demo            # about 10 minutes on a 2-core CPU
+    python -m pipelines.demo --out runs/demo            # 4 to 6 minutes on a 2-core CPU (27-36 img/s)
     python -m pipelines.demo --out runs/demo --scale 3  # 3x the sequences and epochs, for users with more time
     python -m pipelines.demo --out runs/demo_seed1 run.seed=1   # another training seed, the same data
 
