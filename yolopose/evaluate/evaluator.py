@@ -225,7 +225,10 @@ def evaluate_inference(
 
 
 def bop_results_name(reader: DatasetReader) -> str:
-    """`yolopose_ycbv-test.csv` for shards imported from BOP's ycbv/test, `yolopose_synth-test.csv` otherwise."""
+    """`yolopose_ycbv-test.csv` for shards imported from BOP's ycbv/test, `yolopose_synth-test.csv` otherwise.
+
+    The dataset name is the one the import recorded in the shards' source (`bop:NAME/SPLIT`, import-bop's
+    `--bop-dataset`, by default the root folder's name), not the folder the shards are in."""
     source = str(reader.shard_attributes(0)["source"])
     dataset, _, split = source.removeprefix("bop:").partition("/")
     if not source.startswith("bop:") or not dataset or not split:
