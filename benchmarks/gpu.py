@@ -56,11 +56,18 @@ class SyntheticDataset(PoseDataset):
     """PoseDataset over in-memory synthetic frames: the loader's resize and target code without any files."""
 
     def __init__(
-        self, config: DataConfig, objects: ObjectSetMeta, keypoints: KeypointRepresentation, frames: int, seed: int = 0
+        self,
+        config: DataConfig,
+        objects: ObjectSetMeta,
+        keypoints: KeypointRepresentation,
+        input_size: tuple[int, int],
+        frames: int,
+        seed: int = 0,
     ) -> None:
         self.source = SourceConfig(path=Path("synthetic"))
         self.config = config
         self.keypoints = keypoints
+        self.input_size = tuple(input_size)
         self.objects = objects
         self.frames = np.arange(frames)
         self._keypoints_3d = objects.keypoints(keypoints).astype(np.float64)
@@ -89,7 +96,7 @@ def peak_mb(device: torch.device) -> float | None:
 
 def synthetic_batch(config: TrainConfig, objects: ObjectSetMeta, batch_size: int, device: torch.device) -> tuple:
     """(images uint8 (B, 3, H, W), K (B, 3, 3), targets) on `device`, as the training loader yields them."""
-    dataset = SyntheticDataset(config.data, objects, config.model.keypoints, frames=4)
+    dataset = SyntheticDataset(config.data, objects, config.model.keypoints, config.model.input_size, frames=4)
     images, K, targets = collate([dataset.load(i % len(dataset), None) for i in range(batch_size)])
     targets = [{key: value.to(device) for key, value in t.items()} for t in targets]
     return images.to(device), K.to(device), targets

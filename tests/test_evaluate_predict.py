@@ -11,24 +11,18 @@ import pytest
 import torch
 
 from datagen.format.shards import DatasetReader
-from tests.test_train import SMALL, TINY, make_dataset
+from tests.test_train import train_tiny
 from yolopose.checkpoint import load_trained_model
 from yolopose.cli import main
-from yolopose.config import load_train_config
 from yolopose.evaluate.evaluator import evaluate_checkpoint, evaluation_data_config, evaluation_loader
 from yolopose.evaluate.inference import infer, per_image
 from yolopose.predict import model_batch, shard_inputs
-from yolopose.train.trainer import LAST, train
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("evaluate")
-    data = make_dataset(root / "shards", sequences=2, frames=3)
-    config = load_train_config(SMALL, [*TINY, f"data.sources.0.path={data}", f"run.dir={root / 'run'}",
-                                       "schedule.max_steps=2"])  # fmt: skip
-    train(config)
-    return root / "run" / LAST, data
+    return train_tiny(root, sequences=2, frames=3, steps=2)
 
 
 def test_evaluate_writes_tables_metrics_curve_and_bop_csv(trained, tmp_path, capsys):

@@ -11,10 +11,9 @@ import onnxruntime
 import pytest
 import torch
 
-from tests.test_train import SMALL, TINY, make_dataset
+from tests.test_train import train_tiny
 from yolopose.checkpoint import load_trained_model
 from yolopose.cli import main
-from yolopose.config import load_train_config
 from yolopose.data.dataset import PoseDataset, SourceConfig
 from yolopose.evaluate.inference import infer
 from yolopose.export import (
@@ -26,7 +25,6 @@ from yolopose.export import (
     read_onnx_metadata,
 )
 from yolopose.predict import InputImage, model_batch, shard_inputs
-from yolopose.train.trainer import LAST, train
 
 DOCS_TRAINING = Path(__file__).resolve().parents[1] / "docs" / "training.md"
 
@@ -34,11 +32,7 @@ DOCS_TRAINING = Path(__file__).resolve().parents[1] / "docs" / "training.md"
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
-    data = make_dataset(root / "shards", sequences=1, frames=2)
-    config = load_train_config(SMALL, [*TINY, f"data.sources.0.path={data}", f"run.dir={root / 'run'}",
-                                       "schedule.max_steps=1"])  # fmt: skip
-    train(config)
-    return root / "run" / LAST
+    return train_tiny(root, sequences=1, frames=2, steps=1)[0]
 
 
 def test_export_cli_writes_a_graph_with_parity(checkpoint, tmp_path, capsys):

@@ -5,21 +5,16 @@ import json
 
 import pytest
 
-from tests.test_train import SMALL, TINY, make_dataset
+from tests.test_train import train_tiny
 from yolopose.checkpoint import load_trained_model
 from yolopose.cli import builtin_configs_text, main
-from yolopose.config import BUILTIN_CONFIG_DIR, load_train_config
-from yolopose.train.trainer import LAST, train
+from yolopose.config import BUILTIN_CONFIG_DIR
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("one_table")
-    data = make_dataset(root / "shards", sequences=1, frames=4)
-    config = load_train_config(SMALL, [*TINY, f"data.sources.0.path={data}", f"run.dir={root / 'run'}",
-                                       "schedule.max_steps=2"])  # fmt: skip
-    train(config)
-    return root / "run" / LAST, data
+    return train_tiny(root, sequences=1, frames=4, steps=2)
 
 
 def test_evaluating_the_csv_equals_evaluating_the_checkpoint(trained, tmp_path, capsys):

@@ -64,6 +64,15 @@ def make_dataset(out_dir: Path, sequences: int = 2, frames: int = 4) -> Path:
     return out_dir
 
 
+def train_tiny(root: Path, sequences: int, frames: int, steps: int) -> tuple[Path, Path]:
+    """A real checkpoint of the tiny model after `steps` steps on freshly rendered shards: (last.pt, the shards)."""
+    data = make_dataset(root / "shards", sequences=sequences, frames=frames)
+    config = load_train_config(SMALL, [*TINY, f"data.sources.0.path={data}", f"run.dir={root / 'run'}",
+                                       f"schedule.max_steps={steps}"])  # fmt: skip
+    train(config)
+    return root / "run" / LAST, data
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     return make_dataset(tmp_path_factory.mktemp("data") / "shards")
