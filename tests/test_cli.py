@@ -30,7 +30,7 @@ TINY = ["--objects", "builtin", "--obj-ids", "1,2,5", "--width", "160", "--heigh
 SMALL = [*TINY, "--sequences", "2", "--frames-per-sequence", "3"]
 # Enough shards that a kill after the first commit lands in the middle of the run.
 KILLABLE_SHARDS = 8
-KILLABLE = [*TINY, "--sequences", str(KILLABLE_SHARDS), "--frames-per-sequence", "2"]
+KILLABLE = [*TINY, "--sequences", str(KILLABLE_SHARDS), "--frames-per-sequence", "4"]
 
 
 def datagen(*args: str | Path, timeout: float = 110) -> subprocess.CompletedProcess:
