@@ -45,9 +45,9 @@ def test_export_cli_writes_a_graph_with_parity(checkpoint, tmp_path, capsys):
     assert set(diffs) == set(OUTPUT_NAMES)
     assert max(diffs.values()) <= 1e-4, diffs
 
-    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    runtime = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     images, K = example_inputs(hw, batch=1, seed=5)
-    logits, boxes, keypoints, R, t, *_ = session.run(None, {"images": images.numpy(), "K": K.numpy()})
+    logits, boxes, keypoints, R, t, *_ = runtime.run(None, {"images": images.numpy(), "K": K.numpy()})
     n, o = config.model.num_queries, 3 + 1
     assert logits.shape == (1, n, o) and boxes.shape == (1, n, 4) and keypoints.shape == (1, n, 32, 2)
     assert R.shape == (1, n, 3, 3) and t.shape == (1, n, 3)
@@ -76,8 +76,8 @@ def test_the_file_carries_the_object_set_input_size_and_keypoints(checkpoint, ex
     assert stored["obj_ids"] == meta.obj_ids.tolist() == [1, 2, 3] and stored["names"] == list(meta.names)
     assert stored["input_size"] == list(config.model.input_size) and stored["keypoints"] == "ibb32"
     np.testing.assert_allclose(stored["keypoints_3d_m"], meta.keypoints("ibb32"), atol=1e-6)
-    session = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
-    assert read_onnx_metadata(session) == stored
+    runtime = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
+    assert read_onnx_metadata(runtime) == stored
 
 
 def test_postprocessing_onnxruntime_outputs_gives_the_pytorch_detections(checkpoint, exported):
@@ -88,8 +88,8 @@ def test_postprocessing_onnxruntime_outputs_gives_the_pytorch_detections(checkpo
     item = next(shard_inputs(dataset))
     images, K_input, targets = model_batch(item, tuple(config.model.input_size))
     (expected,) = next(infer(model, [(images, K_input, targets)], torch.device("cpu"))).detections
-    session = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
-    outputs = session.run(None, {"images": images.float().numpy() / 255.0, "K": K_input.numpy()})
+    runtime = onnxruntime.InferenceSession(str(exported), providers=["CPUExecutionProvider"])
+    outputs = runtime.run(None, {"images": images.float().numpy() / 255.0, "K": K_input.numpy()})
     (got,) = postprocess_outputs(outputs, meta.obj_ids, item.K[None], np.array([item.image.shape[:2]]), 0.0)
     assert len(got) == len(expected) == config.model.num_queries  # threshold 0: every query
     np.testing.assert_array_equal(got.obj_id, expected.obj_id)

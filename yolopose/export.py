@@ -64,7 +64,7 @@ def onnx_metadata(meta: ObjectSetMeta, input_hw: tuple[int, int], keypoints: str
 
 
 def read_onnx_metadata(source: str | Path | Any) -> dict[str, Any]:
-    """The METADATA_KEYS of an exported file, parsed: from its path or from an onnxruntime.InferenceSession."""
+    """The METADATA_KEYS of an exported file, parsed: from its path or a loaded onnxruntime model (get_modelmeta)."""
     if isinstance(source, str | Path):
         import onnx  # optional dependency (the `export` extra)
 
@@ -86,7 +86,7 @@ def postprocess_outputs(
 ) -> list[ImageDetections]:
     """onnxruntime's outputs -> ImageDetections per image, sorted by score, in the pixels of the original images.
 
-    `outputs`: the arrays of OUTPUT_NAMES, in that order (`session.run(None, ...)`) or by name. `obj_ids`: the
+    `outputs`: the arrays of OUTPUT_NAMES, in that order (`runtime.run(None, ...)`) or by name. `obj_ids`: the
     file's metadata `obj_ids`. `K` (B, 3, 3) and `image_sizes` (B, 2) as (h, w) are the original images' cameras and
     sizes (not the resized input's): boxes and keypoints are scaled to them and t is recomputed from centroid and
     depth with K. The same function as PyTorch inference (yolopose.model.detector.postprocess).
@@ -153,11 +153,11 @@ def check_parity(model: nn.Module, path: str | Path, input_hw: tuple[int, int], 
     """Max abs difference per output between onnxruntime and PyTorch on random inputs of another batch size."""
     import onnxruntime  # optional dependency (the `export` extra)
 
-    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    runtime = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     images, K = example_inputs(input_hw, batch=batch, seed=1)
     with torch.no_grad():
         expected = ExportedForward(model.eval().cpu().float())(images, K)
-    got = session.run(list(OUTPUT_NAMES), {"images": images.numpy(), "K": K.numpy()})
+    got = runtime.run(list(OUTPUT_NAMES), {"images": images.numpy(), "K": K.numpy()})
     return {name: float(np.max(np.abs(g - e.numpy()))) for name, g, e in zip(OUTPUT_NAMES, got, expected, strict=True)}
 
 
