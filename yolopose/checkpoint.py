@@ -25,7 +25,7 @@ from yolopose.model.detector import YOLOPose, build_model
 CHECKPOINT_FORMAT = "yolopose-checkpoint"
 CHECKPOINT_VERSION = 1
 # torch.save's legacy (non-zip) format starts with this pickled magic number (torch.serialization.MAGIC_NUMBER).
-_LEGACY_MAGIC = pickle.dumps(0x1950A86A20F9469CFC6C, protocol=2)
+_LEGACY_MAGIC = pickle.dumps(torch.serialization.MAGIC_NUMBER, protocol=2)
 
 
 class CheckpointError(ValueError):

@@ -26,6 +26,17 @@ from yolopose.train.trainer import TrainingError, train
 EXIT_TRAINING_FAILED = 1
 
 
+BUILTIN_CONFIGS_EPILOG = "the built-in configs, listed when the help is shown"
+
+
+class _BuiltinConfigsHelp(argparse.RawDescriptionHelpFormatter):
+    """`train --help`: its epilog lists the built-in configs, loaded only when the help is printed, not for every
+    command."""
+
+    def add_text(self, text: str | None) -> None:
+        super().add_text(builtin_configs_text() if text is BUILTIN_CONFIGS_EPILOG else text)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="yolopose", description="YOLOPose V2: train, evaluate, predict, export.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -33,8 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     train = commands.add_parser(
         "train",
         help="train (or resume) a run from a YAML config",
-        epilog=builtin_configs_text(),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=BUILTIN_CONFIGS_EPILOG,
+        formatter_class=_BuiltinConfigsHelp,
     )
     train.add_argument("config", type=Path, help="YAML file, or a built-in config name (listed below)")
     train.add_argument("overrides", nargs="*", help="dotted.key=value, e.g. optim.lr=2e-4 run.dir=runs/x")
@@ -128,9 +139,14 @@ def _evaluate(args: argparse.Namespace) -> int:
     }
     bop_lines: list[str] = []
     targets = None
+    reader = (
+        None
+        if args.bop_targets is None and args.models is None
+        else DatasetReader(args.data_dir, verify_checksums=False)
+    )
     if args.bop_targets is not None:  # checked against the data before anything is written
-        targets = read_bop_targets(args.bop_targets, DatasetReader(args.data_dir, verify_checksums=False))
-    with _object_meshes(args.models, args.data_dir) as meshes:
+        targets = read_bop_targets(args.bop_targets, reader)
+    with _object_meshes(args.models, reader) as meshes:
         scoring["bop"] = BopScoring(meshes, targets, report=bop_lines.append)
         if args.checkpoint.suffix.lower() == ".csv":  # another method's poses: nothing to run, only to score
             unknown = args.ignore_unknown_rows
@@ -149,7 +165,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 @contextlib.contextmanager
-def _object_meshes(models: Path | None, data_dir: Path) -> Iterator[ObjectMeshes | None]:
+def _object_meshes(models: Path | None, reader: DatasetReader | None) -> Iterator[ObjectMeshes | None]:
     """--models: the data's meshes for BOP's VSD. The one place the yolopose command reaches the renderer
     (datagen.rendering.pose_render), imported only when the flag is given (docs/architecture.md)."""
     if models is None:
@@ -158,9 +174,8 @@ def _object_meshes(models: Path | None, data_dir: Path) -> Iterator[ObjectMeshes
     from datagen.rendering.backend import RenderBackendError
     from datagen.rendering.pose_render import ObjectMeshes as Meshes
 
-    objects = DatasetReader(data_dir, verify_checksums=False).objects
     try:
-        with Meshes.of(models, objects, f"the data {data_dir}") as meshes:
+        with Meshes.of(models, reader.objects, f"the data {reader.root}") as meshes:
             yield meshes
     except RenderBackendError as err:
         raise OSError(f"--models {models}: {err}") from None

@@ -75,7 +75,7 @@ class ImportConfig(ImportOptions):
         None,
         pattern=BOP_NAME_PATTERN,
         description="BOP dataset name (e.g. ycbv) recorded in the shards and naming results files "
-        "yolopose_NAME-SPLIT.csv (default: a BOP dataset name in the root's path, else the root folder's name)",
+        "yolopose_NAME-SPLIT.csv (default: the root folder's name, lower case, letters and digits only)",
     )
 
     @field_serializer("dataset_root", "models_dir", "keyframes_file", "targets_file")

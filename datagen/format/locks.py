@@ -27,7 +27,7 @@ from pathlib import Path
 
 # Bytes of one holder record: "PID HOST START" padded with spaces.
 RECORD_BYTES = 128
-# The lock file of a run folder (`yolopose train`) and of a study part.
+# The lock file of a run folder (`yolopose train`); study parts lock ranges of their own file.
 RUN_LOCK_NAME = "run.lock"
 
 _held: set[tuple[str, int]] = set()  # (lock file, range index) that this process holds

@@ -18,7 +18,7 @@ from datagen.format.camera import Camera
 from datagen.format.objects import ObjectSetMeta, check_object_set
 from datagen.objects import load_object_set
 from datagen.rendering.renderer import RendererPool
-from datagen.scenes.record import PlacedObject, Scene
+from datagen.scenes.record import Scene
 
 
 class ObjectMeshes:
@@ -45,13 +45,8 @@ class ObjectMeshes:
 
     def render_depths(self, camera: Camera, obj_ids: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:  # noqa: N803
         """(n, height, width) float32 metres: each posed object's depth alone (camera = world frame), 0 elsewhere."""
-        placed = []
-        for obj_id, rotation, translation in zip(obj_ids, R, t, strict=True):
-            pose = np.eye(4)
-            pose[:3, :3], pose[:3, 3] = rotation, translation
-            placed.append(PlacedObject(self.objects.by_id(int(obj_id)), pose))
         renderer = self._renderers.for_camera(camera)
-        renderer.set_scene(Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3)))
+        renderer.set_scene(Scene.of_poses([self.objects.by_id(int(obj_id)) for obj_id in obj_ids], R, t))
         return renderer.render_depths(np.eye(4))
 
     def close(self) -> None:

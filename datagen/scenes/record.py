@@ -94,3 +94,14 @@ class Scene:
     table_size: np.ndarray  # (2,) metres
     look_at: np.ndarray  # (3,) world point the camera aims at: the centre of the objects' bounding box
     exposure: float = 1.0  # multiplies every light's intensity and the ambient term (the camera's exposure)
+
+    @classmethod
+    def of_poses(cls, models: list[ObjectModel], R: np.ndarray, t: np.ndarray) -> Scene:  # noqa: N803
+        """Objects alone at object-to-camera poses, the camera frame as the world (render with the identity camera
+        pose): what the renderer draws for labels of given poses (YCB-V silhouettes, BOP's VSD depths)."""
+        placed = []
+        for model, rotation, translation in zip(models, R, t, strict=True):
+            pose = np.eye(4)
+            pose[:3, :3], pose[:3, 3] = rotation, translation
+            placed.append(PlacedObject(model, pose))
+        return cls(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3))

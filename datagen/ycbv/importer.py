@@ -47,7 +47,7 @@ from datagen.importing import (
 from datagen.labels import bbox_from_mask, bbox_from_points
 from datagen.objects import ObjectSet, load_bop_models
 from datagen.rendering.renderer import RendererPool
-from datagen.scenes.record import PlacedObject, Scene
+from datagen.scenes.record import Scene
 from datagen.ycbv.frames import NativeFrame, load_points_xyz, native_frames
 from datagen.ycbv.native import (
     NativeFormatError,
@@ -186,7 +186,8 @@ def import_ycbv(
         workers=workers,
         progress=progress,
     )
-    reader = DatasetReader(out_dir)  # visib_fract is known once the labels are read: count it in the shards' labels
+    # visib_fract is known once the labels are read: count it in the shards' labels (just written, hashed at commit).
+    reader = DatasetReader(out_dir, verify_checksums=False)
     invisible = sum(int(np.sum(reader.labels(i)[3].visib_fract <= 0.0)) for i in range(len(reader)))
     return YcbvImportSummary(
         out_dir=out_dir,
@@ -319,12 +320,7 @@ def _worker_renderers(backend: str) -> RendererPool:
 
 def _silhouettes(src: _NativeFrameSource, objects: ObjectSet) -> np.ndarray:
     """(n, H, W) bool: each instance's BOP model rendered alone at its pose (the camera is the world frame)."""
-    placed = []
-    for obj_id, R, t in zip(src.obj_id, src.R, src.t, strict=True):
-        pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = R, t
-        placed.append(PlacedObject(objects.by_id(int(obj_id)), pose))
-    scene = Scene(tuple(placed), (), (), (), 0.0, np.zeros(2), np.zeros(3))
+    scene = Scene.of_poses([objects.by_id(int(obj_id)) for obj_id in src.obj_id], src.R, src.t)
     renderer = _worker_renderers(src.backend).for_camera(src.camera)
     renderer.set_scene(scene)
     return renderer.render_silhouettes(np.eye(4))

@@ -279,12 +279,13 @@ def bop_images(reader: DatasetReader, frames: Iterable[int], *, with_depth: bool
     for frame in frames:
         frame = int(frame)
         height, width = (int(v) for v in reader.image_sizes[frame])
-        depth = None
-        if with_depth:
-            depth = reader[frame].depth
+        if with_depth:  # one frame read gives the depth and the labels
+            read = reader[frame]
+            scene_id, im_id, K, labels, depth = read.scene_id, read.im_id, read.K, read.labels, read.depth  # noqa: N806
             if depth is None:
                 raise BopScoreError(f"{reader.root}: frame {frame} has no depth, unlike the dataset's first frame")
-        scene_id, im_id, K, labels = reader.labels(frame)  # noqa: N806
+        else:
+            (scene_id, im_id, K, labels), depth = reader.labels(frame), None  # noqa: N806
         yield BopImage(scene_id, im_id, K, width, height, labels.obj_id, labels.R, labels.t, labels.visib_fract, depth)
 
 

@@ -89,6 +89,11 @@ class SceneErrors:
         # Position in `scenes` of each instance's and each image's scene.
         return np.searchsorted(self.scenes, self.inst_scene_id), np.searchsorted(self.scenes, self.image_scene_id)
 
+    @cached_property
+    def _class_masks(self) -> list[np.ndarray]:
+        # One mask of instances per object, the same for every bootstrap draw.
+        return [self.inst_obj_id == obj_id for obj_id in np.unique(self.inst_obj_id)]
+
     def figures(self, draws: np.ndarray | None = None) -> np.ndarray:
         """The FIGURES (3,) with scene k counted draws[k] times (None: each once, the evaluation's own figures)."""
         draws = np.ones(len(self.scenes), np.int64) if draws is None else draws
@@ -98,7 +103,7 @@ class SceneErrors:
         for errors in (self.adds, self.add_s):
             per_class = [
                 auc(np.repeat(errors[mask], weights[mask]), AUC_MAX_THRESHOLD)
-                for mask in (self.inst_obj_id == obj_id for obj_id in np.unique(self.inst_obj_id))
+                for mask in self._class_masks
                 if weights[mask].sum() > 0
             ]
             means.append(float(np.mean(per_class)) if per_class else np.nan)

@@ -98,7 +98,7 @@ class PoseEvalResult:
     def n_missed(self) -> int:
         return int(np.sum(np.isnan(self.inst_score)))
 
-    @property
+    @cached_property
     def scene_errors(self) -> SceneErrors:
         """The per-instance errors and per-image counts by scene, what the intervals resample."""
         return SceneErrors(
@@ -120,7 +120,7 @@ class PoseEvalResult:
 
     @property
     def n_scenes(self) -> int:
-        return len(np.unique(self.image_scene_id))
+        return len(self.scene_errors.scenes)
 
     def _row_label(self, c: int) -> str:
         # The paper's tables name objects without the YCB number prefix: "bowl*", not "024_bowl*".

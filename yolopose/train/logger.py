@@ -21,7 +21,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from datagen.format.atomic import write_bytes_atomic, write_text_atomic
-from yolopose.progress import LINE_INTERVAL_S
+from yolopose import progress
 
 METRICS_NAME = "metrics.jsonl"
 
@@ -111,7 +111,7 @@ class TrainingProgress:
             if means:
                 self._bar.set_postfix(loss=f"{means['loss']:.4f}", img_s=f"{means['images_per_s']:.1f}")
             self._bar.update(1)
-        elif means and time.monotonic() - self._last_line >= LINE_INTERVAL_S:
+        elif means and time.monotonic() - self._last_line >= progress.LINE_INTERVAL_S:
             self._line(
                 f"epoch {self._epoch + 1}/{self.epochs}, batch {batch}/{self._batches}, step {step}: "
                 f"loss {means['loss']:.4f}, {means['images_per_s']:.1f} img/s"

@@ -202,7 +202,8 @@ class Trainer:
             # One fixed input size: let cuDNN pick its fastest kernels once; TF32 matmuls outside autocast.
             torch.backends.cudnn.benchmark = True
             torch.set_float32_matmul_precision("high")
-        if resume is None and self._last_checkpoint() is None:  # a fresh run: before the slow part, the loaders
+        checkpoint = Path(resume) if resume is not None else self._last_checkpoint()
+        if checkpoint is None:  # a fresh run: checked before the slow part, the loaders
             check_pretrained_start(config.model, config.pretrained)
         seed_everything(config.run.seed)  # the same initial weights on every rank
         self.loader = self._build_train_loader()
@@ -222,7 +223,6 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
         self.progress = Progress()
         self._resume_rng: dict | None = None
-        checkpoint = Path(resume) if resume is not None else self._last_checkpoint()
         if checkpoint is not None:
             # Loaded on the CPU (RNG states must be CPU tensors); load_state_dict copies the rest to the device.
             self._load_training_state(load_checkpoint(checkpoint), checkpoint)
@@ -324,7 +324,7 @@ class Trainer:
     def _position(self) -> str:
         """Where the run stands, epochs numbered from 1 as the progress bar and the final line number them."""
         epochs = self.config.schedule.end_epoch()
-        if self.progress.epoch >= epochs or self._reached_max_steps():
+        if not self._to_train():
             return f"{self.progress.epoch} of {epochs} epochs done"
         return f"epoch {self.progress.epoch + 1}/{epochs}, batch {self.progress.batch}/{len(self.loader)}"
 
