@@ -20,12 +20,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import scipy.io
 from scipy.spatial.transform import Rotation
 
 from datagen.format.camera import Camera
 from datagen.format.symmetry import object_symmetry_transforms
 from datagen.rendering.pose_render import ObjectMeshes
+from datagen.ycbv.native import NativePaths, read_meta
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.bop_errors import mspd_error, mssd_error, vsd_errors
 from yolopose.evaluate.bop_scores import BopImage, evaluate_bop
@@ -39,17 +39,15 @@ def native_frame(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """obj_id, R, t (BOP model frames, metres), K and the depth (metres) of a real native YCB-Video frame of
     `ycbv_dir`/real_native, its poses moved into the BOP model frames with derived/'s native offsets."""
-    data = ycbv_dir / "real_native" / "data" / video
-    meta = scipy.io.loadmat(data / f"{frame}-meta.mat")
+    paths = NativePaths(ycbv_dir / "real_native").frame("data", int(video), int(frame))
+    meta = read_meta(paths.meta)
     offsets = json.loads((ycbv_dir / "derived" / "frame_offsets_gazebo_native_bop.json").read_text())["objects"]
-    obj_id = meta["cls_indexes"].ravel().astype(np.int64)
-    poses = np.moveaxis(meta["poses"], 2, 0)
-    R = poses[:, :, :3]  # noqa: N806
+    obj_id = meta.cls_indexes.astype(np.int64)
     # A native pose (R, t) is (R, t + R c) in the BOP model frame (c: the native bounding-box centre, mm).
     c = np.array([offsets[str(i)]["c_native_bbox_center_mm"] for i in obj_id]) / 1000.0
-    t = poses[:, :, 3] + np.einsum("nij,nj->ni", R, c)
-    depth = cv2.imread(str(data / f"{frame}-depth.png"), cv2.IMREAD_UNCHANGED) / float(meta["factor_depth"][0, 0])
-    return obj_id, R, t, np.asarray(meta["intrinsic_matrix"], np.float64), depth.astype(np.float32)
+    t = meta.t + np.einsum("nij,nj->ni", meta.R, c)
+    depth = cv2.imread(str(paths.depth), cv2.IMREAD_UNCHANGED) / meta.factor_depth
+    return obj_id, meta.R, t, np.asarray(meta.K, np.float64), depth.astype(np.float32)
 
 
 def perturbed(R: np.ndarray, t: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
