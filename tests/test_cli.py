@@ -29,8 +29,8 @@ TINY = ["--objects", "builtin", "--obj-ids", "1,2,5", "--width", "160", "--heigh
         "--backend", BACKEND, "--sequences-per-shard", "1", "--no-progress"]  # fmt: skip
 SMALL = [*TINY, "--sequences", "2", "--frames-per-sequence", "3"]
 # Enough shards that a kill after the first commit lands in the middle of the run.
-KILLABLE_SHARDS = 8
-KILLABLE = [*TINY, "--sequences", str(KILLABLE_SHARDS), "--frames-per-sequence", "4"]
+KILLABLE_SHARDS = 16
+KILLABLE = [*TINY, "--sequences", str(KILLABLE_SHARDS), "--frames-per-sequence", "6"]
 
 
 def datagen(*args: str | Path, timeout: float = 110) -> subprocess.CompletedProcess:
