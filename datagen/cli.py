@@ -32,9 +32,9 @@ from datagen.format.cli import (
     one_line,
 )
 from datagen.format.realism import format_realism, realism_summary
-from datagen.format.shards import MANIFEST_NAME, completed_shards, dataset_config
+from datagen.format.shards import MANIFEST_NAME, dataset_config
 from datagen.format.summary import dataset_summary, format_summary
-from datagen.format.verify import index_ranges, missing_shards, verify_dataset
+from datagen.format.verify import index_ranges, read_listing, verify_dataset
 from datagen.generate import GenerationError, GeneratorConfig, generate_dataset
 from datagen.preview import write_contact_sheet
 from datagen.rendering.backend import RenderBackendError
@@ -189,9 +189,11 @@ def generator_config(args: argparse.Namespace) -> GeneratorConfig:
     return GeneratorConfig.model_validate(values)
 
 
-def stored_generator_config(root: Path) -> GeneratorConfig | None:
-    """The GeneratorConfig a generated dataset's manifest holds; None for a dataset of another writer (an import)."""
-    stored = {key: value for key, value in dataset_config(root).items() if key != "model_files"}
+def stored_generator_config(root: Path, manifest_config: dict | None = None) -> GeneratorConfig | None:
+    """The GeneratorConfig a generated dataset's manifest holds; None for a dataset of another writer (an import).
+    `manifest_config`: the dataset config of its manifest, for a caller that has read it."""
+    manifest_config = dataset_config(root) if manifest_config is None else manifest_config
+    stored = {key: value for key, value in manifest_config.items() if key != "model_files"}
     try:
         return GeneratorConfig.model_validate(stored)
     except ValidationError:
@@ -228,13 +230,15 @@ def _raise_terminated(signum: int, _frame: object) -> NoReturn:
 
 def run_verify(args: argparse.Namespace) -> int:
     # Not a dataset at all is bad input (exit 2); a dataset with bad shards is a verification result (exit 1).
-    shards = completed_shards(args.dataset)
-    planned, missing = missing_shards(args.dataset)
-    problems = verify_dataset(args.dataset, allow_partial=args.allow_partial, progress=not args.no_progress)
+    listing = read_listing(args.dataset)
+    shards, planned, missing = listing.shards, listing.planned, listing.missing
+    problems = verify_dataset(
+        args.dataset, allow_partial=args.allow_partial, progress=not args.no_progress, listing=listing
+    )
     for problem in problems:
         print(problem)
     if problems:
-        command = writer_command(args.dataset)
+        command = writer_command(args.dataset, listing.manifest["config"])
         fix = f"; rerun `{command}` to complete or repair it" if command else ""
         sys.stderr.write(f"datagen: {args.dataset}: {len(problems)} problem(s) found{fix}\n")
         return 1
@@ -250,13 +254,15 @@ def run_verify(args: argparse.Namespace) -> int:
     return 0
 
 
-def writer_command(root: Path) -> str | None:
+def writer_command(root: Path, manifest_config: dict | None = None) -> str | None:
     """The command line that completes (resumes) the dataset at `root`, as its manifest's config gives it: `datagen
     generate ROOT` for a generated dataset, the import-bop / import-ycbv line with its flags for an import; None for
-    a dataset of another writer."""
-    if stored_generator_config(root) is not None:
+    a dataset of another writer. `manifest_config`: the dataset config of its manifest, for a caller that has read
+    it."""
+    manifest_config = dataset_config(root) if manifest_config is None else manifest_config
+    if stored_generator_config(root, manifest_config) is not None:
         return shlex.join(["datagen", "generate", str(root)])
-    stored = {key: value for key, value in dataset_config(root).items() if key != "selection_sha256"}
+    stored = {key: value for key, value in manifest_config.items() if key != "selection_sha256"}
     for command, config_type in (("import-bop", ImportConfig), ("import-ycbv", YcbvImportConfig)):
         try:
             config = config_type.model_validate(stored)

@@ -10,6 +10,7 @@ are not written yet (a job array's unfinished tasks, an interrupted run).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -31,19 +32,44 @@ from datagen.format.shards import (
     read_object_meta,
     shard_file_name,
 )
-from datagen.format.shards.manifest import shard_damage
+from datagen.format.shards.manifest import read_manifest, shard_damage
 from datagen.format.shards.schema import FRAME_FIELDS, SHARD_ATTRS, SHARD_FORMAT, SHARD_FORMAT_VERSION, TEMP_MARKER
 
 
-def verify_dataset(root: Path, *, allow_partial: bool = False, progress: bool = True) -> list[str]:
-    """All problems found in the dataset at `root` (empty list = OK); `allow_partial` accepts planned shards that are
-    not written yet, and their files being written (the written ones are checked all the same)."""
+@dataclass(frozen=True)
+class ManifestListing:
+    """One read of a dataset's manifest: the manifest, its shards by index, the planned shard count (None: the
+    manifest records no plan) and the planned shard indices it does not list."""
+
+    manifest: dict
+    shards: dict[int, ShardRecord]
+    planned: int | None
+    missing: list[int]
+
+
+def read_listing(root: Path) -> ManifestListing:
+    """The manifest of the dataset at `root`, parsed once; DatasetError when it is missing or malformed."""
     root = Path(root)
-    try:
-        records = list(completed_shards(root).values())
-        planned, missing = missing_shards(root)
-    except DatasetError as err:
-        return [str(err)]
+    manifest = read_manifest(root)
+    shards = completed_shards(root, manifest)
+    planned = planned_shards(root, manifest)
+    missing = [] if planned is None else [s for s in range(planned) if s not in shards]
+    return ManifestListing(manifest, shards, planned, missing)
+
+
+def verify_dataset(
+    root: Path, *, allow_partial: bool = False, progress: bool = True, listing: ManifestListing | None = None
+) -> list[str]:
+    """All problems found in the dataset at `root` (empty list = OK); `allow_partial` accepts planned shards that are
+    not written yet, and their files being written (the written ones are checked all the same). `listing`: the
+    dataset's read_listing, for a caller that has it."""
+    root = Path(root)
+    if listing is None:
+        try:
+            listing = read_listing(root)
+        except DatasetError as err:
+            return [str(err)]
+    records, planned, missing = list(listing.shards.values()), listing.planned, listing.missing
     problems = []
     if missing and not allow_partial:
         problems.append(
@@ -68,18 +94,15 @@ def verify_dataset(root: Path, *, allow_partial: bool = False, progress: bool = 
             problems.append(str(err))
     # A partial set may hold the files of its missing shards being written (a job array's running tasks).
     pending = {shard_file_name(index) for index in missing} if allow_partial else set()
-    problems += _unlisted_files(root, pending)
+    problems += _unlisted_files(root, pending, listing.manifest)
     return problems
 
 
 def missing_shards(root: Path) -> tuple[int | None, list[int]]:
     """(the planned shard count, the planned shard indices the manifest does not list); (None, []) when the
     manifest records no plan."""
-    planned = planned_shards(root)
-    if planned is None:
-        return None, []
-    done = completed_shards(root)
-    return planned, [s for s in range(planned) if s not in done]
+    listing = read_listing(root)
+    return listing.planned, listing.missing
 
 
 def index_ranges(indices: list[int]) -> str:
@@ -259,10 +282,10 @@ def _check_encoded(shard: h5py.File, counts: np.ndarray) -> list[str]:
     return problems
 
 
-def _unlisted_files(root: Path, pending: set[str]) -> list[str]:
+def _unlisted_files(root: Path, pending: set[str], manifest: dict) -> list[str]:
     """Shard and temp files the manifest does not list, except those of the shard files named in `pending`."""
     problems = []
-    for path in incomplete_files(root):
+    for path in incomplete_files(root, manifest):
         if path.name.partition(TEMP_MARKER)[0] in pending:
             continue
         if TEMP_MARKER in path.name:

@@ -83,28 +83,32 @@ def dataset_config(dataset_dir: Path) -> dict:
     return read_manifest(Path(dataset_dir))["config"]
 
 
-def planned_shards(dataset_dir: Path) -> int | None:
-    """How many shards the complete dataset has, as its writer planned them; None if the manifest does not say."""
-    value = read_manifest(Path(dataset_dir)).get(PLANNED_SHARDS_KEY)
+def planned_shards(dataset_dir: Path, manifest: dict | None = None) -> int | None:
+    """How many shards the complete dataset has, as its writer planned them; None if the manifest does not say.
+    `manifest`: the manifest read_manifest returned, for a caller that has read it."""
+    if manifest is None:
+        manifest = read_manifest(Path(dataset_dir))
+    value = manifest.get(PLANNED_SHARDS_KEY)
     if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
         raise DatasetError(f"{Path(dataset_dir) / MANIFEST_NAME}: {PLANNED_SHARDS_KEY} must be a positive integer")
     return value
 
 
-def completed_shards(dataset_dir: Path) -> dict[int, ShardRecord]:
+def completed_shards(dataset_dir: Path, manifest: dict | None = None) -> dict[int, ShardRecord]:
     """The shards the manifest lists as complete, by shard index."""
-    return {record.shard_index: record for record in manifest_records(Path(dataset_dir))}
+    return {record.shard_index: record for record in manifest_records(Path(dataset_dir), manifest)}
 
 
-def incomplete_files(dataset_dir: Path) -> list[Path]:
+def incomplete_files(dataset_dir: Path, manifest: dict | None = None) -> list[Path]:
     """Shard and shard temp files that the manifest does not list: interrupted (or still running) writes."""
     dataset_dir = Path(dataset_dir)
-    listed = {record.file for record in manifest_records(dataset_dir)}
+    listed = {record.file for record in manifest_records(dataset_dir, manifest)}
     return [path for path in sorted(dataset_dir.glob("shard_*.h5*")) if path.name not in listed]
 
 
-def manifest_records(dataset_dir: Path) -> list[ShardRecord]:
-    manifest = read_manifest(dataset_dir)
+def manifest_records(dataset_dir: Path, manifest: dict | None = None) -> list[ShardRecord]:
+    if manifest is None:
+        manifest = read_manifest(dataset_dir)
     path = dataset_dir / MANIFEST_NAME
     try:
         records = [ShardRecord(**entry) for entry in manifest["shards"]]
