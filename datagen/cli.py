@@ -153,6 +153,7 @@ def _add_preview(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=12, help="number of frames, evenly spread (default: 12)")
     p.add_argument("--columns", type=int, default=4, help="grid columns (default: 4)")
     p.add_argument("--indices", type=int_list, help="comma-separated frame indices instead of --frames (default: none)")
+    add_no_verify_checksums(p)
     p.set_defaults(func=run_preview)
 
 
@@ -315,7 +316,7 @@ def run_info(args: argparse.Namespace) -> int:
 
 def run_preview(args: argparse.Namespace) -> int:
     out = write_contact_sheet(args.dataset, args.out, n_frames=args.frames, columns=args.columns,
-                              frame_indices=args.indices)  # fmt: skip
+                              frame_indices=args.indices, verify_checksums=args.verify_checksums)  # fmt: skip
     print(out)
     return 0
 

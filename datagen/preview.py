@@ -68,11 +68,13 @@ def write_contact_sheet(
     n_frames: int = 12,
     columns: int = 4,
     frame_indices: Sequence[int] | None = None,
+    verify_checksums: bool = True,
 ) -> Path:
-    """Write a grid of frames with their labels drawn (PNG; JPEG for .jpg); returns its path. Written atomically."""
+    """Write a grid of frames with their labels drawn (PNG; JPEG for .jpg); returns its path. Written atomically.
+    `verify_checksums` False reads the shards without hashing them (DatasetReader)."""
     if n_frames < 1 or columns < 1:
         raise ValueError(f"n_frames and columns must be positive, got {n_frames} and {columns}")
-    reader = DatasetReader(dataset_dir)
+    reader = DatasetReader(dataset_dir, verify_checksums=verify_checksums)
     indices = evenly_spaced(len(reader), n_frames) if frame_indices is None else list(frame_indices)
     if not indices:
         raise ValueError(f"{dataset_dir} holds no frames to preview")

@@ -90,6 +90,22 @@ def test_verify_info_preview(small: Path, tmp_path: Path):
     assert [p.name for p in tmp_path.iterdir()] == ["sheet.png"]
 
 
+def test_preview_reads_a_shard_of_another_checksum_with_no_verify_checksums(small: Path, tmp_path: Path):
+    root = tmp_path / "data"
+    shutil.copytree(small, root)
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["shards"][0]["sha256"] = "0" * 64
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    sheet = tmp_path / "sheet.png"
+    refused = datagen("preview", root, "--out", sheet)
+    assert_one_line_error(refused)
+    assert "sha256 checksum does not match the manifest" in refused.stderr
+    assert not sheet.exists()
+    preview = datagen("preview", root, "--out", sheet, "--columns", "4", "--no-verify-checksums")
+    assert preview.returncode == 0, preview.stderr
+    assert cv2.imread(str(sheet)).shape == (2 * 120, 4 * 160, 3)
+
+
 def test_yaml_config_with_flag_overrides_equals_flags_only(small: Path, tmp_path: Path):
     config = tmp_path / "gen.yaml"
     config.write_text("num_sequences: 2\nframes_per_sequence: 3\nseed: 99\nobj_ids: [1, 2, 5]\n")
