@@ -196,6 +196,12 @@ def decode(path: Path, decoder: Callable[[bytes], np.ndarray], data: bytes | Non
         raise ImportFormatError(f"{path} cannot be decoded: {err}") from None
 
 
+def init_import(out_dir: Path, stored: dict, frames: int, frames_per_shard: int) -> None:
+    """Create the import's dataset directory and manifest (`stored` its config, a shard per `frames_per_shard` of
+    the `frames` its plan), or check an existing one made with the same config (a resume)."""
+    init_dataset(out_dir, stored, planned_shards=-(-frames // frames_per_shard))
+
+
 def write_import_shards(
     out_dir: Path,
     frames: Sequence[Any],
@@ -214,7 +220,7 @@ def write_import_shards(
     manifest's config."""
     k = frames_per_shard
     chunks = [frames[i : i + k] for i in range(0, len(frames), k)]
-    init_dataset(out_dir, stored, planned_shards=len(chunks))
+    init_import(out_dir, stored, len(frames), k)
     done = listed_intact_shards(out_dir, range(len(chunks)), note, "importing it again")  # damaged: written again
     todo = [(s, chunks[s]) for s in range(len(chunks)) if s not in done]
     workers = worker_count(workers, len(todo))

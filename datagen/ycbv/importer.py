@@ -32,13 +32,14 @@ from datagen.format.camera import Camera
 from datagen.format.codecs import decode_image, decode_single_channel
 from datagen.format.geometry import project_points
 from datagen.format.objects import YCBV_NAMES, MetricPointsSource, ObjectSetMeta, read_models_info
-from datagen.format.shards import INSTANCE_FIELDS, DatasetReader, Frame, FrameLabels, init_dataset
+from datagen.format.shards import INSTANCE_FIELDS, DatasetReader, Frame, FrameLabels
 from datagen.importing import (
     ImportOptions,
     ImportSummary,
     check_instance_labels,
     decode,
     image_size,
+    init_import,
     map_in_workers,
     read_bytes,
     selection_digest,
@@ -173,7 +174,8 @@ def import_ycbv(
 
     source = f"ycbv:{config.dataset_root.absolute().name}/{config.split}"
     stored = {**config.model_dump(mode="json"), "selection_sha256": selection_digest(frames)}
-    init_dataset(out_dir, stored)
+    # With the shard plan: write_import_shards then finds the manifest complete and leaves it as it is.
+    init_import(out_dir, stored, len(frames), config.frames_per_shard)
     write_text_atomic(cache, json.dumps(cache_content, indent=1) + "\n")
     shards, written = write_import_shards(
         out_dir,
