@@ -389,8 +389,10 @@ def evaluate_bop(
 
 @dataclass
 class _ImageDepths:
-    """The depth renders of one image: estimates by index into its detections, instances by index into its labels."""
+    """The depth renders of one image: estimates by index into its detections, instances by index into its labels;
+    `pairs` the (estimate, instance) pairs whose bounding spheres' images overlap, the ones VSD renders."""
 
+    pairs: set[tuple[int, int]]
     estimates: dict[int, np.ndarray]
     instances: dict[int, np.ndarray]
     render_s: float
@@ -423,6 +425,7 @@ def _render_image(
     if depths.shape != (len(obj_ids), image.height, image.width):
         raise BopScoreError(f"the depth renderer gave shape {depths.shape} for {len(obj_ids)} poses")
     return _ImageDepths(
+        set(pairs),
         dict(zip(est, depths[: len(est)], strict=True)),
         dict(zip(inst, depths[len(est) :], strict=True)),
         time.perf_counter() - start,
@@ -458,7 +461,7 @@ def _pair_errors(
             end = time.perf_counter()
             seconds["mssd"] += middle - start
             seconds["mspd"] += end - middle
-            if depths is not None and sphere_projections_overlap(diameter / 2, t_e, t_g):
+            if depths is not None and (int(e), int(g)) in depths.pairs:
                 vsd[a, b] = vsd_errors(
                     depths.estimates[int(e)], depths.instances[int(g)], image.depth, image.K, diameter
                 )
