@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
+from typing import Any
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from datagen.format.config import StrictConfig
 
@@ -37,6 +38,16 @@ def ordered_range(value: tuple, name: str) -> tuple:
     return value
 
 
+def ordered_ranges(*fields: str) -> Any:
+    """A field validator of a config class (assigned in its body): each of `fields` is a range ordered_range
+    accepts."""
+
+    def check(cls: type, value: tuple, info: ValidationInfo) -> tuple:
+        return ordered_range(value, info.field_name)
+
+    return field_validator(*fields)(check)
+
+
 class AppearanceConfig(StrictConfig):
     """How a scene looks beyond its geometry (drawn by datagen.scenes.appearance): spot lights, exposure, textures."""
 
@@ -48,10 +59,7 @@ class AppearanceConfig(StrictConfig):
         None, description="folder of images (png/jpg) for the table, floor and wall textures; None: procedural"
     )
 
-    @field_validator("spot_lights", "spot_cone_deg", "exposure", "texture_saturation")
-    @classmethod
-    def _ordered(cls, value: tuple, info) -> tuple:  # noqa: ANN001
-        return ordered_range(value, info.field_name)
+    _ordered = ordered_ranges("spot_lights", "spot_cone_deg", "exposure", "texture_saturation")
 
     @field_validator("spot_cone_deg")
     @classmethod
@@ -166,7 +174,7 @@ class SceneConfig(StrictConfig):
     pose_prior: PosePrior = Field(default_factory=PosePrior)
     physics: PhysicsConfig = Field(default_factory=PhysicsConfig)
 
-    @field_validator(
+    _ordered = ordered_ranges(
         "objects_per_scene",
         "distractors_per_scene",
         "distractor_size",
@@ -181,9 +189,6 @@ class SceneConfig(StrictConfig):
         "light_distance",
         "ambient",
     )
-    @classmethod
-    def _ordered_non_negative(cls, value: tuple, info) -> tuple:  # noqa: ANN001
-        return ordered_range(value, info.field_name)
 
     @field_validator("elevation_deg")
     @classmethod
