@@ -230,3 +230,57 @@ def test_dense_class_term_targets_the_cell_of_each_box_centre(meta):
     wrong[0, 1, 0, 1] = 8.0
     assert criterion(dict(outputs, dense_logits=right), targets)["loss_dense"].item() < 1e-4
     assert criterion(dict(outputs, dense_logits=wrong), targets)["loss_dense"].item() > expected
+
+
+def test_dense_pose_term_supervises_every_token_inside_a_visible_box_by_its_smallest_box(meta):
+    """A 4 x 4 grid: object 0's box covers the left half, object 1's small box sits inside it at the top left.
+    Tokens predicting their owner's keypoints, centroid and depth give zero; an error on object 1's tokens counts
+    once per object however many tokens it has."""
+    targets = make_targets(meta, [2])
+    targets[0]["boxes"] = torch.tensor([[0.25, 0.5, 0.5, 1.0], [0.25, 0.25, 0.3, 0.3]])
+    outputs = perfect_outputs(meta, targets)
+    criterion = PoseCriterion(LossConfig(cross_ratio_weight=0.0), meta)
+    cells = [((x + 0.5) / 4, (y + 0.5) / 4) for y in range(4) for x in range(4)]
+    # The cells at x = 0.125 and 0.375 lie in the left half; of those, (0.125 or 0.375, 0.125 or 0.375) in object 1.
+    owner = [1 if x < 0.5 and y < 0.5 else 0 if x < 0.5 else -1 for x, y in cells]
+    keypoints = torch.zeros(1, 4, 4, 32, 2)
+    centroid, depth = torch.zeros(1, 4, 4, 2), torch.zeros(1, 4, 4, 1)
+    for index, o in enumerate(owner):
+        y, x = divmod(index, 4)
+        if o >= 0:
+            keypoints[0, y, x], centroid[0, y, x] = targets[0]["keypoints"][o], targets[0]["centroid"][o]
+            depth[0, y, x, 0] = targets[0]["t"][o, 2]
+    dense = {"keypoints": keypoints, "centroid": centroid, "depth": depth}
+    assert criterion(dict(outputs, dense_pose=dense), targets)["loss_dense_pose"].item() == pytest.approx(0, abs=1e-6)
+    shifted = dict(dense, keypoints=keypoints.clone())
+    for index, o in enumerate(owner):
+        if o == 1:
+            shifted["keypoints"][0, index // 4, index % 4] += 0.01
+    # Object 1's 4 tokens all off by 0.01 in 64 coordinates: its mean error 0.64, over 2 target objects.
+    loss = criterion(dict(outputs, dense_pose=shifted), targets)["loss_dense_pose"].item()
+    assert loss == pytest.approx(0.64 / 2, rel=1e-4)
+    # Outside every box (the right half) nothing is supervised.
+    far = dict(dense, depth=depth + torch.tensor([0.0, 0.0, 5.0, 5.0]).view(1, 1, 4, 1))
+    assert criterion(dict(outputs, dense_pose=far), targets)["loss_dense_pose"].item() == pytest.approx(0, abs=1e-6)
+
+
+def test_denoising_outputs_get_every_term_matched_by_construction(meta):
+    """Denoising outputs that equal their targets add nothing; the padding of a smaller image has no class target."""
+    targets = make_targets(meta, [2, 1])
+    outputs = perfect_outputs(meta, targets)
+    dn = perfect_outputs(meta, targets)  # queries 0..n-1 reconstruct targets 0..n-1
+    dn["query_valid"] = torch.tensor([[True, True] + [False] * 4, [True] + [False] * 5])
+    indices = [(torch.arange(2), torch.arange(2)), (torch.arange(1), torch.arange(1))]
+    criterion = PoseCriterion(LossConfig(), meta)
+    losses = criterion({**outputs, "dn_outputs": [dn], "dn_indices": indices}, targets)
+    plain = criterion(outputs, targets)
+    dn_terms = {name for name in losses if "_dn" in name}
+    assert dn_terms == {f"{name}_dn" for name in plain if name != "loss"}
+    assert all(losses[name].item() < 1e-3 for name in dn_terms)
+    # A wrong class on a padding query is not a target: it changes nothing.
+    dn["pred_logits"] = dn["pred_logits"].detach().clone()
+    dn["pred_logits"][1, 3] = torch.tensor([20.0, -20.0, -20.0, -20.0])
+    again = criterion({**outputs, "dn_outputs": [dn], "dn_indices": indices}, targets)
+    assert again["loss_ce_dn"].item() == pytest.approx(losses["loss_ce_dn"].item())
+    dn["pred_logits"][1, 0] = torch.tensor([-20.0, -20.0, -20.0, 20.0])  # a denoising query that says no-object
+    assert criterion({**outputs, "dn_outputs": [dn], "dn_indices": indices}, targets)["loss_ce_dn"].item() > 1.0

@@ -11,7 +11,7 @@ from torch import nn
 from datagen.objects import ObjectSet, make_object_model
 from yolopose.detections import ImageDetections
 from yolopose.evaluate.inference import TIMING_WARMUP_BATCHES, infer
-from yolopose.model.detector import ModelConfig, build_model, peaks_first, postprocess
+from yolopose.model.detector import ModelConfig, build_model, denoising_attention_mask, peaks_first, postprocess
 from yolopose.model.geometry import project_points, rot6d_to_matrix
 from yolopose.model.losses import LossConfig, PoseCriterion
 from yolopose.model.position_encoding import PositionEmbeddingSine
@@ -259,16 +259,17 @@ def test_backbone_from_scratch_trains_every_layer_with_batch_norm(meta):
 
 
 @pytest.mark.parametrize("backbone", ["resnet18", "resnet50"])
-def test_stride_16_backbone_doubles_the_feature_resolution_with_the_same_parameters(backbone, meta):
+def test_stride_16_and_8_backbones_double_the_feature_resolution_with_the_same_parameters(backbone, meta):
     small = dict(backbone=backbone, hidden_dim=64, nheads=4, enc_layers=1, dec_layers=1, dim_feedforward=64)
-    models = {s: build_model(ModelConfig(backbone_stride=s, **small), meta) for s in (32, 16)}
+    models = {s: build_model(ModelConfig(backbone_stride=s, **small), meta) for s in (32, 16, 8)}
     images = torch.rand(1, 3, 72, 96)
     shapes = {s: tuple(m.backbone[0](images).shape[-2:]) for s, m in models.items()}
-    assert shapes == {32: (3, 3), 16: (5, 6)}
-    # Same parameter names and shapes: a pretrained (stride-32) checkpoint loads into either.
+    assert shapes == {32: (3, 3), 16: (5, 6), 8: (9, 12)}
+    # Same parameter names and shapes: a pretrained (stride-32) checkpoint loads into each.
     models[16].load_state_dict(models[32].state_dict())
+    models[8].load_state_dict(models[32].state_dict())
     with pytest.raises(ValidationError):
-        ModelConfig(backbone_stride=8)
+        ModelConfig(backbone_stride=4)
 
 
 def test_dense_class_head_and_input_norm(meta):
@@ -292,7 +293,7 @@ def test_query_selection_starts_the_decoder_from_the_top_scoring_encoder_tokens(
     model.dense_class_embed.register_forward_hook(lambda m, args, out: seen.update(scores=out.amax(-1)))
     model.transformer.decoder.register_forward_pre_hook(lambda m, args: seen.update(decoder_inputs=args))
     model(torch.rand(2, 3, 96, 128), K)
-    tgt, memory, pos, query_pos = seen["decoder_inputs"]
+    tgt, memory, pos, query_pos, _ = seen["decoder_inputs"]  # no self-attention mask: no denoising queries
     top = seen["scores"].topk(5, dim=1).indices  # 3 x 4 = 12 tokens per image
     for b in range(2):
         torch.testing.assert_close(tgt[b], memory[b, top[b]])
@@ -361,3 +362,67 @@ def test_reference_points_box_keypoints_and_peak_selection(meta):
 def test_peaks_come_first_in_their_own_order():
     scores = torch.tensor([[0.0, 1.0, 0.5, 0.0, 0.0, 0.0, 0.9, 0.0, 0.95]])  # a 3 x 3 grid
     assert peaks_first(scores, torch.Size([3, 3])).topk(4).indices.tolist() == [[1, 8, 6, 2]]
+
+
+def test_denoising_queries_leave_the_matching_queries_outputs_unchanged(meta):
+    """dn_groups adds, in training only, one query per target and group matched to it by construction; the attention
+    mask keeps the matching queries' outputs exactly what they are without them."""
+    config = ModelConfig(
+        backbone="resnet18", enc_layers=1, dec_layers=2, num_queries=5, dropout=0.0, rotest_dropout=0.0,
+        dense_class_head=True,
+        query_selection=True, reference_points=True, keypoint_frame="box", dn_groups=2,
+    )  # fmt: skip
+    model = build_model(config, meta)
+    images, targets = torch.rand(2, 3, 96, 128), targets_for([3, 1])
+    with_dn = model(images, K, targets=targets)
+    without = model(images, K)
+    assert "dn_outputs" not in without
+    torch.testing.assert_close(with_dn["pred_boxes"], without["pred_boxes"])
+    torch.testing.assert_close(with_dn["pred_R"], without["pred_R"])
+    assert len(with_dn["dn_outputs"]) == config.dec_layers
+    assert with_dn["dn_outputs"][-1]["pred_boxes"].shape == (2, 2 * 3, 4)  # 2 groups of the batch's most objects
+    assert with_dn["dn_outputs"][-1]["query_valid"].tolist() == [[True] * 6, [True, False, False] * 2]
+    queries, target_ids = with_dn["dn_indices"][1]
+    assert queries.tolist() == [0, 3] and target_ids.tolist() == [0, 0]
+    losses = PoseCriterion(LossConfig(), meta)(with_dn, targets)
+    losses["loss"].backward()
+    assert model.dn_label_embed.weight.grad.abs().sum() > 0
+    model.eval()
+    assert "dn_outputs" not in model(images, K, targets=targets)  # inference never sees the ground truth
+    with pytest.raises(ValidationError, match="dn_groups needs reference_points"):
+        ModelConfig(dn_groups=2)
+
+
+def test_denoising_attention_mask_separates_groups_and_hides_padding():
+    padding = torch.tensor([[False, True, False, True]])  # 2 groups of 2, the second of each padding
+    blocked = denoising_attention_mask(2, padding, groups=2, nheads=3)
+    assert blocked.shape == (3, 6, 6)
+    assert torch.equal(blocked[0], blocked[2])
+    expected = torch.tensor(
+        [  # queries: matching 0, 1; group 0: 2, 3 (padding); group 1: 4, 5 (padding)
+            [0, 0, 1, 1, 1, 1],
+            [0, 0, 1, 1, 1, 1],
+            [0, 0, 0, 1, 1, 1],
+            [0, 0, 0, 0, 1, 1],
+            [0, 0, 1, 1, 0, 1],
+            [0, 0, 1, 1, 0, 0],
+        ],
+        dtype=torch.bool,
+    )
+    assert torch.equal(blocked[0], expected)
+
+
+def test_dense_pose_head_predicts_every_tokens_pose_from_its_cell(meta):
+    config = ModelConfig(backbone="resnet18", enc_layers=1, dec_layers=1, dense_class_head=True, dense_pose_head=True)
+    model = build_model(config, meta)
+    with torch.no_grad():  # zero offsets: every token's keypoints and centroid are its cell's centre
+        model.dense_pose_embed.layers[-1].weight.zero_()
+        model.dense_pose_embed.layers[-1].bias.zero_()
+    dense = model(torch.rand(2, 3, 96, 128), K)["dense_pose"]  # a 3 x 4 grid
+    assert dense["keypoints"].shape == (2, 3, 4, 32, 2) and dense["depth"].shape == (2, 3, 4, 1)
+    torch.testing.assert_close(dense["centroid"][0, 2, 1], torch.tensor([1.5 / 4, 2.5 / 3]))
+    torch.testing.assert_close(dense["keypoints"][1, 0, 3, 7], torch.tensor([3.5 / 4, 0.5 / 3]))
+    model.eval()
+    assert "dense_pose" not in model(torch.rand(1, 3, 96, 128), K[:1])
+    with pytest.raises(ValidationError, match="dense_pose_head needs dense_class_head"):
+        ModelConfig(dense_pose_head=True)

@@ -23,6 +23,7 @@ from yolopose.model.position_encoding import PositionEmbeddingSine
 RESNET_CHANNELS: dict[str, int] = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
 RESNET_STAGES = ("layer1", "layer2", "layer3", "layer4")
 PACKAGED_TIMM_BACKBONES = ("efficientnet_lite0",)
+BACKBONE_STRIDES = (8, 16, 32)
 TIMM_PREFIX = "timm:"
 
 
@@ -49,15 +50,16 @@ def check_backbone_name(backbone: str) -> str:
 
 
 class Backbone(nn.Module):
-    """A torchvision ResNet up to layer4 or a timm model's feature extractor, at stride 32 (or 16 with `stride=16`).
+    """A torchvision ResNet up to layer4 or a timm model's feature extractor, at stride 32 (or 16, 8 with `stride`).
 
     DETR's setting (the default) starts from pretrained weights: batch norm frozen everywhere, the stem and the first
     `frozen_stages` stages frozen (DETR: 1, layer1). `from_scratch` is for runs without pretrained weights: frozen
     batch norm would then be an identity over random statistics and the frozen stem random filters, so every layer
     trains, with ordinary batch norm. `stride=16` keeps the last stage at the previous stage's resolution, 4x the
     tokens for small inputs: DETR's DC5 by dilation (ResNet50/101, timm's `output_stride`), or, for the BasicBlock
-    ResNets 18/34 that torchvision cannot dilate, by dropping the stride of layer4's first block. The parameters are
-    the same either way, so pretrained checkpoints still load.
+    ResNets 18/34 that torchvision cannot dilate, by dropping the stride of layer4's first block; `stride=8` does the
+    same to the last two stages, 16x the tokens of stride 32. The parameters are the same either way, so pretrained
+    checkpoints still load.
     """
 
     def __init__(
@@ -70,8 +72,8 @@ class Backbone(nn.Module):
     ) -> None:
         super().__init__()
         check_backbone_name(name)
-        if stride not in (16, 32):
-            raise ValueError(f"backbone stride must be 16 or 32, got {stride}")
+        if stride not in BACKBONE_STRIDES:
+            raise ValueError(f"backbone stride must be one of {BACKBONE_STRIDES}, got {stride}")
         timm_name = timm_model_name(name)
         if timm_name is None:
             self.body, self.num_channels, stages = _resnet_body(name, from_scratch, stride)
@@ -96,12 +98,15 @@ def _resnet_body(name: str, from_scratch: bool, stride: int) -> Body:
     # weights=None always: pretrained weights come from a local checkpoint via yolopose.model.pretrained.
     norm_layer = nn.BatchNorm2d if from_scratch else FrozenBatchNorm2d
     bottleneck = RESNET_CHANNELS[name] == 2048
-    dilate = [False, False, stride == 16] if bottleneck else None
+    # The last stages that keep the previous stage's resolution: layer4 at stride 16, layer3 and layer4 at 8.
+    undivided = ("layer3", "layer4")[{32: 2, 16: 1, 8: 0}[stride] :]
+    dilate = [False, "layer3" in undivided, "layer4" in undivided] if bottleneck else None
     resnet = getattr(torchvision.models, name)(weights=None, norm_layer=norm_layer, replace_stride_with_dilation=dilate)
-    if stride == 16 and not bottleneck:
-        first = resnet.layer4[0]
-        first.conv1.stride = (1, 1)
-        first.downsample[0].stride = (1, 1)
+    if not bottleneck:
+        for stage in undivided:
+            first = getattr(resnet, stage)[0]
+            first.conv1.stride = (1, 1)
+            first.downsample[0].stride = (1, 1)
     names = ("conv1", "bn1", "relu", "maxpool", *RESNET_STAGES)
     body = nn.Sequential(OrderedDict((n, getattr(resnet, n)) for n in names))
     return body, RESNET_CHANNELS[name], (("conv1.", "bn1."), *((f"{s}.",) for s in RESNET_STAGES))

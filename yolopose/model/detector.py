@@ -9,7 +9,7 @@ The last layer's dict is the output, with `aux_outputs` the dicts of the earlier
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ from datagen.format.config import StrictConfig
 from datagen.format.objects import DEFAULT_KEYPOINTS, KeypointRepresentation, ObjectSetMeta, keypoint_layout
 from yolopose.detections import ImageDetections
 from yolopose.model.backbone import BackboneFeatures, build_backbone, check_backbone_name
-from yolopose.model.geometry import translation_from_centroid
+from yolopose.model.geometry import cell_centres, translation_from_centroid
 from yolopose.model.heads import MLP, sigmoid_with_margin
 from yolopose.model.rotest import RotEst, pose_ffn
 from yolopose.model.transformer import Transformer
@@ -46,8 +46,8 @@ class ModelConfig(StrictConfig):
     backbone_from_scratch: bool = False
     # Pretrained backbones: the stem and this many first stages stay frozen (DETR: 1, ResNet's layer1).
     backbone_frozen_stages: int = Field(1, ge=0)
-    # 16: layer4 at stride 16 (DETR's DC5), 4x the encoder tokens; for small inputs (yolopose.model.backbone).
-    backbone_stride: Literal[16, 32] = 32
+    # 16: layer4 at stride 16 (DETR's DC5), 4x the encoder tokens; 8: 16x; for small inputs (yolopose.model.backbone).
+    backbone_stride: Literal[8, 16, 32] = 32
     hidden_dim: int = Field(256, gt=0)
     nheads: int = Field(8, gt=0)
     enc_layers: int = Field(6, ge=1)
@@ -91,6 +91,18 @@ class ModelConfig(StrictConfig):
     # are selected before all others (CenterNet's peak picking), so one object's neighbouring tokens do not fill
     # several queries with near-copies of one proposal.
     query_peaks: bool = False
+    # True (needs dense_class_head): a dense pose head on every encoder token, trained (loss_dense_pose) where the
+    # token's cell centre lies inside an object's visible box to regress that object's keypoints, projected centroid
+    # and depth: one-to-many supervision of the tokens the queries start from (FCOS / CenterNet's dense regression
+    # beside DETR's one-to-one matching, as Co-DETR's auxiliary heads). A training signal only, like dense_logits.
+    dense_pose_head: bool = False
+    # Denoising query groups in training (DN-DETR; needs reference_points): each group holds one query per
+    # ground-truth object, started at the token under its box centre shifted by up to `dn_box_noise` of half its
+    # size, with its class (flipped with probability `dn_label_noise`) embedded in the content; it must reconstruct
+    # the object, matched to it by construction. Matching queries cannot attend to them, nor groups to each other.
+    dn_groups: int = Field(0, ge=0)
+    dn_box_noise: float = Field(0.4, ge=0.0)
+    dn_label_noise: float = Field(0.2, ge=0.0, le=1.0)
 
     @field_validator("backbone")
     @classmethod
@@ -111,6 +123,10 @@ class ModelConfig(StrictConfig):
         for option in ("reference_points", "query_peaks"):
             if getattr(self, option) and not self.query_selection:
                 raise ValueError(f"{option} needs query_selection: it acts on the selected encoder tokens")
+        if self.dn_groups and not self.reference_points:
+            raise ValueError("dn_groups needs reference_points: a denoising query starts at its noised box centre")
+        if self.dense_pose_head and not (self.dense_class_head and self.with_pose_heads):
+            raise ValueError("dense_pose_head needs dense_class_head and the pose heads: it extends the dense head")
         if self.query_selection and not self.dense_class_head:
             raise ValueError("query_selection needs dense_class_head: its scores select the encoder tokens")
         if self.input_norm and self.hidden_dim % 32:
@@ -122,6 +138,16 @@ class ModelConfig(StrictConfig):
     @property
     def num_keypoints(self) -> int:
         return keypoint_layout(self.keypoints).count
+
+
+class DenoisingQueries(NamedTuple):
+    """The denoising queries of a batch (ModelConfig.dn_groups): G groups of n, n the batch's most objects."""
+
+    pos: Tensor  # (B, G * n, d)
+    content: Tensor  # (B, G * n, d)
+    reference: Tensor  # (B, G * n, 2) the noised box centres
+    indices: list[tuple[Tensor, Tensor]]  # per image (query, target) pairs, as the matcher's
+    padding: Tensor  # (B, G * n) True for the queries of images with fewer objects
 
 
 class YOLOPose(nn.Module):
@@ -171,34 +197,113 @@ class YOLOPose(nn.Module):
                 pose_input, config.rotest_hidden_dim, config.rotest_layers, config.rotest_dropout, 3
             )
         self.rotest = RotEst(pose_input, config.rotest_hidden_dim, config.rotest_layers, config.rotest_dropout)
+        if config.dense_pose_head:
+            self.dense_pose_embed = MLP(d, d, 2 * k + 3, config.head_layers)  # keypoints, centroid, depth
+        if config.dn_groups:
+            self.dn_label_embed = nn.Embedding(meta.num_objects, d)
         if config.variant == "B":
             # Derived from meta, so not saved: checkpoints stay DETR-shaped and meta travels with them anyway.
             table = torch.as_tensor(meta.keypoints(config.keypoints), dtype=torch.float32).flatten(1)
             self.register_buffer("canonical_keypoints", table, persistent=False)
 
-    def forward(self, images: Tensor | BackboneFeatures, K: Tensor | None = None, with_aux: bool | None = None) -> dict:
+    def forward(
+        self,
+        images: Tensor | BackboneFeatures,
+        K: Tensor | None = None,
+        with_aux: bool | None = None,
+        targets: list[dict] | None = None,
+    ) -> dict:
         """images (B, 3, H, W) uint8, or float in [0, 1], or their precomputed `BackboneFeatures` (a frozen
         backbone's cache, yolopose.train.feature_cache); K (B, 3, 3) for the resized images (needed with pose heads).
 
         `aux_outputs` (the earlier decoder layers, for the auxiliary losses) are computed in training mode only unless
         `with_aux` says otherwise: inference needs the last layer alone, and running RotEst on all six layers would
-        cost more than all the other heads together.
+        cost more than all the other heads together. `targets` (the loader's, in training) feed the denoising
+        queries of `dn_groups`, whose outputs are `dn_outputs` (a list over decoder layers, the last one last) with
+        `dn_indices`, per image the (query, target) pairs they are matched by, as the matcher's.
         """
         if not isinstance(images, BackboneFeatures):
             images = BackboneFeatures(self.backbone_features(images), tuple(images.shape[-2:]))
         with_aux = self.training if with_aux is None else with_aux
         features = images.features
+        grid = features.shape[-2:]
         memory, pos = self.transformer(self.input_norm(self.input_proj(features)), self.backbone.positions(features))
         dense_logits = self.dense_class_embed(memory) if self.config.dense_class_head else None
-        query_pos, content, reference = self._queries(memory, pos, dense_logits, features.shape[-2:])
-        hs = self.transformer.decode(memory, pos, query_pos, content)
+        query_pos, content, reference = self._queries(memory, pos, dense_logits, grid)
+        denoising = self.training and self.config.dn_groups > 0 and targets is not None
+        denoising = denoising and any(len(t["labels"]) for t in targets)
+        self_attn_mask = None
+        if denoising:
+            dn = self._denoising_queries(memory, pos, targets, grid)
+            self_attn_mask = denoising_attention_mask(
+                query_pos.shape[1], dn.padding, self.config.dn_groups, self.config.nheads
+            )
+            query_pos, content = torch.cat([query_pos, dn.pos], 1), torch.cat([content, dn.content], 1)
+            reference = torch.cat([reference, dn.reference], 1)
+        hs = self.transformer.decode(memory, pos, query_pos, content, self_attn_mask)
         per_layer = self._heads(hs if with_aux else hs[-1:], K, images.image_hw, reference)
+        if denoising:
+            matching = self.config.num_queries
+            dn_layers = {name: value[:, :, matching:] for name, value in per_layer.items()}
+            per_layer = {name: value[:, :, :matching] for name, value in per_layer.items()}
         outputs = {name: value[-1] for name, value in per_layer.items()}
         if with_aux:
             outputs["aux_outputs"] = [{name: value[i] for name, value in per_layer.items()} for i in range(len(hs) - 1)]
             if dense_logits is not None:
-                outputs["dense_logits"] = dense_logits.unflatten(1, features.shape[-2:])  # (B, h, w, O)
+                outputs["dense_logits"] = dense_logits.unflatten(1, grid)  # (B, h, w, O)
+            if self.config.dense_pose_head:
+                outputs["dense_pose"] = self._dense_pose(memory, grid)
+        if denoising:
+            layers = range(len(hs)) if with_aux else [len(hs) - 1]
+            outputs["dn_outputs"] = [
+                {**{name: value[i] for name, value in dn_layers.items()}, "query_valid": ~dn.padding} for i in layers
+            ]
+            outputs["dn_indices"] = dn.indices
         return outputs
+
+    def _dense_pose(self, memory: Tensor, grid: torch.Size) -> dict[str, Tensor]:
+        """Every token's keypoints (B, h, w, K, 2) and projected centroid (B, h, w, 2), normalised image coordinates
+        as offsets from the centre of its cell, and depth (B, h, w, 1) in metres."""
+        raw = self.dense_pose_embed(memory).unflatten(1, tuple(grid))
+        centres = cell_centres(grid, memory.device, memory.dtype)[..., None, :]  # (h, w, 1, 2)
+        keypoints = centres + raw[..., :-3].unflatten(-1, (-1, 2))
+        return {
+            "keypoints": keypoints,
+            "centroid": centres[..., 0, :] + raw[..., -3:-1],
+            "depth": F.softplus(raw[..., -1:]),
+        }
+
+    def _denoising_queries(
+        self, memory: Tensor, pos: Tensor, targets: list[dict], grid: torch.Size
+    ) -> DenoisingQueries:
+        """`dn_groups` groups of one query per target object, padded to the batch's most objects.
+
+        A query starts at the token whose cell holds its noised box centre, with that token's position and content
+        plus its (noised) class's embedding; its reference point is the noised centre itself."""
+        config, device = self.config, memory.device
+        groups, most = config.dn_groups, max(len(t["labels"]) for t in targets)
+        batch, h, w = len(targets), *grid
+        centre = torch.full((batch, most, 2), 0.5, device=device)
+        size = torch.zeros(batch, most, 2, device=device)
+        labels = torch.zeros(batch, most, dtype=torch.int64, device=device)
+        padding = torch.ones(batch, most, dtype=torch.bool, device=device)
+        indices = []
+        for b, t in enumerate(targets):
+            n = len(t["labels"])
+            centre[b, :n], size[b, :n] = t["boxes"][:, :2].to(device).float(), t["boxes"][:, 2:].to(device).float()
+            labels[b, :n], padding[b, :n] = t["labels"].to(device), False
+            query = (torch.arange(groups)[:, None] * most + torch.arange(n)).flatten()
+            indices.append((query, torch.arange(n).repeat(groups)))
+        centre, size = centre.repeat(1, groups, 1), size.repeat(1, groups, 1)
+        labels, padding = labels.repeat(1, groups), padding.repeat(1, groups)
+        shift = (torch.rand_like(centre) * 2 - 1) * config.dn_box_noise * size / 2
+        reference = (centre + shift).clamp(1e-4, 1 - 1e-4)
+        flip = torch.rand(labels.shape, device=device) < config.dn_label_noise
+        labels = torch.where(flip, torch.randint_like(labels, self.meta.num_objects), labels)
+        cells = (reference * torch.tensor([w, h], device=device)).long()
+        token = cells[..., 1] * w + cells[..., 0]
+        content = gather_tokens(memory, token) + self.dn_label_embed(labels)
+        return DenoisingQueries(gather_tokens(pos, token), content, reference.to(memory.dtype), indices, padding)
 
     def backbone_features(self, images: Tensor) -> Tensor:
         """The backbone's output (B, C, H/s, W/s) for images (B, 3, H, W), uint8 or float in [0, 1]."""
@@ -229,9 +334,7 @@ class YOLOPose(nn.Module):
         top = scores.topk(num_queries, dim=1).indices
         reference = None
         if self.config.reference_points:
-            h, w = grid
-            cells = torch.stack([top % w, torch.div(top, w, rounding_mode="floor")], dim=-1)
-            reference = (cells.to(memory.dtype) + 0.5) / torch.tensor([w, h], dtype=memory.dtype, device=top.device)
+            reference = cell_centres(grid, memory.device, memory.dtype).flatten(0, 1)[top]
         return gather_tokens(pos, top) + learned, gather_tokens(memory, top), reference
 
     def _heads(
@@ -308,6 +411,20 @@ def peaks_first(scores: Tensor, grid: torch.Size) -> Tensor:
     grid_scores = scores.unflatten(1, tuple(grid)).unsqueeze(1)
     peak = grid_scores == F.max_pool2d(grid_scores, 3, stride=1, padding=1)
     return scores - 1e4 * (~peak).flatten(1).to(scores.dtype)
+
+
+def denoising_attention_mask(matching: int, padding: Tensor, groups: int, nheads: int) -> Tensor:
+    """The decoder's self-attention mask (B * nheads, L, L), True where attention is blocked, for `matching` queries
+    followed by `groups` equal denoising groups with `padding` (B, L - matching): matching queries see no denoising
+    query (at inference there are none), a group sees no other group, and no query sees a padding query but itself."""
+    batch, dn = padding.shape
+    device = padding.device
+    group = torch.cat([torch.full((matching,), -1, device=device), torch.arange(dn, device=device) // (dn // groups)])
+    blocked = (group[:, None] != group[None, :]) & (group[None, :] >= 0)  # (L, L): others' denoising groups
+    pad = torch.cat([torch.zeros(batch, matching, dtype=torch.bool, device=device), padding], 1)
+    blocked = blocked[None] | pad[:, None, :]
+    blocked = blocked & ~torch.eye(matching + dn, dtype=torch.bool, device=device)  # a query always sees itself
+    return blocked.repeat_interleave(nheads, dim=0)
 
 
 def gather_tokens(tokens: Tensor, index: Tensor) -> Tensor:

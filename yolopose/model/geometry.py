@@ -77,3 +77,11 @@ def squared_cross_ratio(a: Tensor, b: Tensor, c: Tensor, d: Tensor, eps: float =
 
 def _sq_dist(u: Tensor, v: Tensor) -> Tensor:
     return (u - v).pow(2).sum(-1)
+
+
+def cell_centres(grid: torch.Size, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """The normalised (x, y) centres (h, w, 2) of an h x w grid's cells."""
+    h, w = grid
+    y = (torch.arange(h, device=device, dtype=dtype) + 0.5) / h
+    x = (torch.arange(w, device=device, dtype=dtype) + 0.5) / w
+    return torch.stack(torch.meshgrid(x, y, indexing="xy"), dim=-1)

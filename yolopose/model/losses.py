@@ -27,7 +27,7 @@ from datagen.format.objects import (
     ObjectSetMeta,
     keypoint_layout,
 )
-from yolopose.model.geometry import squared_cross_ratio, transform_points
+from yolopose.model.geometry import cell_centres, squared_cross_ratio, transform_points
 from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
 
@@ -50,6 +50,9 @@ class LossConfig(StrictConfig):
     # poses, in which lambda_pose's 0.05 leaves the pose terms a share of the gradient (docs/model.md, "Loss units").
     pose_units: Literal["m", "mm"] = "m"
     dense_class_weight: float = Field(1.0, ge=0.0)  # loss_dense, for models with ModelConfig.dense_class_head
+    # loss_dense_pose, for models with ModelConfig.dense_pose_head: per object the L1 of keypoints and centroid
+    # (normalised image coordinates, as loss_kp) and of depth (metres) over the tokens inside its visible box.
+    dense_pose_weight: float = Field(1.0, ge=0.0)
     aux_loss: bool = True
     matcher: MatcherConfig = MatcherConfig()
 
@@ -156,6 +159,7 @@ class PoseCriterion(nn.Module):
             "loss_rot": LossTerm(self.loss_rot, pose, "pred_R"),
             "loss_trans": LossTerm(self.loss_trans, pose, "pred_t"),
             "loss_dense": LossTerm(self.loss_dense, config.dense_class_weight, "dense_logits"),
+            "loss_dense_pose": LossTerm(self.loss_dense_pose, config.dense_pose_weight, "dense_pose"),
         }
         if not keypoint_layout(keypoints).has_ibb_edges or config.cross_ratio_weight == 0:  # collinear quadruples
             del self.terms["loss_cr"]
@@ -173,6 +177,14 @@ class PoseCriterion(nn.Module):
                 layer = self._layer_losses(aux, targets, num_boxes)
                 total = total + self._weighted_sum(layer)
                 losses.update({f"{name}_{i}": value for name, value in layer.items()})
+        # Denoising queries (ModelConfig.dn_groups): the same terms, matched by construction; suffix _dn (last layer)
+        # and _dn_i (layer i).
+        dn_layers = outputs.get("dn_outputs", [])
+        for i, dn in enumerate(dn_layers if self.config.aux_loss else dn_layers[-1:]):
+            layer = self._layer_losses(dn, targets, num_boxes, outputs["dn_indices"])
+            total = total + self._weighted_sum(layer)
+            suffix = "_dn" if dn is dn_layers[-1] else f"_dn_{i}"
+            losses.update({f"{name}{suffix}": value for name, value in layer.items()})
         losses["loss"] = total
         return losses
 
@@ -180,8 +192,11 @@ class PoseCriterion(nn.Module):
         """The unweighted term `name` of one layer's outputs."""
         return self.terms[name].compute(outputs, matches, num_boxes)
 
-    def _layer_losses(self, out: dict, targets: list[dict], num_boxes: float) -> dict[str, Tensor]:
-        indices = self.matcher(out, targets)
+    def _layer_losses(
+        self, out: dict, targets: list[dict], num_boxes: float, indices: list[tuple[Tensor, Tensor]] | None = None
+    ) -> dict[str, Tensor]:
+        """One layer's terms, its predictions matched by the matcher or by the given (query, target) `indices`."""
+        indices = self.matcher(out, targets) if indices is None else indices
         query = torch.cat([src for src, _ in indices]).to(out["pred_logits"].device)
         image = torch.cat([torch.full_like(src, b) for b, (src, _) in enumerate(indices)]).to(query.device)
         matches = Matches(image, query, targets, indices)
@@ -198,6 +213,9 @@ class PoseCriterion(nn.Module):
         logits = out["pred_logits"]
         target = torch.full(logits.shape[:2], self.num_classes, dtype=torch.int64, device=logits.device)
         target[matches.image, matches.query] = matches.target("labels")
+        if "query_valid" in out:  # denoising groups padded to the batch's most objects: padding has no target
+            valid = out["query_valid"]
+            return F.cross_entropy(logits[valid].float(), target[valid], self.class_weights)
         return F.cross_entropy(logits.float().transpose(1, 2), target, self.class_weights)
 
     def loss_bbox(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
@@ -257,6 +275,35 @@ class PoseCriterion(nn.Module):
             y = (centres[:, 1] * h).long().clamp(0, h - 1)
             target[b, y, x, t["labels"].to(logits.device)] = 1.0
         return sigmoid_focal_loss(logits, target, reduction="sum") / num_boxes
+
+    def loss_dense_pose(self, out: dict, matches: Matches, num_boxes: float) -> Tensor:
+        """L1 of the dense pose head's keypoints, centroid and depth (ModelConfig.dense_pose_head) on every token
+        whose cell centre lies inside an object's visible box (the smallest such box where boxes overlap, FCOS's
+        rule; an object's centre cell always counts), averaged over each object's tokens, summed over objects and
+        divided by the number of target objects: per object the scale of the matched keypoint term. Depth in metres."""
+        dense = out["dense_pose"]
+        keypoints, centroid, depth = dense["keypoints"].float(), dense["centroid"].float(), dense["depth"].float()
+        device = keypoints.device
+        h, w = keypoints.shape[1:3]
+        cells = cell_centres((h, w), device, torch.float32).flatten(0, 1)  # (S, 2), row-major as the tokens
+        total = keypoints.new_zeros(())
+        for b, t in enumerate(matches.targets):
+            if not len(t["labels"]):
+                continue
+            boxes = t["boxes"].to(device).float()
+            inside = ((cells[:, None] - boxes[None, :, :2]).abs() <= boxes[None, :, 2:] / 2).all(-1)  # (S, n)
+            centre = (boxes[:, 1] * h).long().clamp(0, h - 1) * w + (boxes[:, 0] * w).long().clamp(0, w - 1)
+            inside[centre, torch.arange(len(boxes), device=device)] = True
+            area = torch.where(inside, boxes[:, 2] * boxes[:, 3], torch.inf)
+            token = torch.nonzero(inside.any(-1)).squeeze(1)
+            owner = area[token].argmin(-1)
+            share = 1.0 / torch.bincount(owner, minlength=len(boxes)).float()[owner]
+            kp = keypoints[b].flatten(0, 1)[token] - t["keypoints"].to(device).float()[owner]
+            xy = centroid[b].flatten(0, 1)[token] - t["centroid"].to(device).float()[owner]
+            z = depth[b].flatten(0, 1)[token, 0] - t["t"].to(device).float()[owner, 2]
+            per_token = kp.abs().flatten(1).sum(-1) + xy.abs().sum(-1) + z.abs()
+            total = total + (share * per_token).sum()
+        return total / num_boxes
 
     @staticmethod
     def _num_boxes(targets: list[dict], device: torch.device) -> float:

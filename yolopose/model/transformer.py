@@ -40,14 +40,22 @@ class Transformer(nn.Module):
         src, pos = flatten_tokens(src), flatten_tokens(pos)
         return self.encoder(src, pos), pos
 
-    def decode(self, memory: Tensor, pos: Tensor, query_pos: Tensor, tgt: Tensor | None = None) -> Tensor:
+    def decode(
+        self,
+        memory: Tensor,
+        pos: Tensor,
+        query_pos: Tensor,
+        tgt: Tensor | None = None,
+        self_attn_mask: Tensor | None = None,
+    ) -> Tensor:
         """Decoder outputs of every layer (L, B, N, d) for queries query_pos (B, N, d) over memory (B, S, d).
 
         Object queries enter as positional embeddings; the decoder's content `tgt` starts at zero as in DETR
-        unless given (queries selected from the encoder's tokens start from their content).
+        unless given (queries selected from the encoder's tokens start from their content). `self_attn_mask`
+        (B * heads, N, N), True where blocked, keeps query groups apart (denoising queries).
         """
         tgt = query_pos.new_zeros(query_pos.shape) if tgt is None else tgt
-        return self.decoder(tgt, memory, pos, query_pos)
+        return self.decoder(tgt, memory, pos, query_pos, self_attn_mask)
 
 
 def flatten_tokens(features: Tensor) -> Tensor:
@@ -74,10 +82,12 @@ class TransformerDecoder(nn.Module):
         self.layers = _clones(layer, num_layers)
         self.norm = norm
 
-    def forward(self, tgt: Tensor, memory: Tensor, pos: Tensor, query_pos: Tensor) -> Tensor:
+    def forward(
+        self, tgt: Tensor, memory: Tensor, pos: Tensor, query_pos: Tensor, self_attn_mask: Tensor | None = None
+    ) -> Tensor:
         outputs = []
         for layer in self.layers:
-            tgt = layer(tgt, memory, pos, query_pos)
+            tgt = layer(tgt, memory, pos, query_pos, self_attn_mask)
             outputs.append(self.norm(tgt))
         return torch.stack(outputs)
 
@@ -116,9 +126,12 @@ class TransformerDecoderLayer(nn.Module):
         self.dropout2 = nn.Dropout(dropout)
         self.dropout3 = nn.Dropout(dropout)
 
-    def forward(self, tgt: Tensor, memory: Tensor, pos: Tensor, query_pos: Tensor) -> Tensor:
+    def forward(
+        self, tgt: Tensor, memory: Tensor, pos: Tensor, query_pos: Tensor, self_attn_mask: Tensor | None = None
+    ) -> Tensor:
         q = k = tgt + query_pos
-        tgt = self.norm1(tgt + self.dropout1(self.self_attn(q, k, tgt, need_weights=False)[0]))
+        attended = self.self_attn(q, k, tgt, attn_mask=self_attn_mask, need_weights=False)[0]
+        tgt = self.norm1(tgt + self.dropout1(attended))
         attended = self.multihead_attn(tgt + query_pos, memory + pos, memory, need_weights=False)[0]
         tgt = self.norm2(tgt + self.dropout2(attended))
         ffn = self.linear2(self.dropout(self.linear1(tgt).relu()))

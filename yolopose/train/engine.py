@@ -82,7 +82,7 @@ def train_step(
     K = K.to(device, non_blocking=True)
     targets = [{k: v.to(device, non_blocking=True) for k, v in t.items()} for t in targets]
     with autocast(device, amp_dtype):
-        outputs = model(images, K)
+        outputs = model(images, K, targets=targets)  # targets feed the denoising queries, if any
     # Outside autocast: the criterion casts to float32 itself, so matching and SLoss never run in half precision.
     losses = criterion(outputs, targets)
     optimizer.zero_grad(set_to_none=True)
