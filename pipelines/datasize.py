@@ -4,13 +4,16 @@
 
 Nested training subsets of sequences (the paper: 16, 32, 48, 64, 80 of YCB-V's 80 training videos, each subset the
 previous one plus 16 more), every subset supplemented with the same synthetic set; one model per subset, all tested
-on the same held-out sequences: AUC of ADD-S and ADD(-S) (class means) and the cardinality error per subset.
+on the same held-out sequences: AUC of ADD-S and ADD(-S) (class means) and the cardinality error per subset, each
+with its 95 % bootstrap interval over the test scenes (the evaluation's metrics.json `intervals`).
 
 Data: `real_train` / `real_test` name imported BOP shards (`datagen import-bop`, scene_id = BOP scene = video);
 without them the generator films each arrangement as a sequence (scene_id = sequence) with `generated.seed` for
-training and another seed for the test sequences. `synthetic` names shards of the synthetic supplement; without it
-the generator renders single-frame arrangements (like PoseCNN's synthetic images) with a third seed. The order in
-which sequences join the subsets is a seeded permutation, fixed in data/sequences.json, so the subsets are nested.
+training and another seed for the test sequences (`generated.test_frames_per_sequence` frames each: many short
+sequences, so the intervals over them resolve differences). `synthetic` names shards of the synthetic supplement;
+without it the generator renders single-frame arrangements (like PoseCNN's synthetic images) with a third seed. The
+order in which sequences join the subsets is a seeded permutation, fixed in data/sequences.json, so the subsets are
+nested.
 
 Generated scenes are the CPU recipe's (pipelines.recipe.RecipeData: size, objects per scene, camera distance).
 Parts: one per subset (`seqNNN`): train `base_config` (a built-in name or a path; the smoke config trains the CPU
@@ -64,9 +67,14 @@ class GeneratedData(RecipeData):
 
     train_sequences: int | None = Field(None, gt=0, description="the sequence pool; default: the largest subset")
     test_sequences: int = Field(12, gt=0)
+    test_frames_per_sequence: int | None = Field(None, gt=0, description="None: frames_per_sequence")
     synthetic_images: int = Field(80, gt=0, description="single-frame arrangements")
     seed: int = Field(0, ge=0, description="training sequences; the test uses seed + 1, the synthetic set seed + 2")
     workers: int = Field(1, gt=0)
+
+    @property
+    def test_frames(self) -> int:
+        return self.test_frames_per_sequence or self.frames_per_sequence
 
 
 class DatasizeConfig(StudyConfig):
@@ -123,7 +131,7 @@ def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
     gen = config.generated
     sequences, frames, seed = {
         "train": (gen.train_sequences or max(config.subsets), gen.frames_per_sequence, gen.seed),
-        "test": (gen.test_sequences, gen.frames_per_sequence, gen.seed + 1),
+        "test": (gen.test_sequences, gen.test_frames, gen.seed + 1),
         "synthetic": (gen.synthetic_images, 1, gen.seed + 2),
     }[name]
     recipe = RecipeData(**gen.model_dump(include=set(RecipeData.model_fields)) | {"frames_per_sequence": frames})
@@ -221,6 +229,7 @@ def run_part(config: DatasizeConfig, out: Path, name: str) -> dict:
         "test_images": evaluation["n_images"],
         "test_instances": evaluation["n_instances"],
         "missed": evaluation["n_missed"],
+        **interval_record(evaluation),
         "seen_auc_adds": seen["class_mean"]["auc_adds"],
         "seen_auc_add_s": seen["class_mean"]["auc_add_s"],
         "seen_cardinality_error": seen["cardinality_error"],
@@ -229,13 +238,31 @@ def run_part(config: DatasizeConfig, out: Path, name: str) -> dict:
     }
 
 
+# The figures with a 95 % interval over the test scenes (yolopose.evaluate.intervals.FIGURES), and their titles.
+FIGURES = {"auc_adds": "AUC ADD-S", "auc_add_s": "AUC ADD(-S)", "cardinality_error": "CE"}
+DIGITS = {"auc_adds": 1, "auc_add_s": 1, "cardinality_error": 2}
+
+
+def interval_record(evaluation: dict) -> dict:
+    """The [low, high] of each of FIGURES from an evaluation's metrics.json `intervals` (None where it has none), the
+    confidence and the number of test scenes they are over."""
+    intervals = evaluation.get("intervals")
+    if intervals is None:
+        return {"test_scenes": None, "confidence": None, "intervals": None}
+    bounds = {key: [intervals[key]["low"], intervals[key]["high"]] for key in FIGURES}
+    return {"test_scenes": intervals["scenes"], "confidence": intervals["confidence"], "intervals": bounds}
+
+
 COLUMNS = (
     ("sequences", "training sequences", "d"),
     ("real_frames", "sequence frames", "d"),
     ("synthetic_frames", "synthetic frames", "d"),
     ("auc_adds", "AUC ADD-S", ".1f"),
+    ("auc_adds_ci", "AUC ADD-S 95% CI", ""),
     ("auc_add_s", "AUC ADD(-S)", ".1f"),
+    ("auc_add_s_ci", "AUC ADD(-S) 95% CI", ""),
     ("cardinality_error", "CE", ".2f"),
+    ("cardinality_error_ci", "CE 95% CI", ""),
     ("seen_auc_adds", "seen AUC ADD-S", ".1f"),
     ("seen_auc_add_s", "seen AUC ADD(-S)", ".1f"),
     ("seen_cardinality_error", "seen CE", ".2f"),
@@ -246,11 +273,20 @@ COLUMNS = (
 )
 
 
+def interval_cell(bounds: list[float | None] | None, digits: int) -> str | None:
+    """'[low, high]' at the table's digits; None (a '-' cell) without an interval (fewer than two test scenes)."""
+    if bounds is None or None in bounds:
+        return None
+    return f"[{bounds[0]:.{digits}f}, {bounds[1]:.{digits}f}]"
+
+
 def table_rows(config: DatasizeConfig, metrics: dict[str, dict]) -> list[dict]:
     """One row per finished subset; the paper's row of the same rank beside it (the smoke scale keeps the ranks)."""
     rows = []
     for rank, n in enumerate(config.subsets):
         row = dict(metrics.get(part_name(n), {"sequences": n}))
+        intervals = row.get("intervals") or {}
+        row.update({f"{key}_ci": interval_cell(intervals.get(key), DIGITS[key]) for key in FIGURES})
         if len(config.subsets) == len(PAPER["sequences"]):
             row.update({f"paper_{key}": values[rank] for key, values in PAPER.items()})
         rows.append(row)
@@ -286,7 +322,7 @@ def plot(rows: list[dict], path: Path) -> Path:
 
 def aggregate(config: DatasizeConfig, out: Path, metrics: dict[str, dict], missing: list[str]) -> list[Path]:
     rows = table_rows(config, metrics)
-    columns = COLUMNS if "paper_sequences" in rows[0] else COLUMNS[:6]
+    columns = COLUMNS if "paper_sequences" in rows[0] else COLUMNS[:9]
     written = write_table(out, "table", rows, columns)
     written.append(plot(rows, out / "figure.png"))
     report = out / "report.md"
@@ -300,7 +336,8 @@ def report_text(config: DatasizeConfig, rows: list[dict], missing: list[str], ta
         f"imported sequences {config.real_train}, tested on {config.real_test}"
         if config.real_train is not None
         else f"generated sequences ({gen.frames_per_sequence} frames each, {gen.width}x{gen.height}, objects "
-        f"{gen.objects} {gen.obj_ids or 'all'}), tested on {gen.test_sequences} held-out generated sequences"
+        f"{gen.objects} {gen.obj_ids or 'all'}), tested on {gen.test_sequences} held-out generated sequences of "
+        f"{gen.test_frames} frames"
     )
     synthetic = str(config.synthetic) if config.synthetic is not None else f"{gen.synthetic_images} generated images"
     mix = "uniform over all frames" if config.synthetic_weight is None else f"{config.synthetic_weight:g} synthetic"
@@ -311,7 +348,8 @@ def report_text(config: DatasizeConfig, rows: list[dict], missing: list[str], ta
         f"synthetic set ({synthetic}; draws {mix}); one model per subset from `{config.base_config}` with "
         f"{config.train_overrides}; evaluated on last.pt at score threshold {config.score_threshold:g}. AUC: class "
         "means over the test objects (percent in the table, [0, 1] in the figure); CE: mean |#GT - #detections| per "
-        "image.",
+        "image. 95% CI: the 95 % bootstrap interval of the held-out figure over the test scenes (whole sequences "
+        "resampled, yolopose.evaluate.intervals; '-' with fewer than two scenes).",
         "",
         "The paper (YOLOPose A, YCB-V, 16..80 of the 80 training videos + 80k synthetic images): AUC ADD-S / ADD(-S) "
         "83.5 / 75.4 with 16 videos and 91.2 / 83.3 with all 80; cardinality error 0.23 against 0.04 ('the need "
@@ -346,6 +384,7 @@ def comparison(rows: list[dict]) -> str:
         f"AUC ADD(-S) {change['auc_add_s']:+.1f}, CE {change['cardinality_error']:+.2f} (the paper from 16 to 80: "
         f"+7.7, +7.9, -0.19); AUC ADD(-S) {trend}."
     )
+    text += interval_comparison(first, last)
     text += fit_diagnosis(done)
     undetected = [str(r["sequences"]) for r in done if r["missed"] == r["test_instances"]]
     if undetected:
@@ -355,6 +394,31 @@ def comparison(rows: list[dict]) -> str:
             "generalizes), so these rows measure the pipeline, not the trade-off."
         )
     return text
+
+
+def interval_comparison(first: dict, last: dict) -> str:
+    """Whether the last subset's interval lies above (or below) the first's, per figure: a change beyond the
+    scene-to-scene spread of the held-out set, or one within it."""
+    if first.get("intervals") is None or last.get("intervals") is None:
+        return ""
+    verdicts = []
+    for key, title in FIGURES.items():
+        before, after = first["intervals"][key], last["intervals"][key]
+        if None in (*before, *after):
+            verdicts.append(f"{title} has no interval (one test scene)")
+            continue
+        if after[0] > before[1]:
+            verdict = "rises beyond its intervals"
+        elif after[1] < before[0]:
+            verdict = "falls beyond its intervals"
+        else:
+            verdict = "stays within its intervals (they overlap)"
+        cells = (interval_cell(bounds, DIGITS[key]) for bounds in (before, after))
+        verdicts.append(f"{title} {' to '.join(cells)}: the curve {verdict}")
+    return (
+        f" {first['confidence']:.0%} intervals over the {last['test_scenes']} test scenes, from {first['sequences']} "
+        f"to {last['sequences']} sequences: {'; '.join(verdicts)}."
+    )
 
 
 def fit_diagnosis(rows: list[dict]) -> str:

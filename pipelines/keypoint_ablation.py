@@ -13,10 +13,13 @@ predictions (yolopose.pose_recovery):
 The paper's rows are FPS-8 + EPnP, BB-8 + EPnP, IBB-32 + EPnP, IBB-32 + EPnP for R with the head for t and IBB-32
 + heads for R and t; the metrics are the class means of ADD(-S) accuracy (< 0.1 d) and the AUC of ADD(-S) (0-10 cm)
 under PoseCNN's protocol (yolopose.evaluate.pose_eval). A detection for which EPnP finds no pose has no pose: its
-ground-truth instance is scored with the next detection of its object, or missed.
+ground-truth instance is scored with the next detection of its object, or missed. Each method's evaluation is written
+to `parts/REP/eval_METHOD/` (yolopose evaluate's files); its AUCs come with their 95 % bootstrap interval over the
+test scenes (metrics.json `intervals`).
 
 Data: `train_data` / `test_data` name shards (e.g. imported YCB-V); without them the CPU recipe's generator
-(pipelines.recipe.RecipeData) renders training sequences and held-out sequences with another seed.
+(pipelines.recipe.RecipeData) renders training sequences and held-out sequences with another seed (of
+`generated.test_frames_per_sequence` frames: many short sequences, so the intervals over them resolve differences).
 """
 
 from __future__ import annotations
@@ -62,6 +65,8 @@ PAPER_ROWS = (
     ("ibb32", "heads", 65.0, 82.6),
 )
 METRICS = ("acc_add_s_01d", "auc_add_s", "auc_adds")
+# The figures with a 95 % interval over the test scenes (yolopose.evaluate.intervals.FIGURES).
+INTERVAL_FIGURES = ("auc_adds", "auc_add_s", "cardinality_error")
 
 
 class GeneratedSets(RecipeData):
@@ -69,8 +74,13 @@ class GeneratedSets(RecipeData):
 
     train_sequences: int = Field(40, gt=0)
     test_sequences: int = Field(4, gt=0)
+    test_frames_per_sequence: int | None = Field(None, gt=0, description="None: frames_per_sequence")
     seed: int = Field(0, ge=0)
     workers: int = Field(1, gt=0)
+
+    @property
+    def test_frames(self) -> int:
+        return self.test_frames_per_sequence or self.frames_per_sequence
 
 
 class KeypointAblationConfig(StudyConfig):
@@ -111,13 +121,16 @@ def data_dirs(config: KeypointAblationConfig, out: Path) -> dict[str, Path]:
 def prepare(config: KeypointAblationConfig, out: Path) -> None:
     """Generate the data that is not given (resumable); every training sees the same frames."""
     gen = config.generated
-    recipe = RecipeData(**gen.model_dump(include=set(RecipeData.model_fields)))
-    counts = {"train": (gen.train_sequences, gen.seed), "test": (gen.test_sequences, gen.seed + 1)}
+    counts = {
+        "train": (gen.train_sequences, gen.frames_per_sequence, gen.seed),
+        "test": (gen.test_sequences, gen.test_frames, gen.seed + 1),
+    }
 
     def generate(name: str, path: Path) -> dict:
-        sequences, seed = counts[name]
+        sequences, frames, seed = counts[name]
+        recipe = RecipeData(**gen.model_dump(include=set(RecipeData.model_fields)) | {"frames_per_sequence": frames})
         generate_recipe_data(recipe, path, sequences, seed, workers=gen.workers, progress=False)
-        return {"path": str(path), "sequences": sequences, "frames": sequences * recipe.frames_per_sequence}
+        return {"path": str(path), "sequences": sequences, "frames": sequences * frames}
 
     prepare_datasets(out, given_data(config), generate)
 
@@ -135,8 +148,11 @@ def training_overrides(config: KeypointAblationConfig, out: Path, representation
     ]
 
 
-def evaluate_methods(config: KeypointAblationConfig, checkpoint: Path, test_dir: Path) -> dict:
-    """The three pose recoveries of one checkpoint on the test frames: class-mean metrics per method."""
+def evaluate_methods(
+    config: KeypointAblationConfig, checkpoint: Path, test_dir: Path, out_dir: Path | None = None
+) -> dict:
+    """The three pose recoveries of one checkpoint on the test frames: class-mean metrics per method, with the 95 %
+    intervals over the test scenes; each method's evaluation files in out_dir/eval_METHOD (None: none written)."""
     from yolopose.evaluate.evaluator import GroundTruth, model_on_data
     from yolopose.evaluate.inference import infer, per_image, target_keypoints_px
     from yolopose.evaluate.pose_eval import evaluate_poses, match_image
@@ -165,18 +181,24 @@ def evaluate_methods(config: KeypointAblationConfig, checkpoint: Path, test_dir:
                 kp_errors.append(float(np.linalg.norm(det.keypoints_2d[d] - gt_keypoints[k], axis=-1).mean()))
     methods = {}
     for method, dets in detections.items():
-        result = evaluate_poses(ground_truth, dets, meta, config.score_threshold).to_json()
+        evaluation = evaluate_poses(ground_truth, dets, meta, config.score_threshold)
+        if out_dir is not None:
+            evaluation.write(out_dir / f"eval_{method}")
+        result = evaluation.to_json()
+        intervals = result["intervals"]
         methods[method] = {
             **{key: result["class_mean"][key] for key in METRICS},
             "pooled": {key: result["pooled"][key] for key in METRICS},
             "cardinality_error": result["cardinality_error"],
             "missed": result["n_missed"],
+            "intervals": {key: [intervals[key]["low"], intervals[key]["high"]] for key in INTERVAL_FIGURES},
         }
     return {
         "representation": representation,
         "keypoints": int(meta.keypoints(representation).shape[1]),
         "test_images": len(ground_truth),
         "test_instances": sum(len(gt.obj_id) for _, _, gt in ground_truth),
+        "test_scenes": len({scene_id for scene_id, _, _ in ground_truth}),
         "input_size_hw": list(setup.config.model.input_size),
         "median_keypoint_error_px": float(np.median(kp_errors)) if kp_errors else None,
         "epnp_failures": failures,
@@ -196,7 +218,7 @@ def run_part(config: KeypointAblationConfig, out: Path, name: str) -> dict:
     test_dir = data_dirs(config, out)["test"]
     evaluation = run_step(
         directory / "evaluated.json",
-        lambda: evaluate_methods(config, Path(record["checkpoint"]), test_dir),
+        lambda: evaluate_methods(config, Path(record["checkpoint"]), test_dir, directory),
         f"eval {name}",
     )
     return {**evaluation, "checkpoint": record["checkpoint"], "test_data": str(test_dir)}
@@ -206,7 +228,9 @@ COLUMNS = (
     ("method", "Method", ""),
     ("acc_add_s_01d", "ADD(-S)", ".1f"),
     ("auc_add_s", "AUC of ADD(-S)", ".1f"),
+    ("auc_add_s_ci", "AUC of ADD(-S) 95% CI", ""),
     ("auc_adds", "AUC of ADD-S", ".1f"),
+    ("auc_adds_ci", "AUC of ADD-S 95% CI", ""),
     ("median_keypoint_error_px", "median keypoint error [px]", ".1f"),
     ("paper_acc_add_s_01d", "paper ADD(-S)", ".1f"),
     ("paper_auc_add_s", "paper AUC of ADD(-S)", ".1f"),
@@ -217,6 +241,13 @@ def row_title(representation: str, method: str) -> str:
     return f"{REPRESENTATION_TITLES[representation]} + {METHOD_TITLES[method]}"
 
 
+def interval_cell(bounds: list[float | None] | None) -> str | None:
+    """'[low, high]' at the table's digit; None (a '-' cell) without an interval (fewer than two test scenes)."""
+    if bounds is None or None in bounds:
+        return None
+    return f"[{bounds[0]:.1f}, {bounds[1]:.1f}]"
+
+
 def table_rows(metrics: dict[str, dict]) -> list[dict]:
     """The paper's rows in its order, ours where the representation's part has finished (else '-')."""
     rows = []
@@ -225,7 +256,10 @@ def table_rows(metrics: dict[str, dict]) -> list[dict]:
         row["paper_auc_add_s"] = paper_auc
         part = metrics.get(representation)
         if part is not None:
-            row.update({key: part["methods"][method][key] for key in METRICS})
+            result = part["methods"][method]
+            row.update({key: result[key] for key in METRICS})
+            intervals = result.get("intervals") or {}
+            row.update({f"{key}_ci": interval_cell(intervals.get(key)) for key in ("auc_add_s", "auc_adds")})
             row["median_keypoint_error_px"] = part["median_keypoint_error_px"]
         rows.append(row)
     return rows
@@ -305,11 +339,12 @@ def report_text(config: KeypointAblationConfig, metrics: dict[str, dict], missin
     data = (
         f"shards {config.train_data} (training) and {config.test_data} (test)"
         if config.train_data is not None and config.test_data is not None
-        else f"generated sequences of the CPU recipe ({gen.train_sequences} training / {gen.test_sequences} held-out "
-        f"sequences of {gen.frames_per_sequence} frames, {gen.width}x{gen.height}, objects {gen.objects} "
-        f"{gen.obj_ids or 'all'})"
+        else f"generated sequences of the CPU recipe ({gen.train_sequences} training sequences of "
+        f"{gen.frames_per_sequence} frames / {gen.test_sequences} held-out sequences of {gen.test_frames} frames, "
+        f"{gen.width}x{gen.height}, objects {gen.objects} {gen.obj_ids or 'all'})"
     )
     first = next(iter(metrics.values()))
+    scenes = f"{first['test_scenes']} " if "test_scenes" in first else ""  # parts evaluated before it was recorded
     lines = [
         "# Keypoint representation and pose recovery",
         "",
@@ -319,7 +354,9 @@ def report_text(config: KeypointAblationConfig, metrics: dict[str, dict], missin
         f"the same {first['test_images']} test images ({first['test_instances']} instances) under PoseCNN's protocol: "
         f"EPnP = cv2.solvePnPRansac (SOLVEPNP_EPNP, {config.ransac.iterations} iterations, "
         f"{config.ransac.reprojection_error_px:g} px) on the predicted keypoints; ADD(-S) = class-mean accuracy at "
-        "0.1 d, AUC of ADD(-S) over 0-10 cm (percent).",
+        "0.1 d, AUC of ADD(-S) over 0-10 cm (percent). 95% CI: the 95 % bootstrap interval of the AUC over the "
+        f"{scenes}test scenes (whole sequences resampled, yolopose.evaluate.intervals; "
+        "'-' with fewer than two scenes); each method's evaluation files are in parts/REP/eval_METHOD/.",
         "",
         "The paper (YOLOPose on YCB-V): FPS + EPnP 31.4 / 56.9, handpicked (BB) + EPnP 31.5 / 55.7, IBB + EPnP "
         "56.0 / 74.7, IBB + EPnP for R and head for t 63.9 / 82.3, IBB + heads 65.0 / 82.6 ('the IBB keypoints "

@@ -1,13 +1,16 @@
 """The study pipelines at a tiny scale, as real code paths: outputs, --part, resume, aggregate, errors.
 
-Datasize: 1- and 2-sequence subsets of one-frame generated sequences at 64 x 48, one training step each. RotEst vs
+Datasize: 1- and 2-sequence subsets of one-frame generated sequences at 64 x 48, one training step each, tested on
+two 2-frame sequences (two scenes: the intervals have two units to resample). RotEst vs
 EPnP: the controlled part on two real YCB-V meshes with a 5-step RotEst, and the model part on the datasize
 study's checkpoint and test shards. Keypoint ablation: BB-8 and IBB-32 models of one training step on one
-two-frame sequence; the query analysis on its IBB-32 model.
+two-frame sequence, tested on two one-frame sequences; the query analysis on its IBB-32 model.
 """
 
 import ast
+import csv
 import importlib.util
+import io
 import json
 from pathlib import Path
 
@@ -19,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from pipelines import datasize, keypoint_ablation, query_analysis, rotest_vs_epnp
 from pipelines.studies import STUDIES
-from pipelines.study import PARTS_DIR
+from pipelines.study import PARTS_DIR, load_study_config
 from tests.test_train import TINY
 from yolopose.pose_recovery import RansacConfig, epnp_poses, method_poses
 
@@ -41,7 +44,8 @@ def datasize_tree() -> dict:
             "width": 64,
             "height": 48,
             "frames_per_sequence": 1,
-            "test_sequences": 1,
+            "test_sequences": 2,
+            "test_frames_per_sequence": 2,
             "synthetic_images": 2,
         },  # fmt: skip
         "score_threshold": 0.0,
@@ -89,6 +93,20 @@ def test_datasize_full_run_skips_finished_parts_and_writes_the_figure_table_repo
     assert rows[0].startswith("sequences,real_frames,synthetic_frames,auc_adds") and len(rows) == 3
     report = (out / "report.md").read_text()
     assert "Unfinished" not in report and "On the first subset's 1 training frames" in report
+    assert small["test_images"] == 4 and small["test_scenes"] == 2  # test_frames_per_sequence, not the training's 1
+    assert "| AUC ADD-S | AUC ADD-S 95% CI | AUC ADD(-S) | AUC ADD(-S) 95% CI | CE | CE 95% CI |" in report
+    assert "95% intervals over the 2 test scenes, from 1 to 2 sequences: AUC ADD-S [" in report
+    table = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
+    for row, name in zip(table, ("seq001", "seq002"), strict=True):
+        # The part's own evaluation files: the table's interval is metrics.json's, around its point estimate.
+        evaluation = json.loads((out / PARTS_DIR / name / "eval" / "metrics.json").read_text())
+        assert evaluation["intervals"]["scenes"] == 2
+        for key, digits in (("auc_adds", 1), ("auc_add_s", 1), ("cardinality_error", 2)):
+            interval = evaluation["intervals"][key]
+            assert interval["low"] - 1e-9 <= interval["estimate"] <= interval["high"] + 1e-9, (name, key)
+            assert float(row[key]) == pytest.approx(interval["estimate"])
+            assert row[f"{key}_ci"] == f"[{interval['low']:.{digits}f}, {interval['high']:.{digits}f}]"
+            assert metrics[name]["intervals"][key] == [interval["low"], interval["high"]]
 
 
 def test_datasize_resumes_inside_a_part(datasize_run, capsys):
@@ -108,6 +126,10 @@ def test_datasize_errors_are_one_line(datasize_run, tmp_path, capsys):
     assert datasize.main(["run", str(bad), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "subsets" in err and "ascending" in err
+    zero = write_config(tmp_path / "zero.yaml", {**datasize_tree(), "generated": {"test_frames_per_sequence": 0}})
+    assert datasize.main(["run", str(zero), "--out", str(tmp_path / "z")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "generated.test_frames_per_sequence" in err
     assert datasize.main(["run", str(datasize_run["config"]), "--out", str(tmp_path / "y"), "--part", "7"]) == 2
     assert "--part 7 is not in 0..1" in capsys.readouterr().err
     other = write_config(tmp_path / "other.yaml", {**datasize_tree(), "score_threshold": 0.5})
@@ -119,6 +141,15 @@ def test_datasize_errors_are_one_line(datasize_run, tmp_path, capsys):
 def test_parts_lists_the_job_array_indices(capsys):
     assert datasize.main(["parts", "smoke"]) == 0
     assert capsys.readouterr().out.splitlines() == ["0\tseq004", "1\tseq008", "2\tseq012", "3\tseq016", "4\tseq020"]
+
+
+@pytest.mark.parametrize("study", [datasize, keypoint_ablation])
+def test_smoke_configs_test_on_many_short_sequences_and_the_test_length_defaults_to_the_training_length(study):
+    config_cls, name = study.STUDY.config_cls, study.NAME
+    smoke = load_study_config(config_cls, "smoke", name).generated
+    assert (smoke.test_sequences, smoke.test_frames, smoke.frames_per_sequence) == (32, 4, 10)
+    default = load_study_config(config_cls, "smoke", name, ["generated.test_frames_per_sequence=null"]).generated
+    assert default.test_frames == default.frames_per_sequence == 10
 
 
 def test_error_bins_match_the_papers_figure():
@@ -205,7 +236,7 @@ def ablation_run(tmp_path_factory) -> dict:
         "train_overrides": [*TINY_TRAINING, f"model.num_queries={QUERIES}"],
         "representations": ["bb8", "ibb32"],
         "generated": {"obj_ids": [1, 2, 3], "width": 64, "height": 48, "frames_per_sequence": 2,
-                      "train_sequences": 1, "test_sequences": 1},
+                      "train_sequences": 1, "test_sequences": 2, "test_frames_per_sequence": 1},
         "eval_device": "cpu",
         "torch_threads": 1,
     }  # fmt: skip
@@ -244,6 +275,20 @@ def test_keypoint_ablation_trains_one_model_per_representation_and_writes_the_pa
     assert rows[5].startswith("IBB-32 + heads for R and t,") and rows[5].endswith(",65.0,82.6")
     report = (out / "report.md").read_text()
     assert "![figure](figure.png)" in report and "| IBB-32 + EPnP for R; head for t |" in report
+    assert "| AUC of ADD(-S) | AUC of ADD(-S) 95% CI | AUC of ADD-S | AUC of ADD-S 95% CI |" in report
+    assert "over the 2 test scenes" in report
+    table = {row["method"]: row for row in csv.DictReader(io.StringIO((out / "table.csv").read_text()))}
+    assert table["FPS-8 + EPnP"]["auc_add_s_ci"] == ""  # no evaluation: no interval
+    for representation, method, *_ in keypoint_ablation.PAPER_ROWS[1:]:
+        row = table[keypoint_ablation.row_title(representation, method)]
+        # Each method's own evaluation files: the table's interval is metrics.json's, around its point estimate.
+        evaluation = json.loads((out / PARTS_DIR / representation / f"eval_{method}" / "metrics.json").read_text())
+        assert evaluation["intervals"]["scenes"] == 2
+        for key in ("auc_add_s", "auc_adds"):
+            interval = evaluation["intervals"][key]
+            assert interval["low"] - 1e-9 <= interval["estimate"] <= interval["high"] + 1e-9, (row["method"], key)
+            assert float(row[key]) == pytest.approx(interval["estimate"])
+            assert row[f"{key}_ci"] == f"[{interval['low']:.1f}, {interval['high']:.1f}]"
 
 
 def test_query_analysis_reuses_the_ablations_model_and_draws_the_papers_figures(ablation_run, capsys):

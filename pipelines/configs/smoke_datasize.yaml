@@ -13,7 +13,9 @@ generated:  # pipelines.recipe.RecipeData (the recipe's 160 x 120 scenes, closer
   objects: builtin
   obj_ids: [1, 2, 3, 4, 5]
   frames_per_sequence: 10
-  test_sequences: 8
+  # Many short held-out sequences: the 95 % intervals resample whole sequences (pipelines.recipe.HELD_OUT_*).
+  test_sequences: 32
+  test_frames_per_sequence: 4
   synthetic_images: 40
   seed: 0
 score_threshold: 0.5

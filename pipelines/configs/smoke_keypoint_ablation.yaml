@@ -13,7 +13,9 @@ generated:  # pipelines.recipe.RecipeData (160 x 120, 2-4 objects at 0.45-0.9 m)
   obj_ids: [1, 2, 3, 4, 5]
   frames_per_sequence: 10
   train_sequences: 24
-  test_sequences: 4
+  # Many short held-out sequences: the 95 % intervals resample whole sequences (pipelines.recipe.HELD_OUT_*).
+  test_sequences: 32
+  test_frames_per_sequence: 4
 score_threshold: 0.5
 eval_device: cpu
 torch_threads: 1
