@@ -64,8 +64,8 @@ def test_a_fresh_model_gets_the_packaged_weights_in_its_backbone(meta):
 
 @pytest.mark.parametrize(("stride", "grid"), [(8, (15, 20)), (16, (8, 10)), (32, (4, 5))])
 def test_efficientnet_stride_and_detr_freezing(stride, grid):
-    """Stride 16 or 8 by dilation keeps the parameters (pretrained weights load into both); pretrained: frozen batch norm,
-    stem and first stage frozen; from scratch: ordinary batch norm, every parameter trains."""
+    """Stride 16 or 8 by dilation keeps the parameters (pretrained weights load into each); pretrained: frozen batch
+    norm, stem and first stage frozen; from scratch: ordinary batch norm, every parameter trains."""
     pretrained = Backbone("efficientnet_lite0", stride=stride)
     scratch = Backbone("efficientnet_lite0", stride=stride, from_scratch=True)
     assert tuple(pretrained(torch.rand(1, 3, 120, 160)).shape) == (1, 320, *grid)

@@ -380,6 +380,7 @@ def test_denoising_queries_leave_the_matching_queries_outputs_unchanged(meta):
     torch.testing.assert_close(with_dn["pred_boxes"], without["pred_boxes"])
     torch.testing.assert_close(with_dn["pred_R"], without["pred_R"])
     assert len(with_dn["dn_outputs"]) == config.dec_layers
+    assert len(model(images, K, with_aux=False, targets=targets)["dn_outputs"]) == 1  # the last layer's
     assert with_dn["dn_outputs"][-1]["pred_boxes"].shape == (2, 2 * 3, 4)  # 2 groups of the batch's most objects
     assert with_dn["dn_outputs"][-1]["query_valid"].tolist() == [[True] * 6, [True, False, False] * 2]
     queries, target_ids = with_dn["dn_indices"][1]

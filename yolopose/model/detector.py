@@ -254,7 +254,7 @@ class YOLOPose(nn.Module):
             if self.config.dense_pose_head:
                 outputs["dense_pose"] = self._dense_pose(memory, grid)
         if denoising:
-            layers = range(len(hs)) if with_aux else [len(hs) - 1]
+            layers = range(len(dn_layers["pred_logits"]))  # every decoder layer, or with_aux=False the last
             outputs["dn_outputs"] = [
                 {**{name: value[i] for name, value in dn_layers.items()}, "query_valid": ~dn.padding} for i in layers
             ]

@@ -292,8 +292,12 @@ class Trainer:
             model.backbone.requires_grad_(False)
         model.to(self.device)
         if self.env.is_distributed:
+            # A batch without objects leaves the denoising and dense pose heads out of the graph on that process.
+            model_config = self.config.model
             model = DistributedDataParallel(
-                model, device_ids=[self.device.index] if self.device.type == "cuda" else None
+                model,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=model_config.dn_groups > 0 or model_config.dense_pose_head,
             )
         if self.config.run.compile:
             model = torch.compile(model)
