@@ -293,12 +293,23 @@ def table_rows(config: DatasizeConfig, metrics: dict[str, dict]) -> list[dict]:
     return rows
 
 
+def interval_errors(rows: list[dict], key: str, values: np.ndarray, scale: float) -> np.ndarray:
+    """Matplotlib's yerr (2, n) of the 95 % intervals of `key` around `values` (zero where a row has none)."""
+    bounds = [(r.get("intervals") or {}).get(key) or [None, None] for r in rows]
+    low = np.array([np.nan if b[0] is None else b[0] * scale for b in bounds])
+    high = np.array([np.nan if b[1] is None else b[1] * scale for b in bounds])
+    return np.nan_to_num(np.stack([values - low, high - values]), nan=0.0)
+
+
 def plot(rows: list[dict], path: Path) -> Path:
-    """The paper's chart: per subset, bars of AUC ADD-S and AUC ADD(-S) in [0, 1] and the cardinality error."""
+    """The paper's chart: per subset, bars of AUC ADD-S and AUC ADD(-S) in [0, 1] and the cardinality error, with
+    this run's 95 % intervals over the test scenes as error bars."""
     figure = new_figure(12, 4.5)
     axes = figure.subplots(1, 2, sharey=True)
     # The paper's axis ends at 1.1; a cardinality error above 1 (an untrained detector) widens it.
-    top = max([1.1] + [1.15 * r["cardinality_error"] for r in rows if r.get("cardinality_error") is not None])
+    highest = [r["cardinality_error"] for r in rows if r.get("cardinality_error") is not None]
+    highest += [b[1] for r in rows if (b := (r.get("intervals") or {}).get("cardinality_error")) and b[1] is not None]
+    top = max([1.1] + [1.15 * value for value in highest])
     series = (("auc_adds", "AUC of ADD-S", 0.01), ("auc_add_s", "AUC of ADD-(S)", 0.01), ("cardinality_error", "CE", 1))
     panels = [("this run", "")]
     if "paper_sequences" in rows[0]:
@@ -306,8 +317,9 @@ def plot(rows: list[dict], path: Path) -> Path:
     for ax, (title, prefix) in zip(axes, panels, strict=False):
         x = np.arange(len(rows))
         for k, (key, label, scale) in enumerate(series):
-            values = [np.nan if r.get(prefix + key) is None else r[prefix + key] * scale for r in rows]
-            bars = ax.bar(x + (k - 1) * 0.27, values, width=0.27, label=label)
+            values = np.array([np.nan if r.get(prefix + key) is None else r[prefix + key] * scale for r in rows])
+            errors = None if prefix else interval_errors(rows, key, values, scale)
+            bars = ax.bar(x + (k - 1) * 0.27, values, width=0.27, label=label, yerr=errors, capsize=2)
             ax.bar_label(bars, fmt="%.2f", fontsize=7, padding=1)
         ax.set_xticks(x, [str(r[prefix + "sequences"]) for r in rows])
         ax.set(title=title, xlabel="# training video sequences", ylim=(0, top))

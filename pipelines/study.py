@@ -46,6 +46,9 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 PARTS_DIR = "parts"
 METRICS_NAME = "metrics.json"
 CONFIG_RECORD = "study_config.json"
+# Where the results go and how many threads compute them: a rerun or an aggregate may change these and still
+# belong to the same study.
+RUN_ENVIRONMENT_FIELDS = {"out", "torch_threads"}
 PARTS_LOCK_NAME = "parts.lock"  # one locked range per part being run (datagen.format.locks)
 
 
@@ -259,13 +262,16 @@ def claim_out_dir(config: StudyConfig, out: Path, study: str) -> None:
     that failed before its first step) takes the new config.
     """
     record = out / CONFIG_RECORD
-    current = config.model_dump(mode="json", exclude={"out"})
+    current = config.model_dump(mode="json", exclude=RUN_ENVIRONMENT_FIELDS)
     if record.is_file():
         stored = read_json(record)
         try:
             same = (
                 stored.get("study") == study
-                and type(config).model_validate(stored["config"]).model_dump(mode="json", exclude={"out"}) == current
+                and type(config)
+                .model_validate(stored["config"])
+                .model_dump(mode="json", exclude=RUN_ENVIRONMENT_FIELDS)
+                == current
             )
         except (ValidationError, KeyError, AttributeError):
             same = False

@@ -54,23 +54,27 @@ def dataset(tmp_path_factory) -> Path:
     return make_dataset(tmp_path_factory.mktemp("ddp") / "shards")
 
 
-def test_two_process_gloo_ddp_matches_one_process(dataset, tmp_path):
-    common = [*TINY, *SAME_MATH, f"data.sources.0.path={dataset}", f"val.data.sources=[{{path: {dataset}}}]",
-              "val.score_threshold=0.0", "schedule.eval_every=1"]  # fmt: skip
-    script = tmp_path / "worker.py"
+def run_two_processes(tmp_path: Path, overrides: list[str]) -> dict:
+    """WORKER under `torchrun --nproc_per_node 2` with the small config and `overrides`; rank 0's report."""
+    script, report_path = tmp_path / "worker.py", tmp_path / "report.json"
     script.write_text(WORKER)
-    report_path = tmp_path / "report.json"
-    ddp_dir, single_dir = tmp_path / "ddp", tmp_path / "single"
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
     ddp = subprocess.run(
-        [*torchrun, str(script), str(SMALL), str(report_path), *common, "loader.batch_size=4", f"run.dir={ddp_dir}"],
+        [*torchrun, str(script), str(SMALL), str(report_path), *overrides],
         capture_output=True,
         text=True,
         timeout=240,
         cwd=Path(__file__).resolve().parents[1],
     )
     assert ddp.returncode == 0, ddp.stderr[-3000:]
-    report = json.loads(report_path.read_text())
+    return json.loads(report_path.read_text())
+
+
+def test_two_process_gloo_ddp_matches_one_process(dataset, tmp_path):
+    common = [*TINY, *SAME_MATH, f"data.sources.0.path={dataset}", f"val.data.sources=[{{path: {dataset}}}]",
+              "val.score_threshold=0.0", "schedule.eval_every=1"]  # fmt: skip
+    ddp_dir, single_dir = tmp_path / "ddp", tmp_path / "single"
+    report = run_two_processes(tmp_path, [*common, "loader.batch_size=4", f"run.dir={ddp_dir}"])
     assert report["world_size"] == 2 and report["step"] == 3
     assert report["max_param_diff"] == 0.0
     # Epoch 0 (2 steps of 2 x 2 images) ended with an evaluation over all 8 frames gathered from both ranks.
@@ -84,3 +88,15 @@ def test_two_process_gloo_ddp_matches_one_process(dataset, tmp_path):
     for step in (2, 3):
         assert ddp_losses[step] == pytest.approx(single_losses[step], rel=1e-3)
     assert sorted(p.name for p in ddp_dir.iterdir()) == sorted(p.name for p in single_dir.iterdir())
+
+
+def test_two_process_ddp_with_denoising_queries_and_the_dense_pose_head(dataset, tmp_path):
+    """Both heads take part in every step's graph except on a rank whose batch has no objects: DDP finds them."""
+    levers = ["model.backbone_stride=16", "model.num_queries=6", "model.dense_class_head=true",
+              "model.query_selection=true", "model.reference_points=true", "model.dn_groups=2",
+              "model.dense_pose_head=true"]  # fmt: skip
+    overrides = [*TINY, *SAME_MATH, *levers, f"data.sources.0.path={dataset}", "val=null", "loader.batch_size=2"]
+    report = run_two_processes(tmp_path, [*overrides, f"run.dir={tmp_path / 'run'}"])
+    assert report["step"] == 3 and report["max_param_diff"] == 0.0
+    losses = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert any("loss_kp_dn" in r and "loss_dense_pose" in r for r in losses if r["kind"] == "train")

@@ -136,6 +136,9 @@ def test_datasize_errors_are_one_line(datasize_run, tmp_path, capsys):
     for command in ("run", "aggregate"):
         assert datasize.main([command, str(other), "--out", str(datasize_run["out"])]) == 1
         assert "holds results of another datasize config" in capsys.readouterr().err
+    # The thread count is how the results were computed, not which: aggregating with another is the same study.
+    threads = ["aggregate", str(datasize_run["config"]), "--out", str(datasize_run["out"]), "torch_threads=2"]
+    assert datasize.main(threads) == 0
 
 
 def test_parts_lists_the_job_array_indices(capsys):
