@@ -43,7 +43,7 @@ from pipelines.recipe import (
 )
 from yolopose.config import builtin_config, load_train_config
 from yolopose.evaluate.diagnose import evaluate_and_diagnose
-from yolopose.evaluate.evaluator import evaluate_checkpoint, summary_line
+from yolopose.evaluate.evaluator import summary_line
 from yolopose.evaluate.intervals import intervals_text
 from yolopose.evaluate.pose_eval import PoseEvalResult
 from yolopose.train.logger import read_metrics
@@ -97,11 +97,18 @@ def evaluate_split(
     return {**figures, **poses, "t_m": 100 * poses["t_m"]}, result
 
 
-def training_rate(run_dir: Path) -> tuple[int, float]:
-    """Steps so far and the median img/s of the run's log windows (the machine's training rate)."""
-    records = read_metrics(run_dir / "metrics.jsonl")
+def training_rate(records: list[dict]) -> tuple[int, float]:
+    """Steps so far and the median img/s of the log windows of a run's metrics records (the machine's rate)."""
     rates = [r["images_per_s"] for r in records if r["kind"] == "train"]
     return records[-1]["step"], float(np.median(rates)) if rates else float("nan")
+
+
+def diagnose_text(figures: dict) -> str:
+    """The median keypoint, translation and rotation errors of an evaluate_split row."""
+    return (
+        f"median keypoint error {figures['kp_px']:.1f} px, translation {figures['t_m']:.1f} cm, rotation RotEst "
+        f"{figures['rot_deg']:.1f} / EPnP {figures['epnp_rot_deg']:.1f} deg"
+    )
 
 
 def row_text(row: dict) -> str:
@@ -227,12 +234,14 @@ def main() -> None:
             print("preempted: a resumed run would not measure one run's wall time; remove the run and rerun")
             return
         checkpoint = run_dir / LAST
-        losses = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-        loss = [r for r in losses if r["kind"] == "epoch"][-1]["loss"]
-        steps, rate = training_rate(run_dir)
+        records = read_metrics(run_dir / "metrics.jsonl")
+        loss = [r for r in records if r["kind"] == "epoch"][-1]["loss"]
+        steps, rate = training_rate(records)
         row = {"epoch": epoch, "loss": loss, "steps": steps, "images_per_s": rate}
         for split, data_dir, frames in zip(SPLITS, (train_dir, test_dir), (args.eval_frames, None), strict=True):
-            out = args.out / "evals" / f"epoch{epoch}_{split}"
+            # The last stage's held-out evaluation is last.pt's on all held-out frames: OUT/eval.
+            last_held_out = split == "held_out" and epoch == args.epochs
+            out = args.out / "eval" if last_held_out else args.out / "evals" / f"epoch{epoch}_{split}"
             row[split], result = evaluate_split(checkpoint, data_dir, out, frames, args.score_threshold)
         row["minutes"] = (time.monotonic() - start) / 60.0
         curve.append(row)
@@ -240,16 +249,17 @@ def main() -> None:
         print(f"    held-out: {intervals_text(result.intervals, result.n_scenes)}", flush=True)
         write_text_atomic(args.out / "curve.json", json.dumps(curve, indent=1) + "\n")
         plot(curve, args.out / "curve.png")
-    finals = [("all held-out frames", test_dir, args.out / "eval")]
+    finals = [("all held-out frames", row["held_out"], result)]
     real_dir = import_real_frames(args.models, args.obj_ids, args.out / "data" / "real")
     if real_dir is None:
         print(f"real frames: skipped, {REAL_FRAMES} is absent")
     else:
-        finals.append(("the real YCB-Video frames", real_dir, args.out / "eval_real"))
-    for name, data_dir, out in finals:
-        final = evaluate_checkpoint(run_dir / LAST, data_dir, out, score_threshold=args.score_threshold, device="cpu")
+        real = evaluate_split(checkpoint, real_dir, args.out / "eval_real", None, args.score_threshold)
+        finals.append(("the real YCB-Video frames", *real))
+    for name, figures, final in finals:
         print(f"final (last.pt) on {name}: {summary_line(final)}", flush=True)
         print(f"    {intervals_text(final.intervals, final.n_scenes)}", flush=True)
+        print(f"    {diagnose_text(figures)}", flush=True)
     steps, rate = curve[-1]["steps"], curve[-1]["images_per_s"]
     images = steps * config.loader.batch_size
     print(
