@@ -32,7 +32,7 @@ from pydantic import Field, field_validator, model_validator
 
 from datagen.format.atomic import write_text_atomic
 from datagen.format.shards import DatasetReader
-from pipelines.recipe import RecipeData, generate_recipe_data
+from pipelines.recipe import StudyRecipeData, generate_recipe_data
 from pipelines.study import (
     Study,
     StudyConfig,
@@ -48,6 +48,7 @@ from pipelines.study import (
     train_model,
     write_table,
 )
+from yolopose.evaluate.intervals import FIGURE_DIGITS, bounds_text, stored_bounds
 
 NAME = "datasize"
 UNDERFIT_GAP = 5.0  # AUC points: a model whose training-frame AUC is less than this above its held-out AUC underfits
@@ -61,20 +62,15 @@ PAPER = {
 }
 
 
-class GeneratedData(RecipeData):
+class GeneratedData(StudyRecipeData):
     """How the generator makes the data that is not given as shards: the CPU recipe's scenes (pipelines.recipe),
     with the study's counts and seeds."""
 
     train_sequences: int | None = Field(None, gt=0, description="the sequence pool; default: the largest subset")
     test_sequences: int = Field(12, gt=0)
-    test_frames_per_sequence: int | None = Field(None, gt=0, description="None: frames_per_sequence")
     synthetic_images: int = Field(80, gt=0, description="single-frame arrangements")
     seed: int = Field(0, ge=0, description="training sequences; the test uses seed + 1, the synthetic set seed + 2")
     workers: int = Field(1, gt=0)
-
-    @property
-    def test_frames(self) -> int:
-        return self.test_frames_per_sequence or self.frames_per_sequence
 
 
 class DatasizeConfig(StudyConfig):
@@ -134,7 +130,7 @@ def _generate(config: DatasizeConfig, out_dir: Path, name: str) -> dict:
         "test": (gen.test_sequences, gen.test_frames, gen.seed + 1),
         "synthetic": (gen.synthetic_images, 1, gen.seed + 2),
     }[name]
-    recipe = RecipeData(**gen.model_dump(include=set(RecipeData.model_fields)) | {"frames_per_sequence": frames})
+    recipe = gen.recipe(frames)
     # Resumes unfinished shards.
     generate_recipe_data(recipe, out_dir, sequences, seed, workers=gen.workers, progress=False)
     return {"path": str(out_dir), "sequences": sequences, "frames": sequences * frames, "seed": seed}
@@ -238,9 +234,8 @@ def run_part(config: DatasizeConfig, out: Path, name: str) -> dict:
     }
 
 
-# The figures with a 95 % interval over the test scenes (yolopose.evaluate.intervals.FIGURES), and their titles.
+# The figures with a 95 % interval over the test scenes (yolopose.evaluate.intervals.FIGURES), by the table's titles.
 FIGURES = {"auc_adds": "AUC ADD-S", "auc_add_s": "AUC ADD(-S)", "cardinality_error": "CE"}
-DIGITS = {"auc_adds": 1, "auc_add_s": 1, "cardinality_error": 2}
 
 
 def interval_record(evaluation: dict) -> dict:
@@ -249,7 +244,7 @@ def interval_record(evaluation: dict) -> dict:
     intervals = evaluation.get("intervals")
     if intervals is None:
         return {"test_scenes": None, "confidence": None, "intervals": None}
-    bounds = {key: [intervals[key]["low"], intervals[key]["high"]] for key in FIGURES}
+    bounds = stored_bounds(intervals)
     return {"test_scenes": intervals["scenes"], "confidence": intervals["confidence"], "intervals": bounds}
 
 
@@ -273,20 +268,13 @@ COLUMNS = (
 )
 
 
-def interval_cell(bounds: list[float | None] | None, digits: int) -> str | None:
-    """'[low, high]' at the table's digits; None (a '-' cell) without an interval (fewer than two test scenes)."""
-    if bounds is None or None in bounds:
-        return None
-    return f"[{bounds[0]:.{digits}f}, {bounds[1]:.{digits}f}]"
-
-
 def table_rows(config: DatasizeConfig, metrics: dict[str, dict]) -> list[dict]:
     """One row per finished subset; the paper's row of the same rank beside it (the smoke scale keeps the ranks)."""
     rows = []
     for rank, n in enumerate(config.subsets):
         row = dict(metrics.get(part_name(n), {"sequences": n}))
         intervals = row.get("intervals") or {}
-        row.update({f"{key}_ci": interval_cell(intervals.get(key), DIGITS[key]) for key in FIGURES})
+        row.update({f"{key}_ci": bounds_text(intervals.get(key), FIGURE_DIGITS[key]) for key in FIGURES})
         if len(config.subsets) == len(PAPER["sequences"]):
             row.update({f"paper_{key}": values[rank] for key, values in PAPER.items()})
         rows.append(row)
@@ -425,7 +413,7 @@ def interval_comparison(first: dict, last: dict) -> str:
             verdict = "falls beyond its intervals"
         else:
             verdict = "stays within its intervals (they overlap)"
-        cells = (interval_cell(bounds, DIGITS[key]) for bounds in (before, after))
+        cells = (bounds_text(bounds, FIGURE_DIGITS[key]) for bounds in (before, after))
         verdicts.append(f"{title} {' to '.join(cells)}: the curve {verdict}")
     return (
         f" {first['confidence']:.0%} intervals over the {last['test_scenes']} test scenes, from {first['sequences']} "

@@ -34,7 +34,7 @@ from pydantic import Field, field_validator
 
 from datagen.format.atomic import write_text_atomic
 from datagen.format.objects import KeypointRepresentation
-from pipelines.recipe import RecipeData, generate_recipe_data
+from pipelines.recipe import StudyRecipeData, generate_recipe_data
 from pipelines.study import (
     Study,
     StudyConfig,
@@ -49,6 +49,7 @@ from pipelines.study import (
     write_table,
 )
 from yolopose.config import load_train_config
+from yolopose.evaluate.intervals import bounds_text, stored_bounds
 from yolopose.pose_recovery import RansacConfig, detection_poses, with_poses
 
 NAME = "keypoint_ablation"
@@ -65,22 +66,15 @@ PAPER_ROWS = (
     ("ibb32", "heads", 65.0, 82.6),
 )
 METRICS = ("acc_add_s_01d", "auc_add_s", "auc_adds")
-# The figures with a 95 % interval over the test scenes (yolopose.evaluate.intervals.FIGURES).
-INTERVAL_FIGURES = ("auc_adds", "auc_add_s", "cardinality_error")
 
 
-class GeneratedSets(RecipeData):
+class GeneratedSets(StudyRecipeData):
     """The CPU recipe's generated scenes (pipelines.recipe) with the study's counts; the test uses seed + 1."""
 
     train_sequences: int = Field(40, gt=0)
     test_sequences: int = Field(4, gt=0)
-    test_frames_per_sequence: int | None = Field(None, gt=0, description="None: frames_per_sequence")
     seed: int = Field(0, ge=0)
     workers: int = Field(1, gt=0)
-
-    @property
-    def test_frames(self) -> int:
-        return self.test_frames_per_sequence or self.frames_per_sequence
 
 
 class KeypointAblationConfig(StudyConfig):
@@ -128,7 +122,7 @@ def prepare(config: KeypointAblationConfig, out: Path) -> None:
 
     def generate(name: str, path: Path) -> dict:
         sequences, frames, seed = counts[name]
-        recipe = RecipeData(**gen.model_dump(include=set(RecipeData.model_fields)) | {"frames_per_sequence": frames})
+        recipe = gen.recipe(frames)
         generate_recipe_data(recipe, path, sequences, seed, workers=gen.workers, progress=False)
         return {"path": str(path), "sequences": sequences, "frames": sequences * frames}
 
@@ -185,13 +179,12 @@ def evaluate_methods(
         if out_dir is not None:
             evaluation.write(out_dir / f"eval_{method}")
         result = evaluation.to_json()
-        intervals = result["intervals"]
         methods[method] = {
             **{key: result["class_mean"][key] for key in METRICS},
             "pooled": {key: result["pooled"][key] for key in METRICS},
             "cardinality_error": result["cardinality_error"],
             "missed": result["n_missed"],
-            "intervals": {key: [intervals[key]["low"], intervals[key]["high"]] for key in INTERVAL_FIGURES},
+            "intervals": stored_bounds(result["intervals"]),
         }
     return {
         "representation": representation,
@@ -241,13 +234,6 @@ def row_title(representation: str, method: str) -> str:
     return f"{REPRESENTATION_TITLES[representation]} + {METHOD_TITLES[method]}"
 
 
-def interval_cell(bounds: list[float | None] | None) -> str | None:
-    """'[low, high]' at the table's digit; None (a '-' cell) without an interval (fewer than two test scenes)."""
-    if bounds is None or None in bounds:
-        return None
-    return f"[{bounds[0]:.1f}, {bounds[1]:.1f}]"
-
-
 def table_rows(metrics: dict[str, dict]) -> list[dict]:
     """The paper's rows in its order, ours where the representation's part has finished (else '-')."""
     rows = []
@@ -259,7 +245,7 @@ def table_rows(metrics: dict[str, dict]) -> list[dict]:
             result = part["methods"][method]
             row.update({key: result[key] for key in METRICS})
             intervals = result.get("intervals") or {}
-            row.update({f"{key}_ci": interval_cell(intervals.get(key)) for key in ("auc_add_s", "auc_adds")})
+            row.update({f"{key}_ci": bounds_text(intervals.get(key), 1) for key in ("auc_add_s", "auc_adds")})
             row["median_keypoint_error_px"] = part["median_keypoint_error_px"]
         rows.append(row)
     return rows

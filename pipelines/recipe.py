@@ -62,6 +62,22 @@ class RecipeData(StrictConfig):
         )
 
 
+class StudyRecipeData(RecipeData):
+    """The recipe's scenes as a study generates them (its counts and seeds in the subclass): its held-out sequences
+    may be shorter than its training ones, so that many of them give the intervals many independent units."""
+
+    test_frames_per_sequence: int | None = Field(None, gt=0, description="None: frames_per_sequence")
+
+    @property
+    def test_frames(self) -> int:
+        return self.test_frames_per_sequence or self.frames_per_sequence
+
+    def recipe(self, frames_per_sequence: int) -> RecipeData:
+        """These generator settings as a RecipeData of sequences of `frames_per_sequence` frames."""
+        settings = self.model_dump(include=set(RecipeData.model_fields))
+        return RecipeData(**settings | {"frames_per_sequence": frames_per_sequence})
+
+
 def generate_recipe_data(
     recipe: RecipeData, out: Path, sequences: int, seed: int, *, workers: int = 1, progress: bool = True
 ) -> float:

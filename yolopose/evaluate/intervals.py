@@ -37,6 +37,8 @@ FIGURES: tuple[tuple[str, str], ...] = (
     ("auc_add_s", "AUC ADD(-S)"),
     ("cardinality_error", "cardinality error"),
 )
+# Each figure's digits in tables and text.
+FIGURE_DIGITS = {"auc_adds": 1, "auc_add_s": 1, "cardinality_error": 2}
 INSTANCES_CSV = "instances.csv"
 IMAGES_CSV = "images.csv"
 _INSTANCE_COLUMNS = ("scene_id", "im_id", "obj_id", "adds_m", "add_s_m")
@@ -242,9 +244,7 @@ def paired_differences(a: SceneErrors, b: SceneErrors, names: tuple[str, str] = 
 
 def intervals_text(intervals: dict[str, Interval], n_scenes: int) -> str:
     """One line: each figure with its interval, and what the interval is over."""
-    figures = ", ".join(
-        f"{title} {intervals[key].text(2 if key == 'cardinality_error' else 1)}" for key, title in FIGURES
-    )
+    figures = ", ".join(f"{title} {intervals[key].text(FIGURE_DIGITS[key])}" for key, title in FIGURES)
     if n_scenes < 2:
         return f"{figures} (one scene: no interval)"
     return f"{figures} ({CONFIDENCE:.0%} bootstrap interval over {n_scenes} scenes)"
@@ -261,3 +261,16 @@ def intervals_json(intervals: dict[str, Interval], n_scenes: int) -> dict:
         "seed": SEED,
         **{key: intervals[key].to_json() for key, _ in FIGURES},
     }
+
+
+def stored_bounds(stored: dict) -> dict[str, list[float | None]]:
+    """Each figure's [low, high] from an evaluation's metrics.json `intervals` (intervals_json's form); the bounds
+    are None with fewer than two scenes."""
+    return {key: [stored[key]["low"], stored[key]["high"]] for key, _ in FIGURES}
+
+
+def bounds_text(bounds: list[float | None] | None, digits: int) -> str | None:
+    """'[low, high]' at `digits`; None without an interval (no bounds, or fewer than two scenes)."""
+    if bounds is None or None in bounds:
+        return None
+    return f"[{bounds[0]:.{digits}f}, {bounds[1]:.{digits}f}]"
