@@ -22,7 +22,7 @@ from datagen.format.config import StrictConfig
 from datagen.format.objects import DEFAULT_KEYPOINTS, KeypointRepresentation, ObjectSetMeta, keypoint_layout
 from yolopose.detections import ImageDetections
 from yolopose.model.backbone import BackboneFeatures, build_backbone, check_backbone_name
-from yolopose.model.geometry import cell_centres, translation_from_centroid
+from yolopose.model.geometry import cell_centres, grid_cells, translation_from_centroid
 from yolopose.model.heads import MLP, sigmoid_with_margin
 from yolopose.model.rotest import RotEst, pose_ffn
 from yolopose.model.transformer import Transformer
@@ -282,7 +282,7 @@ class YOLOPose(nn.Module):
         plus its (noised) class's embedding; its reference point is the noised centre itself."""
         config, device = self.config, memory.device
         groups, most = config.dn_groups, max(len(t["labels"]) for t in targets)
-        batch, h, w = len(targets), *grid
+        batch, w = len(targets), grid[1]
         centre = torch.full((batch, most, 2), 0.5, device=device)
         size = torch.zeros(batch, most, 2, device=device)
         labels = torch.zeros(batch, most, dtype=torch.int64, device=device)
@@ -300,8 +300,8 @@ class YOLOPose(nn.Module):
         reference = (centre + shift).clamp(1e-4, 1 - 1e-4)
         flip = torch.rand(labels.shape, device=device) < config.dn_label_noise
         labels = torch.where(flip, torch.randint_like(labels, self.meta.num_objects), labels)
-        cells = (reference * torch.tensor([w, h], device=device)).long()
-        token = cells[..., 1] * w + cells[..., 0]
+        row, column = grid_cells(reference, grid)
+        token = row * w + column
         content = gather_tokens(memory, token) + self.dn_label_embed(labels)
         return DenoisingQueries(gather_tokens(pos, token), content, reference.to(memory.dtype), indices, padding)
 

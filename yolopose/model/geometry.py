@@ -85,3 +85,10 @@ def cell_centres(grid: torch.Size, device: torch.device, dtype: torch.dtype) -> 
     y = (torch.arange(h, device=device, dtype=dtype) + 0.5) / h
     x = (torch.arange(w, device=device, dtype=dtype) + 0.5) / w
     return torch.stack(torch.meshgrid(x, y, indexing="xy"), dim=-1)
+
+
+def grid_cells(points: Tensor, grid: tuple[int, int] | torch.Size) -> tuple[Tensor, Tensor]:
+    """The (row, column) of the h x w grid cell holding each normalised point (..., 2) (x, y); points on or past
+    the border fall into the border cells."""
+    h, w = grid
+    return (points[..., 1] * h).long().clamp(0, h - 1), (points[..., 0] * w).long().clamp(0, w - 1)

@@ -27,7 +27,7 @@ from datagen.format.objects import (
     ObjectSetMeta,
     keypoint_layout,
 )
-from yolopose.model.geometry import cell_centres, squared_cross_ratio, transform_points
+from yolopose.model.geometry import cell_centres, grid_cells, squared_cross_ratio, transform_points
 from yolopose.model.matcher import HungarianMatcher, MatcherConfig
 
 
@@ -270,9 +270,7 @@ class PoseCriterion(nn.Module):
         batch, h, w, _ = logits.shape
         target = torch.zeros_like(logits)
         for b, t in enumerate(matches.targets):
-            centres = t["boxes"][:, :2].to(logits.device).float()
-            x = (centres[:, 0] * w).long().clamp(0, w - 1)
-            y = (centres[:, 1] * h).long().clamp(0, h - 1)
+            y, x = grid_cells(t["boxes"][:, :2].to(logits.device).float(), (h, w))
             target[b, y, x, t["labels"].to(logits.device)] = 1.0
         return sigmoid_focal_loss(logits, target, reduction="sum") / num_boxes
 
@@ -292,8 +290,8 @@ class PoseCriterion(nn.Module):
                 continue
             boxes = t["boxes"].to(device).float()
             inside = ((cells[:, None] - boxes[None, :, :2]).abs() <= boxes[None, :, 2:] / 2).all(-1)  # (S, n)
-            centre = (boxes[:, 1] * h).long().clamp(0, h - 1) * w + (boxes[:, 0] * w).long().clamp(0, w - 1)
-            inside[centre, torch.arange(len(boxes), device=device)] = True
+            row, column = grid_cells(boxes[:, :2], (h, w))
+            inside[row * w + column, torch.arange(len(boxes), device=device)] = True
             area = torch.where(inside, boxes[:, 2] * boxes[:, 3], torch.inf)
             token = torch.nonzero(inside.any(-1)).squeeze(1)
             owner = area[token].argmin(-1)
