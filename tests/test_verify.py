@@ -28,7 +28,7 @@ from datagen.format.shards import (
     planned_shards,
 )
 from datagen.format.summary import dataset_summary, format_summary
-from datagen.format.verify import missing_shards, verify_dataset
+from datagen.format.verify import read_listing, verify_dataset
 from yolopose.data.dataset import DataConfig, PoseDataset, SourceConfig
 
 BAD = "shard_000001.h5"
@@ -316,7 +316,8 @@ def test_planned_shards_that_are_not_written_are_named(tmp_path: Path, objects):
         write_shard(root, s, make_frames(100 + s, 2, scene_id=s), objects)
     assert verify(root) == ["manifest.json: shards not written yet: 1, 3-4 (3 of the 5 planned)"]
     assert verify_dataset(root, allow_partial=True, progress=False) == []
-    assert missing_shards(root) == (5, [1, 3, 4])
+    listing = read_listing(root)
+    assert (listing.planned, listing.missing) == (5, [1, 3, 4])
     (root / "shard_000003.h5.tmp-4242").write_bytes(b"running")  # a task still writing its shard: expected
     (root / "shard_000000.h5.tmp-4243").write_bytes(b"stale")  # of a shard that is listed already: a leftover
     assert verify_dataset(root, allow_partial=True, progress=False) == [
@@ -336,7 +337,8 @@ def test_planned_shards_that_are_not_written_are_named(tmp_path: Path, objects):
 def test_a_resume_records_the_plan_in_a_manifest_without_one(tmp_path: Path):
     root = tmp_path / "data"
     init_dataset(root, CONFIG)
-    assert planned_shards(root) is None and missing_shards(root) == (None, [])
+    listing = read_listing(root)
+    assert planned_shards(root) is None and (listing.planned, listing.missing) == (None, [])
     init_dataset(root, CONFIG, planned_shards=3)
     assert planned_shards(root) == 3
     init_dataset(root, CONFIG, planned_shards=3)  # recorded once; the config check is unchanged

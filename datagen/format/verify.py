@@ -3,7 +3,7 @@ geometry (keypoints and bbox_obj against the pose), images.
 
 `verify_dataset` returns a list of problems, each starting with the file it is about; an empty list means the
 dataset is complete (every shard of the writer's plan, `planned_shards` in the manifest, is listed) and every shard
-can be read by DatasetReader with labels inside their valid ranges. `missing_shards` names the planned shards that
+can be read by DatasetReader with labels inside their valid ranges. `read_listing` names the planned shards that
 are not written yet (a job array's unfinished tasks, an interrupted run).
 """
 
@@ -96,13 +96,6 @@ def verify_dataset(
     pending = {shard_file_name(index) for index in missing} if allow_partial else set()
     problems += _unlisted_files(root, pending, listing.manifest)
     return problems
-
-
-def missing_shards(root: Path) -> tuple[int | None, list[int]]:
-    """(the planned shard count, the planned shard indices the manifest does not list); (None, []) when the
-    manifest records no plan."""
-    listing = read_listing(root)
-    return listing.planned, listing.missing
 
 
 def index_ranges(indices: list[int]) -> str:
